@@ -1,0 +1,129 @@
+"""Static configuration: everything that changing recompiles (DESIGN.md, "three kinds of data").
+
+A :class:`SimConfig` is a frozen, hashable dataclass passed as a static argument to the jitted
+step. It says which physics stages exist (:class:`Features`), how the pressure and viscosity
+solvers run, and how neighbours are searched (:class:`~jaxpaint.sph.neighbors.NeighborSpec`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+from .sph.kernels import KERNEL_NAMES, Kernel, lattice_gradient_sums, lattice_volume
+from .sph.neighbors import NeighborSpec
+
+VISCOSITY_SOLVERS = ("explicit", "implicit", "none")
+
+
+@dataclass(frozen=True)
+class Features:
+    """Which physics stages a scene compiles (DESIGN.md decision 3)."""
+
+    viscosity: str = "explicit"  # "explicit" | "implicit" | "none"
+    elastic: bool = False
+    diffusion: bool = False
+    absorption: bool = False
+    n_pigments: int = 0
+
+    def __post_init__(self):
+        if self.viscosity not in VISCOSITY_SOLVERS:
+            raise ValueError(f"viscosity solver must be one of {VISCOSITY_SOLVERS}, got {self.viscosity!r}")
+        if self.n_pigments < 0:
+            raise ValueError(f"n_pigments must be >= 0, got {self.n_pigments}")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Static simulation settings. Lengths in metres, times in seconds.
+
+    ``spacing`` is the initial particle spacing d_p and ``support`` the kernel support radius h
+    (MODEL.md §2; default 2 d_p). ``pci_fixed`` runs exactly ``pci_iterations`` PCISPH
+    iterations (needed for reverse-mode gradients); otherwise the loop stops once the density
+    error is below ``pci_tol`` after at least ``pci_min_iterations`` and at most
+    ``pci_iterations`` iterations.
+    """
+
+    dim: int
+    spacing: float
+    dt: float
+    support: float = 0.0  # 0 → 2 * spacing
+    kernel: str = "muller"
+    gravity: tuple[float, ...] = ()
+    features: Features = field(default_factory=Features)
+    pci_iterations: int = 10
+    pci_min_iterations: int = 3
+    pci_tol: float = 0.01
+    pci_fixed: bool = False
+    cg_tol: float = 1e-5
+    cg_max_iterations: int = 100
+    boundary_friction: bool = True
+    skin: float = 0.0  # 0 → 0.25 * support
+    fluid_neighbors: NeighborSpec | None = None
+    boundary_neighbors: NeighborSpec | None = None
+    periodic_length: tuple[float, ...] = ()
+    speed_limit: float = math.inf  # m/s; a rollout faster than this fails loudly
+    density_limit: float = 0.5  # relative compression past which a rollout fails loudly
+
+    def __post_init__(self):
+        if self.dim not in (2, 3):
+            raise ValueError(f"dim must be 2 or 3, got {self.dim}")
+        for name in ("spacing", "dt"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a positive finite number, got {v!r}")
+        if self.kernel not in KERNEL_NAMES:
+            raise ValueError(f"unknown kernel {self.kernel!r}; choose one of {KERNEL_NAMES}")
+        if self.support == 0.0:
+            object.__setattr__(self, "support", 2.0 * self.spacing)
+        if self.skin == 0.0:
+            object.__setattr__(self, "skin", 0.25 * self.support)
+        if not self.gravity:
+            g = (0.0, -9.81) if self.dim == 2 else (0.0, 0.0, -9.81)
+            object.__setattr__(self, "gravity", g)
+        if len(self.gravity) != self.dim:
+            raise ValueError(f"gravity must have {self.dim} components, got {self.gravity}")
+        if not self.periodic_length:
+            object.__setattr__(self, "periodic_length", (0.0,) * self.dim)
+        if self.pci_iterations < 1 or self.pci_min_iterations < 1:
+            raise ValueError("PCISPH needs at least one iteration")
+        if not (0 < self.pci_tol < 1):
+            raise ValueError(f"pci_tol is a relative density error in (0, 1), got {self.pci_tol}")
+
+    @property
+    def kern(self) -> Kernel:
+        return Kernel(self.kernel, self.dim, self.support)
+
+    @property
+    def search_radius(self) -> float:
+        return self.support + self.skin
+
+    @property
+    def particle_volume(self) -> float:
+        """V = 1/Σ_lattice W: the volume that puts a cubic lattice exactly at ρ0 (MODEL.md §1)."""
+        return lattice_volume(self.kern, self.spacing)
+
+    @property
+    def pcisph_delta(self) -> float:
+        """PCISPH coefficient δ (MODEL.md §3.2) from a filled prototype neighbourhood, Pa·m³/kg."""
+        s2, g2 = lattice_gradient_sums(self.kern, self.spacing)
+        denom = s2 + g2
+        beta = 2.0 * (self.dt * self.particle_volume) ** 2
+        return 1.0 / (beta * denom)
+
+    def with_dt(self, dt: float) -> "SimConfig":
+        return replace(self, dt=float(dt))
+
+    def stable_dt_bounds(self, max_viscosity: float, max_elasticity: float, rest_density: float,
+                         max_speed: float, max_diffusivity: float = 0.0) -> dict[str, float]:
+        """The Δt limits of MODEL.md §6 (s); ``inf`` where a limit does not apply."""
+        h = self.support
+        out = {
+            "cfl": 0.4 * self.spacing / max_speed if max_speed > 0 else math.inf,
+            "viscous": 0.125 * rest_density * h * h / max_viscosity if max_viscosity > 0 else math.inf,
+            "elastic": 0.4 * h / math.sqrt(max_elasticity / rest_density) if max_elasticity > 0 else math.inf,
+            "diffusion": 0.1 * h * h / max_diffusivity if max_diffusivity > 0 else math.inf,
+        }
+        if self.features.viscosity == "implicit":
+            out["viscous"] = math.inf
+        return out

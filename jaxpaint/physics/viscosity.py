@@ -1,0 +1,71 @@
+"""Viscosity (MODEL.md Eq. 4): explicit Müller form and an implicit, CG-solved backward-Euler form.
+
+Eq. (4), with the symmetric pair viscosity μ_ij = (μ_i + μ_j)/2 and optional wall friction
+(wall particles at their prescribed velocity, mass ρ0_i V_b and density ρ0_i):
+
+    a_i = (1/ρ_i) Σ_j μ_ij m_j (v_j - v_i)/ρ_j ∇²W_ij + (1/ρ_i) Σ_b μ_i V_b (v_b - v_i) ∇²W_ib.
+
+The implicit form solves backward Euler ``(M - Δt M A) v' = M v* + Δt M a_wall(v_b)`` for the
+new velocity. Multiplied by the masses the operator is symmetric positive definite (a weighted
+graph Laplacian plus the mass matrix), so conjugate gradients apply; the solve goes through
+``jax.lax.custom_linear_solve`` (via ``jax.scipy.sparse.linalg.cg``) and is differentiated
+implicitly, not by unrolling the iterations. This removes the viscous Δt limit
+0.125 ρ0 h²/μ of §6.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ..sph.kernels import Kernel
+from ..sph.operators import Pairs, gather
+
+
+def _pair_coefficients(kernel: Kernel, ff: Pairs, fb: Pairs, mass_eff, rho, mu, boundary_volume, friction: bool):
+    """c_ij = μ_ij m_j ∇²W_ij /(ρ_i ρ_j) [1/s] and wall c_ib = μ_i V_b ∇²W_ib / ρ_i [1/s]."""
+    mu_ij = 0.5 * (mu[:, None] + gather(mu, ff.j))
+    rho_j = gather(rho, ff.j)
+    rho_j = jnp.where(ff.mask > 0, rho_j, 1.0)
+    c_ff = mu_ij * gather(mass_eff, ff.j) * kernel.lap_visc(ff.r) * ff.mask / (rho[:, None] * rho_j)
+    if friction:
+        c_fb = mu[:, None] * gather(boundary_volume, fb.j) * kernel.lap_visc(fb.r) * fb.mask / rho[:, None]
+    else:
+        c_fb = jnp.zeros_like(fb.mask)
+    return c_ff, c_fb
+
+
+def viscous_accel(kernel: Kernel, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], v_b: Float[Array, "m dim"],
+                  mass_eff: Float[Array, " n"], rho: Float[Array, " n"], mu: Float[Array, " n"],
+                  boundary_volume: Float[Array, " m"], friction: bool = True) -> Float[Array, "n dim"]:
+    """Explicit Eq. (4) acceleration (m/s²)."""
+    c_ff, c_fb = _pair_coefficients(kernel, ff, fb, mass_eff, rho, mu, boundary_volume, friction)
+    a = jnp.einsum("nk,nkd->nd", c_ff, gather(v, ff.j) - v[:, None, :])
+    a = a + jnp.einsum("nk,nkd->nd", c_fb, gather(v_b, fb.j) - v[:, None, :])
+    return a
+
+
+def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: Float[Array, "n dim"],
+                       v_b: Float[Array, "m dim"], mass_eff: Float[Array, " n"], rho: Float[Array, " n"],
+                       mu: Float[Array, " n"], boundary_volume: Float[Array, " m"], friction: bool = True,
+                       tol: float = 1e-5, max_iterations: int = 100):
+    """Backward-Euler viscous velocity v' with (I - Δt A) v' = v* + Δt a_wall(v_b).
+
+    Returns ``(v', iterations_bound)``; the system is solved by Jacobi-preconditioned CG in the
+    mass-weighted (symmetric) form. Massless (absorbed) particles keep v'.
+    """
+    c_ff, c_fb = _pair_coefficients(kernel, ff, fb, mass_eff, rho, mu, boundary_volume, friction)
+    m = jnp.maximum(mass_eff, 1e-30 * jnp.max(mass_eff))
+    diag = m * (1.0 + dt * (jnp.sum(c_ff, 1) + jnp.sum(c_fb, 1)))
+
+    def matvec(u):
+        lap = jnp.einsum("nk,nkd->nd", c_ff, gather(u, ff.j) - u[:, None, :])
+        return m[:, None] * (u - dt * lap) + (dt * m * jnp.sum(c_fb, 1))[:, None] * u
+
+    wall = jnp.einsum("nk,nkd->nd", c_fb, gather(v_b, fb.j))
+    rhs = m[:, None] * (v_star + dt * wall)
+    inv_diag = 1.0 / diag
+    v_new, _ = jax.scipy.sparse.linalg.cg(matvec, rhs, x0=v_star, tol=tol, maxiter=max_iterations,
+                                          M=lambda r: inv_diag[:, None] * r)
+    return v_new

@@ -1,0 +1,158 @@
+"""A :class:`Scene` bundles static configuration, parameters and initial state, and
+:func:`build_scene` makes one from particle positions (host side, outside ``jit``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from .config import SimConfig
+from .params import Materials
+from .physics.boundary import akinci_volume
+from .sph.neighbors import NeighborSpec, allocate, build_cells, make_grid
+from .state import Boundary, Fluid, Health, State
+from .step import rebuild_neighbors
+
+
+@dataclass
+class Scene:
+    """What a run needs: ``cfg`` (static), ``params`` (differentiable), ``state`` (evolving)."""
+
+    name: str
+    cfg: SimConfig
+    params: Materials
+    state: State
+    default_steps: int = 100
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_fluid(self) -> int:
+        return self.state.fluid.n
+
+    @property
+    def n_boundary(self) -> int:
+        return self.state.boundary.n
+
+    def with_params(self, params: Materials) -> "Scene":
+        return replace(self, params=params)
+
+    def with_state(self, state: State) -> "Scene":
+        return replace(self, state=state)
+
+
+def _as_float(a, dtype):
+    return jnp.asarray(np.asarray(a), dtype)
+
+
+def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, boundary_x=None,
+                boundary_volume: str | np.ndarray = "lattice", paper=None, v=None, boundary_velocity=None,
+                pigment=None, bounds=None, default_steps: int = 100, info=None, dtype=None) -> Scene:
+    """Assemble a scene: masses from the lattice volume, neighbour capacities, initial lists.
+
+    ``boundary_volume`` is ``"lattice"`` (walls that continue the fluid lattice), ``"akinci"``
+    (single layers and irregular boundaries) or an array of volumes. ``bounds`` ((lower,
+    upper) in metres) is the region the neighbour grid covers; it defaults to the bounding box
+    of all particles plus two search radii.
+    """
+    dtype = dtype or jnp.zeros(()).dtype
+    x = np.asarray(x, np.float64)
+    n, dim = x.shape if x.ndim == 2 else (0, 0)
+    if x.ndim != 2 or dim != cfg.dim:
+        raise ValueError(f"fluid positions must be an [n, {cfg.dim}] array, got shape {x.shape}")
+    if n == 0:
+        raise ValueError("a scene needs at least one fluid particle")
+    if not np.all(np.isfinite(x)):
+        raise ValueError("fluid positions contain NaN or Inf")
+    material = np.asarray(material, np.int32)
+    if material.shape != (n,):
+        raise ValueError(f"material must be an [n] int array, got shape {material.shape}")
+    if material.min() < 0 or material.max() >= params.n:
+        raise ValueError(f"material index out of range: scene has {params.n} materials {params.names}")
+    xb = np.zeros((0, dim)) if boundary_x is None else np.asarray(boundary_x, np.float64).reshape(-1, dim)
+    m = xb.shape[0]
+    kern = cfg.kern
+    vol = cfg.particle_volume
+    if isinstance(boundary_volume, str):
+        if boundary_volume == "lattice":
+            vb = np.full((m,), vol)
+        elif boundary_volume == "akinci":
+            vb = akinci_volume(kern, xb)
+        else:
+            raise ValueError(f"boundary_volume must be 'lattice', 'akinci' or an array, got {boundary_volume!r}")
+    else:
+        vb = np.asarray(boundary_volume, np.float64).reshape(m)
+    rho0 = np.asarray(params.rest_density)[material]
+    mass = rho0 * vol
+    n_pig = cfg.features.n_pigments
+    pig = np.zeros((n, n_pig)) if pigment is None else np.asarray(pigment, np.float64).reshape(n, n_pig)
+
+    # neighbour grid over the scene's region
+    allx = np.concatenate([x, xb]) if m else x
+    if bounds is None:
+        lower, upper = allx.min(0) - 2 * cfg.search_radius, allx.max(0) + 2 * cfg.search_radius
+    else:
+        lower, upper = (np.asarray(b, np.float64) for b in bounds)
+    plen = np.asarray(cfg.periodic_length, np.float64)
+    if np.any(plen > 0):
+        lower = np.where(plen > 0, np.asarray(info.get("periodic_origin", lower) if info else lower), lower)
+    grid = make_grid(lower, upper, cfg.search_radius, margin_cells=1, periodic_length=plen if np.any(plen > 0) else None)
+    x32 = x.astype(np.float32)
+    ff_spec = cfg.fluid_neighbors or allocate(x32, x32, cfg.search_radius, grid, exclude_self=True)
+    if m:
+        fb_spec = cfg.boundary_neighbors or allocate(x32, xb.astype(np.float32), cfg.search_radius, grid, exclude_self=False)
+    else:
+        fb_spec = NeighborSpec(radius=cfg.search_radius, capacity=1, row_capacity=1, grid=grid, exclude_self=False)
+    cfg = replace(cfg, fluid_neighbors=ff_spec, boundary_neighbors=fb_spec)
+
+    xb_j = _as_float(xb, dtype)
+    boundary = Boundary(
+        x=xb_j,
+        volume=_as_float(vb, dtype),
+        velocity=_as_float(np.zeros((m, dim)) if boundary_velocity is None else boundary_velocity, dtype),
+        paper=jnp.asarray(np.zeros((m,), bool) if paper is None else np.asarray(paper, bool)),
+        pigment=jnp.zeros((m, n_pig), dtype),
+        absorbed_mass=jnp.zeros((m,), dtype),
+        cells=build_cells(xb_j, fb_spec.grid),
+    )
+    xj = _as_float(x, dtype)
+    fluid = Fluid(
+        x=xj,
+        v=_as_float(np.zeros((n, dim)) if v is None else v, dtype),
+        mass=_as_float(mass, dtype),
+        material=jnp.asarray(material),
+        rho=_as_float(rho0, dtype),
+        pressure=jnp.zeros((n,), dtype),
+        pigment=_as_float(pig, dtype),
+        absorbed=jnp.zeros((n,), dtype),
+        penetration=jnp.zeros((n,), dtype),
+        strain=jnp.zeros((n, dim, dim), dtype) if cfg.features.elastic else None,
+    )
+    state = fresh_state(cfg, fluid, boundary, n_pig, dtype)
+    return Scene(name=name, cfg=cfg, params=params, state=state, default_steps=default_steps, info=dict(info or {}))
+
+
+def fresh_state(cfg: SimConfig, fluid: Fluid, boundary: Boundary, n_pigments: int, dtype) -> State:
+    """A state with neighbour lists built for ``cfg``'s specs at the fluid's positions."""
+    ff, fb = rebuild_neighbors(cfg, fluid.x, boundary)
+    return State(fluid=fluid, boundary=boundary, fluid_nbrs=ff, boundary_nbrs=fb, x_ref=fluid.x,
+                 time=jnp.zeros((), dtype), step=jnp.zeros((), jnp.int32), health=Health.fresh(dtype),
+                 pigment_internal=jnp.zeros((n_pigments,), dtype))
+
+
+def reallocate(scene: Scene, state: State, needed: State | None = None) -> Scene:
+    """Grow the neighbour capacities to what ``needed``'s lists reported (default ``state``)
+    and rebuild the lists of ``state`` with them (the driver re-runs the chunk from there)."""
+    cfg = scene.cfg
+    needed = state if needed is None else needed
+    ff = cfg.fluid_neighbors.grown(int(needed.fluid_nbrs.max_count), int(needed.fluid_nbrs.max_row))
+    fb = cfg.boundary_neighbors.grown(int(needed.boundary_nbrs.max_count), int(needed.boundary_nbrs.max_row))
+    cfg = replace(cfg, fluid_neighbors=ff, boundary_neighbors=fb)
+    dtype = state.fluid.x.dtype
+    new = fresh_state(cfg, state.fluid, state.boundary, state.pigment_internal.shape[0], dtype)
+    new = State(fluid=new.fluid, boundary=new.boundary, fluid_nbrs=new.fluid_nbrs, boundary_nbrs=new.boundary_nbrs,
+                x_ref=new.x_ref, time=state.time, step=state.step, health=state.health,
+                pigment_internal=state.pigment_internal)
+    return replace(scene, cfg=cfg, state=new)

@@ -1,0 +1,101 @@
+"""Particle, paper and solver state: fixed-shape pytrees (MODEL.md §1).
+
+Only the fields a scene's physics needs exist: without an elastic material ``Fluid.strain`` is
+``None`` (no leaf in the pytree), so nothing elastic is stored or computed.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from .sph.neighbors import CellList, NeighborList
+
+
+class Fluid(eqx.Module):
+    """Fluid particles (binder, solvent, water …). SI units.
+
+    ``absorbed`` is the soft absorbed fraction a_i ∈ [0, 1] (MODEL.md §7): the particle's
+    effective mass in every sum is ``(1 - a_i) m_i``.
+    """
+
+    x: Float[Array, "n dim"]
+    v: Float[Array, "n dim"]
+    mass: Float[Array, " n"]
+    material: Int[Array, " n"]
+    rho: Float[Array, " n"]
+    pressure: Float[Array, " n"]
+    pigment: Float[Array, "n p"]
+    absorbed: Float[Array, " n"]
+    penetration: Float[Array, " n"]
+    strain: Float[Array, "n dim dim"] | None = None
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def effective_mass(self) -> Float[Array, " n"]:
+        return self.mass * (1.0 - self.absorbed)
+
+
+class Boundary(eqx.Module):
+    """Static boundary particles (Akinci et al. 2012): container walls and paper.
+
+    ``volume`` is V_b = 1/Σ_b' W_bb' (m³); the boundary mass seen by fluid particle i is
+    ρ0_i V_b. ``velocity`` is the prescribed wall velocity (for the viscous wall term).
+    ``paper`` marks absorbent paper particles; ``pigment`` [M, P] (kg) and ``absorbed_mass``
+    [M] (kg) are what the paper received.
+    """
+
+    x: Float[Array, "m dim"]
+    volume: Float[Array, " m"]
+    velocity: Float[Array, "m dim"]
+    paper: Bool[Array, " m"]
+    pigment: Float[Array, "m p"]
+    absorbed_mass: Float[Array, " m"]
+    cells: CellList
+
+    @property
+    def n(self) -> int:
+        return self.x.shape[0]
+
+
+class Health(eqx.Module):
+    """Solver diagnostics accumulated over a chunk, checked by the driver between chunks.
+
+    ``bad_step`` is the first step (global count) at which a limit was broken, or -1;
+    ``bad_code`` says which (see ``step.FAILURES``) and ``bad_count`` how many particles.
+    """
+
+    bad_step: Int[Array, ""]
+    bad_code: Int[Array, ""]
+    bad_count: Int[Array, ""]
+    max_density_error: Float[Array, ""]
+    max_speed: Float[Array, ""]
+    pci_residual: Float[Array, ""]
+    pci_iterations: Int[Array, ""]
+    cg_iterations: Int[Array, ""]
+    rebuilds: Int[Array, ""]
+
+    @classmethod
+    def fresh(cls, dtype) -> "Health":
+        z = jnp.zeros((), dtype)
+        i = jnp.zeros((), jnp.int32)
+        return cls(bad_step=i - 1, bad_code=i, bad_count=i, max_density_error=z, max_speed=z,
+                   pci_residual=z, pci_iterations=i, cg_iterations=i, rebuilds=i)
+
+
+class State(eqx.Module):
+    """Everything that evolves: fluid, boundary stores, neighbour lists, clock, diagnostics."""
+
+    fluid: Fluid
+    boundary: Boundary
+    fluid_nbrs: NeighborList
+    boundary_nbrs: NeighborList
+    x_ref: Float[Array, "n dim"]
+    time: Float[Array, ""]
+    step: Int[Array, ""]
+    health: Health
+    pigment_internal: Float[Array, " p"]
