@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
-from .sph.kernels import KERNEL_NAMES, Kernel, lattice_gradient_sums, lattice_volume
+from .sph.kernels import KERNEL_NAMES, Kernel, lattice_corrected, lattice_gradient_sums, lattice_volume
 from .sph.neighbors import NeighborSpec
 
 VISCOSITY_SOLVERS = ("explicit", "implicit", "none")
@@ -48,13 +48,14 @@ class SimConfig:
     spacing: float
     dt: float
     support: float = 0.0  # 0 → 2 * spacing
-    kernel: str = "muller"
+    kernel: str = "wendland"
     gravity: tuple[float, ...] = ()
     features: Features = field(default_factory=Features)
     pci_iterations: int = 10
     pci_min_iterations: int = 3
     pci_tol: float = 0.01
     pci_fixed: bool = False
+    pci_relaxation: float = 0.5
     cg_tol: float = 1e-5
     cg_max_iterations: int = 100
     boundary_friction: bool = True
@@ -92,7 +93,8 @@ class SimConfig:
 
     @property
     def kern(self) -> Kernel:
-        return Kernel(self.kernel, self.dim, self.support)
+        """The kernel, gradient and Laplacian corrected to be exact on the initial lattice."""
+        return lattice_corrected(Kernel(self.kernel, self.dim, self.support), self.spacing)
 
     @property
     def search_radius(self) -> float:

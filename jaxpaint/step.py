@@ -100,9 +100,9 @@ def step(cfg: SimConfig, params: Materials, state: State) -> State:
         a_np = (v_visc - f.v) / dt
 
     # 5. pressure
-    pres = pcisph(kern, box, cfg.pcisph_delta, dt, ff, fb, f.x, f.v, a_np, m_eff, rho0, weight, b.x, b.volume, f.pressure,
+    pres = pcisph(kern, box, cfg.pcisph_delta, dt, ff, fb, f.x, f.v, a_np, m_eff, rho0, weight, b.x, b.volume,
                   iterations=cfg.pci_iterations, min_iterations=cfg.pci_min_iterations, tol=cfg.pci_tol,
-                  fixed=cfg.pci_fixed)
+                  fixed=cfg.pci_fixed, relaxation=cfg.pci_relaxation)
 
     # 8. symplectic Euler; fully absorbed particles are frozen
     moving = (f.absorbed < 1.0)[:, None]

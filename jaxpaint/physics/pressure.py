@@ -6,15 +6,10 @@ as PCISPH's δ derivation assumes (and as SPlisHSPlasH implements it): the pair 
 antisymmetric, so momentum is conserved, and the kernel-gradient sums are computed once per
 step, leaving one gather of ``p/ρ0²`` per iteration.
 
-Boundary particles mirror the pressure of the fluid particle they act on (p_b = p_i), so the
-boundary term is ``-2 (p_i/ρ0_i²) Σ_b ρ0_i V_b ∇W_ib``. With Akinci's single factor the
-pressure of the fluid above a wall-adjacent particle is not balanced by the wall (the pair
-terms of a full neighbourhood are 2 q_i, not q_i) and the fluid leaks into lattice walls.
 """
 
 from __future__ import annotations
 
-import os
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -35,7 +30,7 @@ class PressureResult(eqx.Module):
 def pressure_accel(ff: Pairs, self_sum: Float[Array, "n dim"], q: Float[Array, " n"],
                    mass_eff: Float[Array, " n"]) -> Float[Array, "n dim"]:
     """Eq. (3) with q = p/ρ0²: a_i = -q_i S_i - Σ_j m_j q_j ∇W_ij (m/s²), where
-    S_i = Σ_j m_j ∇W_ij + 2 Σ_b ρ0_i V_b ∇W_ib already holds the (mirrored) boundary term."""
+    S_i = Σ_j m_j ∇W_ij + Σ_b ρ0_i V_b ∇W_ib already holds the boundary term."""
     mq = gather(mass_eff * q, ff.j)
     return -q[:, None] * self_sum - jnp.einsum("nk,nkd->nd", mq, ff.grad_w)
 
@@ -43,26 +38,23 @@ def pressure_accel(ff: Pairs, self_sum: Float[Array, "n dim"], q: Float[Array, "
 def pcisph(kernel: Kernel, box: Box, delta: float, dt: float, ff: Pairs, fb: Pairs,
            x: Float[Array, "n dim"], v: Float[Array, "n dim"], a_np: Float[Array, "n dim"],
            mass_eff: Float[Array, " n"], rest_density: Float[Array, " n"], weight: Float[Array, " n"],
-           x_b: Float[Array, "m dim"], boundary_volume: Float[Array, " m"], p_init: Float[Array, " n"], *,
-           iterations: int,
-           min_iterations: int, tol: float, fixed: bool) -> PressureResult:
+           x_b: Float[Array, "m dim"], boundary_volume: Float[Array, " m"], *, iterations: int,
+           min_iterations: int, tol: float, fixed: bool, relaxation: float = 0.5) -> PressureResult:
     """Predictive–corrective pressure loop. ``weight`` (0..1) masks absorbed targets.
 
-    The loop is warm-started from ``p_init`` (the previous step's pressure) instead of zero:
-    the hydrostatic part of the pressure then carries over between steps and the
-    Jacobi-like PCISPH correction only has to resolve the change, which it does in a few
-    iterations (from zero it needs one iteration per particle layer of depth). Because the
-    pressure carries over, the update uses the signed error and clamps the *pressure* at zero
-    (as IISPH and DFSPH do) instead of clamping the error: an expanding region releases its
-    pressure, a free surface still never pulls.
+    The update is ``p ← max(p + ω δ e, 0)`` with the signed error e = ρ* − ρ0 and a relaxation
+    ω (default 0.5): clamping the pressure rather than the error lets an over-corrected region
+    release pressure within the loop, and ω < 1 damps the Jacobi-like overshoot next to walls
+    and corners, where a prototype-derived δ is too large (measured: ω = 1 pumps energy into a
+    resting tank, ω = 0.5 keeps it still). The pressure starts from zero each step.
 
     In ``fixed`` mode exactly ``iterations`` corrections run (differentiable by scan);
     otherwise a ``while_loop`` stops once ``max e/ρ0 ≤ tol`` after ``min_iterations``.
     """
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
-    # S_i = Σ_j m_j ∇W_ij + 2 Σ_b ρ0_i V_b ∇W_ib, fixed for the step (boundary with p_b = p_i)
+    # S_i = Σ_j m_j ∇W_ij + Σ_b ρ0_i V_b ∇W_ib, fixed for the step (Akinci boundary term)
     self_sum = jnp.einsum("nk,nkd->nd", gather(mass_eff, ff.j), ff.grad_w) + \
-        float(os.environ.get("MIRROR", "2")) * rest_density[:, None] * jnp.einsum("nk,nkd->nd", gather(boundary_volume, fb.j), fb.grad_w)
+        rest_density[:, None] * jnp.einsum("nk,nkd->nd", gather(boundary_volume, fb.j), fb.grad_w)
 
     def body(carry):
         p, a_p, _, it = carry
@@ -70,12 +62,12 @@ def pcisph(kernel: Kernel, box: Box, delta: float, dt: float, ff: Pairs, fb: Pai
         x_star = x + dt * v_star
         rho_star = density_at(kernel, box, x_star, ff.j, x_b, fb.j, mass_eff, rest_density, boundary_volume)
         err = (rho_star - rest_density) * weight
-        p = jnp.maximum(p + delta * err, 0.0)
+        p = jnp.maximum(p + relaxation * delta * err, 0.0)
         a_p = pressure_accel(ff, self_sum, p * inv_rho0_sq, mass_eff)
         return p, a_p, jnp.max(jnp.maximum(err, 0.0) / rest_density, initial=0.0), it + 1
 
-    p0 = p_init * weight * float(os.environ.get("WARM", "1"))
-    init = (p0, pressure_accel(ff, self_sum, p0 * inv_rho0_sq, mass_eff), jnp.asarray(jnp.inf, x.dtype),
+    n, dim = x.shape
+    init = (jnp.zeros((n,), x.dtype), jnp.zeros((n, dim), x.dtype), jnp.asarray(jnp.inf, x.dtype),
             jnp.zeros((), jnp.int32))
     if fixed:
         p, a_p, res, it = jax.lax.fori_loop(0, iterations, lambda _, c: body(c), init)

@@ -38,6 +38,8 @@ class Kernel:
     name: str
     dim: int
     h: float
+    grad_scale: float = 1.0
+    lap_scale: float = 1.0
 
     def __post_init__(self):
         if self.name not in KERNEL_NAMES:
@@ -102,11 +104,11 @@ class Kernel:
     def grad_w(self, rij: Float[Array, "... dim"]) -> Float[Array, "... dim"]:
         """∇_i W(x_i - x_j) for ``rij = x_i - x_j``: spiky (Müller) or Wendland gradient."""
         r = safe_norm(rij, self.eps)
-        return (self.dwdr(r) / r)[..., None] * rij
+        return (self.grad_scale * self.dwdr(r) / r)[..., None] * rij
 
     def lap_visc(self, r: Float[Array, "..."]) -> Float[Array, "..."]:
         """Viscosity-kernel Laplacian ∇²W_visc(r) = c (h - r) for r < h (Eq. 4)."""
-        return self._lap_c * jnp.maximum(self.h - r, 0.0)
+        return self.lap_scale * self._lap_c * jnp.maximum(self.h - r, 0.0)
 
 
 def lattice_offsets(dim: int, spacing: float, radius: float, include_self: bool = False):
@@ -143,3 +145,27 @@ def lattice_gradient_sums(kernel: Kernel, spacing: float) -> tuple[float, float]
         g = np.asarray(kernel.grad_w(jnp.asarray(-pts)), np.float64)
     s = g.sum(0)
     return float(s @ s), float(np.sum(g * g))
+
+
+@functools.lru_cache(maxsize=256)
+def lattice_corrected(kernel: Kernel, spacing: float) -> Kernel:
+    """The kernel with its gradient and Laplacian rescaled to be exact on a cubic lattice.
+
+    Discrete SPH sums over a lattice at h = 2 d_p miss the continuum normalisation: the
+    symmetric pressure gradient of a linear field comes out at ``|L|`` times the true one
+    (L = Σ_j V (x_i − x_j)_x ∂_x W_ij; 0.94 for Wendland, 0.87 for spiky) and the viscosity
+    Laplacian of a quadratic field likewise. One scalar per operator, fixed by the lattice as
+    the particle mass is (MODEL.md §1), makes both exact there: a resting column then feels
+    exactly ρ0 g of pressure gradient and a Poiseuille profile has the right curvature.
+    """
+    import numpy as np
+
+    base = Kernel(kernel.name, kernel.dim, kernel.h)
+    vol = lattice_volume(base, spacing)
+    pts = lattice_offsets(kernel.dim, spacing, kernel.h)
+    with jax.ensure_compile_time_eval():
+        g = np.asarray(base.grad_w(jnp.asarray(-pts)), np.float64)
+        lap = np.asarray(base.lap_visc(jnp.asarray(np.linalg.norm(pts, axis=-1))), np.float64)
+    L = float(np.sum(vol * (-pts[:, 0]) * g[:, 0]))
+    Q = float(np.sum(vol * pts[:, 0] ** 2 * lap))
+    return Kernel(kernel.name, kernel.dim, kernel.h, grad_scale=-1.0 / L, lap_scale=2.0 / Q)
