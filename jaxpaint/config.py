@@ -59,7 +59,7 @@ class SimConfig:
     cg_tol: float = 1e-5
     cg_max_iterations: int = 100
     boundary_friction: bool = True
-    skin: float = 0.0  # 0 → 0.25 * support
+    skin: float = 0.0  # 0 → 0.1 * support
     fluid_neighbors: NeighborSpec | None = None
     boundary_neighbors: NeighborSpec | None = None
     periodic_length: tuple[float, ...] = ()
@@ -78,7 +78,7 @@ class SimConfig:
         if self.support == 0.0:
             object.__setattr__(self, "support", 2.0 * self.spacing)
         if self.skin == 0.0:
-            object.__setattr__(self, "skin", 0.25 * self.support)
+            object.__setattr__(self, "skin", 0.1 * self.support)
         if not self.gravity:
             g = (0.0, -9.81) if self.dim == 2 else (0.0, 0.0, -9.81)
             object.__setattr__(self, "gravity", g)

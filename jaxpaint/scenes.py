@@ -116,7 +116,7 @@ def db3d(dim: int = 3, spacing: float | None = None, dt: float | None = None, fu
     if n is None:
         n = int(round(0.5 / spacing)) if spacing else (29 if full else 17)
     spacing = 0.5 / n
-    dt = dt or 0.4 * spacing / math.sqrt(2 * 9.81 * 1.0)
+    dt = dt or 0.2 * spacing / math.sqrt(2 * 9.81 * 1.0)
     if dim == 3:
         fluid = lattice_block((0.0, 0.0, 0.0), (n, n, 2 * n), spacing)
         walls = box_walls((0.0, 0.0, 0.0), (1.6, 0.6, 1.2), spacing, layers=2, open_top=False)

@@ -1,0 +1,11 @@
+"""Benchmarks (`jaxpaint bench ...`)."""
+
+from __future__ import annotations
+
+
+def run_bench(args) -> int:
+    if args.kind == "speed":
+        from .speed import main
+
+        return main(args)
+    raise SystemExit(f"unknown benchmark {args.kind!r}")

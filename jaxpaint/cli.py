@@ -1,0 +1,144 @@
+"""Command line: ``jaxpaint simulate | bench`` (the contract in DESIGN.md)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import sys
+from pathlib import Path
+
+from . import __version__
+
+
+def _parse_set(items: list[str]) -> dict[str, float]:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SystemExit(f"error: --set expects MATERIAL.PARAM=VALUE, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:
+            raise SystemExit(f"error: --set {key}: value {value!r} is not a number") from None
+    return out
+
+
+def cmd_simulate(args) -> int:
+    import numpy as np
+
+    from .driver import SimulationError, simulate
+    from .io import conservation, state_arrays, write_json, write_npz
+    from .scenes import PRESETS, make_scene
+
+    if args.scene not in PRESETS:
+        print(f"error: unknown scene {args.scene!r}; presets: {', '.join(sorted(PRESETS))}", file=sys.stderr)
+        return 2
+    try:
+        scene = make_scene(args.scene, dim=args.dim, spacing=args.spacing, dt=args.dt, full=args.full)
+        for key, value in _parse_set(args.set).items():
+            scene = scene.with_params(scene.params.set(key, value))
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    dt = scene.cfg.dt
+    if args.steps is not None and args.time is not None:
+        print("error: give --steps or --time, not both", file=sys.stderr)
+        return 2
+    if args.steps is not None:
+        if args.steps < 0:
+            print(f"error: --steps must be >= 0, got {args.steps}", file=sys.stderr)
+            return 2
+        steps = args.steps
+    elif args.time is not None:
+        if not (args.time >= 0 and math.isfinite(args.time)):
+            print(f"error: --time must be a non-negative number of seconds, got {args.time}", file=sys.stderr)
+            return 2
+        steps = int(math.ceil(args.time / dt - 1e-9))
+    else:
+        steps = scene.default_steps
+    if args.frames and args.frames < 2:
+        print("error: --frames must be at least 2 (the first frame is t = 0)", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_npz(out / "state0.npz", **state_arrays(scene.state))
+    print(f"{scene.name}: {scene.n_fluid} fluid + {scene.n_boundary} boundary particles, dim {scene.cfg.dim}, "
+          f"dt = {dt:.3g} s, {steps} steps ({steps * dt:.3g} s)", file=sys.stderr)
+    try:
+        res = simulate(scene, steps, chunk=args.chunk, frames=args.frames or 0, progress=not args.quiet)
+    except SimulationError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    st = res.state
+    write_npz(out / "state.npz", **state_arrays(st))
+    if args.frames:
+        write_npz(out / "frames.npz", t=res.frames_t, x=res.frames_x)
+    h = st.health
+    summary = {
+        "scene": scene.name, "dim": scene.cfg.dim, "n_fluid": scene.n_fluid, "n_boundary": scene.n_boundary,
+        "n_paper": int(np.asarray(st.boundary.paper).sum()), "dt": dt, "steps": steps,
+        "simulated_time": float(st.time), "wall_time": res.wall_s, "compile_time": res.compile_s,
+        "kernel": scene.cfg.kernel, "spacing": scene.cfg.spacing, "support": scene.cfg.support,
+        "viscosity_solver": scene.cfg.features.viscosity,
+        "params": res.scene.params.as_dict(),
+        "neighbors": {"capacity": res.scene.cfg.fluid_neighbors.capacity,
+                      "boundary_capacity": res.scene.cfg.boundary_neighbors.capacity,
+                      "reallocations": res.reallocations, "rebuilds": int(h.rebuilds)},
+        "diagnostics": {"max_density_error": float(h.max_density_error), "max_speed": float(h.max_speed),
+                        "pci_max_iterations_used": int(h.pci_iterations), "last_pci_residual": float(h.pci_residual)},
+        "conservation": {"initial": conservation(scene.state), "final": conservation(st)},
+        "machine": {"platform": platform.platform(), "python": platform.python_version()},
+        "jaxpaint_version": __version__,
+    }
+    write_json(out / "summary.json", summary)
+    print(f"wrote {out}/summary.json ({res.wall_s:.2f} s wall, {res.compile_s:.2f} s compile)", file=sys.stderr)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    return run_bench(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="jaxpaint", description="Differentiable SPH paint simulator (JAX).")
+    p.add_argument("--version", action="version", version=f"jaxpaint {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="run a named preset scene and write its results",
+                       description="Run a named preset and write summary.json, state0.npz, state.npz "
+                                   "(and frames.npz with --frames) to --out.")
+    s.add_argument("scene", help="preset name (hydrostatic, dam_break, db3d, ...)")
+    s.add_argument("--dim", type=int, choices=(2, 3), default=2, help="2 (x-z slice) or 3")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--steps", type=int, help="number of time steps")
+    g.add_argument("--time", type=float, help="simulated time in seconds")
+    s.add_argument("--dt", type=float, help="time step in seconds (overrides the scene's)")
+    s.add_argument("--spacing", type=float, help="particle spacing in metres")
+    s.add_argument("--set", action="append", metavar="MATERIAL.PARAM=VALUE", help="set a material parameter (repeatable)")
+    s.add_argument("--frames", type=int, default=0, help="record F frames evenly spaced over the run (first at t=0)")
+    s.add_argument("--full", action="store_true", help="the preset's full size instead of the small default")
+    s.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk (progress and checks between)")
+    s.add_argument("--out", default="out", help="output directory (default ./out)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_simulate)
+
+    b = sub.add_parser("bench", help="benchmarks: speed (accuracy and stability to come)")
+    b.add_argument("kind", choices=("speed",), help="which benchmark")
+    b.add_argument("--quick", action="store_true", help="small sizes, a few minutes on 2 cores")
+    b.add_argument("--json", help="write the records to this JSON file")
+    b.add_argument("--out", help="directory for plots")
+    b.add_argument("--steps", type=int, default=20, help="timed steps per case")
+    b.set_defaults(func=cmd_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
