@@ -7,6 +7,7 @@ such a formula. Nothing is compared against a number produced by the code under 
 
 from __future__ import annotations
 
+import functools
 import math
 import re
 
@@ -15,13 +16,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpaint.sph.kernels import Kernel, lattice_volume
+from jaxpaint.sph.kernels import Kernel, lattice_corrected, lattice_volume
 
 FAMILIES = ("muller", "wendland")
 DIMS = (2, 3)
 # a realistic support radius (paint at millimetre resolution) and a unit one
 H_VALUES = (1.0, 2.5e-3)
-CASES = [(name, dim, h) for name in FAMILIES for dim in DIMS for h in H_VALUES]
+# a non-unit h everywhere (a wrong power of h in a constant shows), both h for the integrals
+CASES = [(name, dim, 2.5e-3) for name in FAMILIES for dim in DIMS]
+CASES_BOTH_H = [(name, dim, h) for name in FAMILIES for dim in DIMS for h in H_VALUES]
 
 
 def case_id(c):
@@ -71,7 +74,7 @@ def random_offsets(rng, n, dim, h, rmin=0.05, rmax=0.98):
 
 # ---- normalisation ----------------------------------------------------------------------
 
-@pytest.mark.parametrize("case", CASES, ids=case_id)
+@pytest.mark.parametrize("case", CASES_BOTH_H, ids=case_id)
 def test_density_kernel_integrates_to_one_radial(case):
     name, dim, h = case
     k = Kernel(name, dim, h)
@@ -166,7 +169,7 @@ def test_dwdr_is_radial_derivative_and_nonpositive(case):
     assert np.all(wide <= 0.0)
 
 
-@pytest.mark.parametrize("case", CASES, ids=case_id)
+@pytest.mark.parametrize("case", CASES_BOTH_H, ids=case_id)
 def test_grad_w_first_moment(case):
     """∫ x·∇W dV = -dim for a normalised kernel (integration by parts): checks that the
     gradient kernel is itself normalised."""
@@ -198,16 +201,14 @@ def test_grad_w_antisymmetric(name, dim):
 
 @pytest.mark.parametrize("name", FAMILIES)
 @pytest.mark.parametrize("dim", DIMS)
-@pytest.mark.parametrize("x64", [False, True])
-def test_grad_w_finite_at_zero(name, dim, x64):
+def test_grad_w_finite_at_zero(name, dim):
     h = 2.5e-3
     k = Kernel(name, dim, h)
-    with jax.enable_x64(x64):
-        z = jnp.zeros((dim,))
-        g = np.asarray(k.grad_w(z))
-        # and its derivative (a simulation differentiates through coincident particles)
-        jac = np.asarray(jax.jit(jax.jacobian(k.grad_w))(z))
-        vjp = np.asarray(jax.jit(jax.grad(lambda y: jnp.sum(k.grad_w(y))))(z))
+    z = jnp.zeros((dim,), jnp.float32)  # float32: where the eps guard matters
+    g = np.asarray(k.grad_w(z))
+    # and its derivative (a simulation differentiates through coincident particles)
+    jac = np.asarray(jax.jit(jax.jacobian(k.grad_w))(z))
+    vjp = np.asarray(jax.jit(jax.grad(lambda y: jnp.sum(k.grad_w(y))))(z))
     assert np.all(np.isfinite(g))
     np.testing.assert_array_equal(g, np.zeros(dim))
     assert np.all(np.isfinite(jac))
@@ -216,28 +217,30 @@ def test_grad_w_finite_at_zero(name, dim, x64):
 
 # ---- compact support --------------------------------------------------------------------
 
+@functools.partial(jax.jit, static_argnums=0)
+def _support_values(k, r, axis_vecs, diag_vecs):
+    return (k.w(r * r), k.dwdr(r), k.lap_visc(r), k.grad_w(axis_vecs),
+            k.w(jnp.sum(axis_vecs**2, -1)), k.grad_w(diag_vecs), k.w(jnp.sum(diag_vecs**2, -1)),
+            k.dwdr(jnp.asarray(0.5 * k.h, r.dtype)))
+
+
 @pytest.mark.parametrize("case", CASES, ids=case_id)
-def test_kernels_vanish_at_and_beyond_support(case):
+@pytest.mark.parametrize("x64", [False, True])
+def test_kernels_vanish_at_and_beyond_support(case, x64):
     name, dim, h = case
     k = Kernel(name, dim, h)
     r = np.array([1.0, 1.0 + 1e-6, 1.01, 1.5, 2.0, 10.0, 1e3]) * h
-    for x64 in (False, True):
-        with jax.enable_x64(x64):
-            rj = jnp.asarray(r)
-            np.testing.assert_array_equal(np.asarray(k.w(rj * rj)), 0.0)
-            np.testing.assert_array_equal(np.asarray(k.dwdr(rj)), 0.0)
-            np.testing.assert_array_equal(np.asarray(k.lap_visc(rj)), 0.0)
-            # vectors of those lengths in a few directions
-            dirs = np.eye(dim)[:, None, :] * r[None, :, None]
-            diag = (np.ones(dim) / np.sqrt(dim))[None, :] * r[:, None]
-            axis_vecs = jnp.asarray(np.concatenate([dirs.reshape(-1, dim), -dirs.reshape(-1, dim)]))
-            np.testing.assert_array_equal(np.asarray(k.grad_w(axis_vecs)), 0.0)
-            np.testing.assert_array_equal(np.asarray(k.w(jnp.sum(axis_vecs**2, -1))), 0.0)
-            # |diag| may round one ulp below h: the values are then negligible, not exactly 0
-            vecs = jnp.asarray(np.concatenate([-diag, diag]))
-            g_scale = abs(float(k.dwdr(jnp.asarray(0.5 * h))))
-            assert np.all(np.abs(np.asarray(k.grad_w(vecs))) <= 1e-9 * g_scale)
-            assert np.all(np.asarray(k.w(jnp.sum(vecs * vecs, -1))) <= 1e-9 * k.w0())
+    dirs = (np.eye(dim)[:, None, :] * r[None, :, None]).reshape(-1, dim)
+    diag = (np.ones(dim) / np.sqrt(dim))[None, :] * r[:, None]
+    with jax.enable_x64(x64):
+        out = _support_values(k, jnp.asarray(r), jnp.asarray(np.concatenate([dirs, -dirs])),
+                              jnp.asarray(np.concatenate([diag, -diag])))
+        w, dwdr, lap, g_axis, w_axis, g_diag, w_diag, g_mid = map(np.asarray, out)
+    for v in (w, dwdr, lap, g_axis, w_axis):
+        np.testing.assert_array_equal(v, 0.0)
+    # |diag| may round one ulp below h: the values are then negligible, not exactly 0
+    assert np.all(np.abs(g_diag) <= 1e-9 * abs(float(g_mid)))
+    assert np.all(w_diag <= 1e-9 * k.w0())
 
 
 @pytest.mark.parametrize("case", CASES, ids=case_id)
@@ -256,7 +259,7 @@ def test_kernels_continuous_at_support(case):
 
 # ---- viscosity Laplacian ----------------------------------------------------------------
 
-@pytest.mark.parametrize("case", CASES, ids=case_id)
+@pytest.mark.parametrize("case", CASES_BOTH_H, ids=case_id)
 def test_viscosity_laplacian_second_moment(case):
     """∫ r² ∇²W dV = 2·dim (makes the Laplacian exact for quadratic fields)."""
     name, dim, h = case
@@ -334,6 +337,36 @@ def test_lattice_volume_an_off_centre_interior_particle():
     i = int(np.argmin(np.linalg.norm(pts - np.array([0.01, -0.02, 0.01]), axis=-1)))
     r = np.linalg.norm(pts - pts[i], axis=-1)
     assert float(np.sum(V * poly6_ref(r, h, 3))) == pytest.approx(1.0, rel=2e-6)
+
+
+@pytest.mark.parametrize("name", FAMILIES)
+@pytest.mark.parametrize("dim", DIMS)
+def test_lattice_corrected_operators_exact_on_lattice(name, dim):
+    """The lattice-corrected kernel reproduces, at an interior lattice particle, the gradient
+    of a linear field (Σ_j V (f_j - f_i) ∇_i W_ij = ∇f, i.e. Σ_j V r_ij ⊗ ∇W(r_ij) = -I) and
+    the Laplacian of a quadratic one (Σ_j V (f_j - f_i) ∇²W_ij = ∇²f), with W itself unchanged."""
+    spacing, h = 1e-3, 2e-3
+    base = Kernel(name, dim, h)
+    k = lattice_corrected(base, spacing)
+    V = lattice_volume(base, spacing)
+    pts = lattice_points(dim, spacing, 4)  # x_j, with x_i = 0 (and an off-centre x_i below)
+    for xi in (np.zeros(dim), pts[len(pts) // 2 + 1]):
+        rij = xi - pts
+        with jax.enable_x64(True):
+            g = np.asarray(k.grad_w(jnp.asarray(rij)))
+            lap = np.asarray(k.lap_visc(jnp.asarray(np.linalg.norm(rij, axis=-1))))
+            w = np.asarray(k.w(jnp.asarray(np.sum(rij**2, -1))))
+            w_base = np.asarray(base.w(jnp.asarray(np.sum(rij**2, -1))))
+        M = np.einsum("j,ja,jb->ab", V * np.ones(len(pts)), rij, g)
+        np.testing.assert_allclose(M, -np.eye(dim), atol=1e-6)
+        a = np.arange(1, dim + 1, dtype=float)  # f = a·x: exact gradient a
+        grad_f = np.sum(V * ((pts - xi) @ a)[:, None] * g, 0)
+        np.testing.assert_allclose(grad_f, a, rtol=1e-6)
+        f = lambda x: np.sum(x**2, -1) + 3.0 * x[..., 0]  # noqa: E731  ∇²f = 2·dim
+        assert np.sum(V * (f(pts) - f(xi)) * lap) == pytest.approx(2.0 * dim, rel=1e-6)
+        np.testing.assert_array_equal(w, w_base)
+    # idempotent: correcting a corrected kernel gives the same kernel
+    assert lattice_corrected(k, spacing) == k
 
 
 # ---- validation -------------------------------------------------------------------------

@@ -42,7 +42,7 @@ def _radial_factor(ff: Pairs, h: float, reg: float) -> Float[Array, "n k"]:
     """``-x_ij·∇_i W_ij / (r_ij² + reg h²)`` ≥ 0, in m^-(dim+2); 0 on padding."""
     r2 = jnp.sum(ff.rij * ff.rij, axis=-1)
     xdotg = jnp.sum(ff.rij * ff.grad_w, axis=-1)  # ≤ 0 (kernel gradient points from i to j)
-    return -xdotg * ff.mask / (r2 + 0.02 * h * h)
+    return -xdotg * ff.mask / (r2 + reg * h * h)
 
 
 def diffusivity(ff: Pairs, pigment: Float[Array, "n p"], mass_eff: Float[Array, " n"], rho: Float[Array, " n"],
