@@ -1,0 +1,63 @@
+"""The command-line contract of DESIGN.md and the README's pasted example."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxpaint.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_simulate_writes_the_documented_files(tmp_path):
+    out = tmp_path / "run"
+    rc = main(["simulate", "dam_break", "--dim", "2", "--spacing", "0.0057", "--steps", "30", "--frames", "3",
+               "--set", "water.viscosity=0.002", "--out", str(out), "--quiet"])
+    assert rc == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("scene", "dim", "n_fluid", "n_boundary", "dt", "steps", "simulated_time", "wall_time",
+                "compile_time", "params", "conservation"):
+        assert key in summary, key
+    assert summary["steps"] == 30 and summary["dim"] == 2
+    assert summary["params"]["water.viscosity"] == pytest.approx(0.002)
+    assert summary["simulated_time"] == pytest.approx(30 * summary["dt"], rel=1e-5)
+    state = np.load(out / "state.npz")
+    n = summary["n_fluid"]
+    assert state["x"].shape == (n, 2) and state["v"].shape == (n, 2)
+    for key in ("mass", "material", "rho", "pigment", "absorbed_fraction", "paper_x", "paper_pigment",
+                "absorbed_mass"):
+        assert key in state.files, key
+    assert (out / "state0.npz").exists()
+    frames = np.load(out / "frames.npz")
+    assert frames["x"].shape == (3, n, 2)
+    assert frames["t"][0] == 0.0 and frames["t"][-1] == pytest.approx(summary["simulated_time"], rel=1e-5)
+    cons = summary["conservation"]
+    assert cons["final"]["total_liquid_mass_kg"] == pytest.approx(cons["initial"]["total_liquid_mass_kg"], rel=1e-6)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["simulate", "no_such_scene"], "unknown scene"),
+    (["simulate", "dam_break", "--set", "water.viscosity=-1"], "out of range"),
+    (["simulate", "dam_break", "--set", "ink.viscosity=1"], "unknown material"),
+    (["simulate", "dam_break", "--set", "water.viscosty=1"], "unknown parameter"),
+    (["simulate", "dam_break", "--dt", "-0.1"], "dt must be"),
+    (["simulate", "dam_break", "--spacing", "0"], "spacing must be"),
+])
+def test_simulate_rejects_bad_input_with_a_named_error(argv, message, capsys, tmp_path):
+    rc = main(argv + ["--out", str(tmp_path), "--quiet"])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+
+
+def test_readme_python_example_runs_when_pasted():
+    text = (ROOT / "README.md").read_text()
+    block = re.search(r"```python\n(.*?)```", text, re.S)
+    assert block, "README has no python example"
+    namespace: dict = {}
+    exec(compile(block.group(1), "README.md", "exec"), namespace)
+    assert "result" in namespace and namespace["result"].state.fluid.x.shape[1] == 2
