@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Mapping
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -111,7 +112,9 @@ class Materials(eqx.Module):
         """A copy with ``"MATERIAL.PARAM"`` set to ``value`` (validated unless traced)."""
         mat, name = split_key(key)
         i = self.index(mat)
-        if isinstance(value, (int, float, np.floating, np.integer)):
+        if not isinstance(value, jax.core.Tracer):
+            if np.ndim(value) != 0:
+                raise ValueError(f"{key} must be a scalar, got shape {np.shape(value)}")
             value = _check_value(mat, name, value)
         arr = getattr(self, name).at[i].set(value)
         return eqx.tree_at(lambda m: getattr(m, name), self, arr)

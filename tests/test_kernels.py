@@ -236,11 +236,21 @@ def test_kernels_vanish_at_and_beyond_support(case, x64):
         out = _support_values(k, jnp.asarray(r), jnp.asarray(np.concatenate([dirs, -dirs])),
                               jnp.asarray(np.concatenate([diag, -diag])))
         w, dwdr, lap, g_axis, w_axis, g_diag, w_diag, g_mid = map(np.asarray, out)
-    for v in (w, dwdr, lap, g_axis, w_axis):
-        np.testing.assert_array_equal(v, 0.0)
+    # at r = h exactly, h² - r² may come out as a rounding residual (e.g. XLA fusing it into an
+    # FMA), leaving ~ulp³-sized values: negligible, not necessarily 0. Beyond h: exactly 0.
+    at_h = np.isclose(r, h, rtol=1e-12, atol=0)
+    at_h_axis = np.tile(at_h, 2 * dim)
+    peak_w, peak_g = k.w0(), abs(float(g_mid))
+    for v, mask, peak in ((w, at_h, peak_w), (w_axis, at_h_axis, peak_w), (dwdr, at_h, peak_g),
+                          (g_axis, at_h_axis, peak_g), (lap, at_h, None)):
+        np.testing.assert_array_equal(v[~mask], 0.0)
+        if peak is None:
+            np.testing.assert_array_equal(v[mask], 0.0)  # linear in (h - r): exactly 0 at h
+        else:
+            assert np.all(np.abs(v[mask]) <= 1e-12 * peak)
     # |diag| may round one ulp below h: the values are then negligible, not exactly 0
-    assert np.all(np.abs(g_diag) <= 1e-9 * abs(float(g_mid)))
-    assert np.all(w_diag <= 1e-9 * k.w0())
+    assert np.all(np.abs(g_diag) <= 1e-9 * peak_g)
+    assert np.all(w_diag <= 1e-9 * peak_w)
 
 
 @pytest.mark.parametrize("case", CASES, ids=case_id)

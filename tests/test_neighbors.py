@@ -314,8 +314,6 @@ def test_periodic_length_of_exactly_three_radii():
     assert g.shape[0] == 3 and g.periodic == (True, False)
 
 
-@pytest.mark.xfail(strict=True, reason="make_grid: floor(L / r) with L = 3r in decimal (0.3 / 0.1 = "
-                                       "2.9999999999999996) rejects a periodic length of exactly 3 radii")
 def test_periodic_length_of_exactly_three_radii_decimal():
     g = make_grid([0.0, 0.0], [1.0, 1.0], 0.1, periodic_length=(0.3, 0.0))
     assert g.shape[0] == 3

@@ -185,9 +185,6 @@ def test_set_traced_value_differentiable(two):
         bad.validate()
 
 
-@pytest.mark.xfail(strict=True, reason="Materials.set only validates Python/numpy scalars; a concrete "
-                                       "(untraced) jax array or 0-d numpy array bypasses validation, "
-                                       "although the docstring says 'validated unless traced'")
 @pytest.mark.parametrize("value", [jnp.asarray(-1.0), np.array(-1.0)], ids=["jax", "numpy0d"])
 def test_set_validates_concrete_arrays(two, value):
     with pytest.raises(ValueError):

@@ -44,7 +44,7 @@ def washburn_coefficient(capillary_radius: Float[Array, " n"], surface_tension: 
 def _safe_sqrt(s: Array) -> Array:
     """sqrt(s) for s > 0, 0 otherwise, with a finite (zero) gradient at s ≤ 0 (double where)."""
     pos = s > 0
-    return jnp.sqrt(s)
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, s, 1.0)), 0.0)
 
 
 def penetration_update(l: Float[Array, " n"], K: Float[Array, " n"], contact: Float[Array, " n"],

@@ -113,7 +113,7 @@ def make_grid(lower, upper, cell_size: float, margin_cells: int = 1, periodic_le
         shape, sizes, origin = [], [], []
         for d in range(dim):
             if periodic[d]:
-                n = int(math.floor(plen[d] / cell_size))
+                n = int(math.floor(plen[d] / cell_size * (1 + 1e-12)))
                 if n < 3:
                     raise ValueError(f"periodic length {plen[d]} on axis {d} is shorter than 3 search radii "
                                      f"({3 * cell_size}); enlarge the box")
