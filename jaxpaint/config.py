@@ -63,6 +63,15 @@ class SimConfig:
     fluid_neighbors: NeighborSpec | None = None
     boundary_neighbors: NeighborSpec | None = None
     periodic_length: tuple[float, ...] = ()
+    # paint stages (used only when the matching Features flag is on)
+    curvature_coeff: float = 1.0  # c_κ of Eq. (8); 0 → constant diffusivity ω_D
+    diffusion_substeps: int = 1
+    diffusion_harmonic: bool = True
+    plastic_smooth: float = 0.0  # softplus temperature of the yield switch (0 → exact max)
+    contact_distance: float = 0.0  # d_c (m); 0 → 1.5 d_p
+    absorb_length: float = 0.0  # l_abs (m); 0 → d_p (porosity 1)
+    absorb_width: float = 0.0  # w of the smooth absorbed fraction (m); 0 → 0.25 d_p
+    deposit_fraction: float = 1.0  # f_dep
     speed_limit: float = math.inf  # m/s; a rollout faster than this fails loudly
     density_limit: float = 0.5  # relative compression past which a rollout fails loudly
 
@@ -79,6 +88,9 @@ class SimConfig:
             object.__setattr__(self, "support", 2.0 * self.spacing)
         if self.skin == 0.0:
             object.__setattr__(self, "skin", 0.1 * self.support)
+        for name, default in (("contact_distance", 1.5), ("absorb_length", 1.0), ("absorb_width", 0.25)):
+            if getattr(self, name) == 0.0:
+                object.__setattr__(self, name, default * self.spacing)
         if not self.gravity:
             g = (0.0, -9.81) if self.dim == 2 else (0.0, 0.0, -9.81)
             object.__setattr__(self, "gravity", g)

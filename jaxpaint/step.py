@@ -14,6 +14,7 @@ import jax.numpy as jnp
 
 from .config import SimConfig
 from .params import Materials
+from .physics import absorption, diffusion, elasticity
 from .physics.density import density
 from .physics.pressure import pcisph
 from .physics.viscosity import implicit_viscosity, viscous_accel
@@ -86,9 +87,16 @@ def step(cfg: SimConfig, params: Materials, state: State) -> State:
     # 2. densities
     rho = density(kern, ff, fb, m_eff, rho0, b.volume)
 
-    # 4. non-pressure accelerations
+    # 3. viscoelastic strain (binder only), then 4. non-pressure accelerations
     g = jnp.asarray(cfg.gravity, f.x.dtype)
     a_np = jnp.broadcast_to(g, f.x.shape)
+    strain = f.strain
+    if cfg.features.elastic:
+        grad_v = elasticity.velocity_gradient(ff, f.v, m_eff, rho)
+        mu_e = params.elasticity[mat]
+        strain = elasticity.update_strain(f.strain, grad_v, dt, params.plastic_decay[mat], params.yield_point[mat],
+                                          mu_e > 0, cfg.plastic_smooth)
+        a_np = a_np + elasticity.elastic_accel(ff, strain, mu_e, m_eff, rho)
     cg_its = jnp.zeros((), jnp.int32)
     visc = cfg.features.viscosity
     if visc == "explicit":
@@ -104,16 +112,42 @@ def step(cfg: SimConfig, params: Materials, state: State) -> State:
                   iterations=cfg.pci_iterations, min_iterations=cfg.pci_min_iterations, tol=cfg.pci_tol,
                   fixed=cfg.pci_fixed, relaxation=cfg.pci_relaxation)
 
+    # 6. pigment diffusion (Eq. 7 with the diffusivity of Eq. 8 at step n)
+    pigment = f.pigment
+    if cfg.features.diffusion and cfg.features.n_pigments > 0:
+        D = diffusion.diffusivity(ff, f.pigment, m_eff, rho, kern.h, params.diffusivity_weight[mat],
+                                  cfg.curvature_coeff)
+        pigment = diffusion.diffuse(ff, f.pigment, D, m_eff, rho, kern.h, dt, cfg.diffusion_substeps,
+                                    harmonic=cfg.diffusion_harmonic)
+
+    # 7. Lucas–Washburn absorption with the smooth absorbed fraction (MODEL.md §5, §7)
+    absorbed, penetration = f.absorbed, f.penetration
+    b_pigment, b_mass, p_int = b.pigment, b.absorbed_mass, state.pigment_internal
+    if cfg.features.absorption:
+        K = absorption.washburn_coefficient(params.capillary_radius[mat], params.surface_tension[mat],
+                                            params.contact_angle[mat], mu, jnp.maximum(pres.pressure, 0.0))
+        chi = absorption.contact_fraction(fb, b.paper, cfg.contact_distance, 0.1 * cfg.spacing)
+        penetration = absorption.penetration_update(f.penetration, K, chi, dt)
+        absorbed = jnp.maximum(absorption.absorbed_fraction(penetration, cfg.absorb_length, cfg.absorb_width),
+                               f.absorbed)
+        dep = absorption.deposit(fb, b.paper, absorbed - f.absorbed, f.mass, pigment, cfg.deposit_fraction)
+        b_pigment = b.pigment + dep.paper_pigment
+        b_mass = b.absorbed_mass + dep.paper_mass
+        p_int = state.pigment_internal + dep.internal_pigment
+
     # 8. symplectic Euler; fully absorbed particles are frozen
-    moving = (f.absorbed < 1.0)[:, None]
+    moving = (absorbed < 1.0)[:, None]
     v_new = jnp.where(moving, f.v + dt * (a_np + pres.accel), 0.0)
     x_new = f.x + dt * v_new
     if any(cfg.periodic_length):
         x_new = box.wrap(x_new, cfg.fluid_neighbors.grid.origin)
 
-    fluid = _replace(f, x=x_new, v=v_new, rho=rho, pressure=pres.pressure)
+    fluid = _replace(f, x=x_new, v=v_new, rho=rho, pressure=pres.pressure, pigment=pigment, absorbed=absorbed,
+                     penetration=penetration, strain=strain)
+    boundary = _replace(b, pigment=b_pigment, absorbed_mass=b_mass)
     health = _check_health(cfg, state.health, state.step, fluid, rho, rho0, weight, pres, cg_its)
-    return _replace(state, fluid=fluid, time=state.time + dt, step=state.step + 1, health=health)
+    return _replace(state, fluid=fluid, boundary=boundary, pigment_internal=p_int, time=state.time + dt,
+                    step=state.step + 1, health=health)
 
 
 def _check_health(cfg: SimConfig, h: Health, step_index, fluid: Fluid, rho, rho0, weight, pres, cg_its) -> Health:
