@@ -80,3 +80,37 @@ def test_strain_exists_only_with_an_elastic_stage():
     assert float(jnp.max(jnp.abs(out.fluid.strain))) > 0.0
     n_plain = len(jax.tree.leaves(plain.state.fluid))
     assert len(jax.tree.leaves(elastic.state.fluid)) == n_plain + 1
+
+
+@pytest.mark.parametrize("key, value", [("solvent.diffusivity_weight", 1e-6), ("solvent.viscosity", 1e-3),
+                                        ("solvent.capillary_radius", 2.5e-5)])
+def test_gradient_of_paper_pigment_matches_finite_differences(key, value, film_loss):
+    loss = film_loss
+    g = float(jax.grad(loss)(value, key))
+    # central differences with a 1 % step: truncation error ~1e-4; smaller steps hit the
+    # round-off floor of this loss (~1e-10 relative), measured in the closing note
+    eps = 1e-2 * value
+    fd = float((loss(value + eps, key) - loss(value - eps, key)) / (2 * eps))
+    assert np.isfinite(g) and g != 0.0
+    assert g == pytest.approx(fd, rel=1e-3)
+
+
+@pytest.fixture(scope="module")
+def film_loss():
+    """Pigment on the paper after 20 steps of a fixed-count-PCISPH rollout, float64."""
+    from dataclasses import replace
+
+    jax.config.update("jax_enable_x64", True)
+    scene = _wet_paper_scene(2.5e-5, dtype=jnp.float64)
+    cfg = replace(scene.cfg, pci_fixed=True, pci_iterations=3)
+
+    @jax.jit
+    def run(params):
+        s, _ = jp.rollout(cfg, params, scene.state, 20, checkpoint="step")
+        return jnp.sum(s.boundary.pigment)
+
+    def loss(value, key):
+        return run(scene.params.set(key, value))
+
+    yield loss
+    jax.config.update("jax_enable_x64", False)
