@@ -142,3 +142,6 @@ def make_scene(name: str, dim: int = 2, spacing: float | None = None, dt: float 
 
 
 
+
+
+from . import paint_scenes as _paint_scenes  # noqa: E402,F401  (registers the paint presets)

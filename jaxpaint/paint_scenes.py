@@ -1,0 +1,286 @@
+"""Paint presets: watercolour drops and strokes on absorbent paper, and the paper's scenes
+(Pollock pour, flower, CASA logo drops, viscoelastic comparison) with Table 1 values.
+
+Geometry is laid on the fluid lattice: paper is two layers of boundary particles whose top
+layer sits half a spacing below z = 0, fluid particles start at z = (k + 1/2) d_p. In 2D the
+scene is an x–z slice, in 3D the paper is the x–y plane. Which physics stages compile is
+derived from the materials (:func:`features_for`); a parameter named in ``fitted`` keeps its
+stage even if its value is zero (DESIGN.md decision 3).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from .config import Features, SimConfig
+from .params import PARAMS, Materials
+from .physics.boundary import plane
+from .scene import Scene, build_scene
+from .scenes import preset
+
+# MODEL.md §8 Table 1 (flags resolved as MODEL.md says) and proposed defaults
+TABLE1 = {
+    "pollock_binder": {"viscosity": 80.0, "elasticity": 1000.0, "diffusivity_weight": 0.001,
+                       "capillary_radius": 0.0, "surface_tension": 0.028},
+    "flower_binder": {"viscosity": 10.0, "elasticity": 0.0, "diffusivity_weight": 0.038,
+                      "capillary_radius": 0.0, "surface_tension": 0.028},
+    "flower_solvent": {"viscosity": 5.0, "elasticity": 0.0, "diffusivity_weight": 0.05,
+                       "capillary_radius": 2.5e-5, "surface_tension": 0.07275},
+    "casa_binder": {"viscosity": 40.0, "elasticity": 0.0, "diffusivity_weight": 0.002,
+                    "capillary_radius": 0.0, "surface_tension": 0.028},
+    "casa_solvent": {"viscosity": 5.0, "elasticity": 0.0, "diffusivity_weight": 0.01,
+                     "capillary_radius": 2.5e-4, "surface_tension": 0.07275},
+}
+PAINT_C0 = 0.3  # pigment mass fraction of paint (MODEL.md §8 proposed default)
+
+
+def features_for(materials: Mapping[str, Mapping[str, float]], n_pigments: int, has_paper: bool,
+                 viscosity: str, fitted: Iterable[str] = ()) -> Features:
+    """The stages a scene needs: elastic if any elasticity > 0, absorption if any capillary
+    radius > 0 and there is paper, diffusion if there is pigment and any diffusivity > 0.
+    ``fitted`` (``"MATERIAL.PARAM"`` keys) forces the stage of each fitted parameter on."""
+    fitted = {k.split(".", 1)[-1] for k in fitted}
+
+    def any_positive(name):
+        return any(float(m.get(name, PARAMS[name].default)) > 0 for m in materials.values())
+
+    elastic = any_positive("elasticity") or bool(fitted & {"elasticity", "yield_point", "plastic_decay"})
+    absorption = has_paper and (any_positive("capillary_radius") or
+                                bool(fitted & {"capillary_radius", "surface_tension", "contact_angle"}))
+    diffusion = n_pigments > 0 and (any_positive("diffusivity_weight") or "diffusivity_weight" in fitted)
+    return Features(viscosity=viscosity, elastic=elastic, diffusion=diffusion, absorption=absorption,
+                    n_pigments=n_pigments)
+
+
+def _grid(lower, counts, dp):
+    axes = [lower[d] + (np.arange(counts[d]) + 0.5) * dp for d in range(len(counts))]
+    g = np.meshgrid(*axes, indexing="ij")
+    return np.stack([a.ravel() for a in g], -1)
+
+
+def _layer(dim, x0, x1, z0, z1, dp, y0=None, y1=None):
+    """Lattice particles filling x0..x1 (and y0..y1 in 3D), z0..z1 (m)."""
+    nx = max(1, int(round((x1 - x0) / dp)))
+    nz = max(1, int(round((z1 - z0) / dp)))
+    if dim == 2:
+        return _grid((x0, z0), (nx, nz), dp)
+    ny = max(1, int(round((y1 - y0) / dp)))
+    return _grid((x0, y0, z0), (nx, ny, nz), dp)
+
+
+def _ball(dim, centre, radius, dp):
+    """Lattice particles inside a disc/sphere (m)."""
+    centre = np.asarray(centre, float)
+    n = int(math.ceil(radius / dp)) + 1
+    lo = centre - n * dp
+    pts = _grid(lo, (2 * n,) * dim, dp)
+    return pts[np.linalg.norm(pts - centre, axis=1) <= radius]
+
+
+def _paper(dim, x0, x1, dp, y0=None, y1=None):
+    if dim == 2:
+        return plane((x0,), (x1,), dp, height=-dp / 2, layers=2)
+    return plane((x0, y0), (x1, y1), dp, height=-dp / 2, layers=2)
+
+
+def _diffusion_substeps(dt, h, materials, curvature_coeff=1.0, kappa_max=3.0):
+    w = max(float(m.get("diffusivity_weight", 0.0)) for m in materials.values())
+    if w <= 0:
+        return 1
+    bound = 0.1 * h * h / (w * (1 + curvature_coeff * kappa_max))
+    return max(1, int(math.ceil(dt / bound)))
+
+
+def paint_scene(name: str, dim: int, dp: float, dt: float, materials: dict, blocks: list, paper_x: np.ndarray | None,
+                steps: int, viscosity: str = "implicit", fitted: Iterable[str] = (), info: dict | None = None,
+                **cfg_kw) -> Scene:
+    """Assemble a paint scene from ``blocks`` = [(positions, material name, pigment C, velocity)]."""
+    names = list(materials)
+    x = np.concatenate([b[0] for b in blocks])
+    mat = np.concatenate([np.full(len(b[0]), names.index(b[1]), np.int32) for b in blocks])
+    pig = np.concatenate([np.full((len(b[0]), 1), b[2]) for b in blocks])
+    v = np.concatenate([np.broadcast_to(np.asarray(b[3], float), b[0].shape) for b in blocks])
+    has_paper = paper_x is not None and len(paper_x) > 0
+    feats = features_for(materials, 1, has_paper, viscosity, fitted)
+    substeps = _diffusion_substeps(dt, 2 * dp, materials) if feats.diffusion else 1
+    cfg = SimConfig(dim=dim, spacing=dp, dt=dt, features=feats, diffusion_substeps=substeps, **cfg_kw)
+    params = Materials.create(materials)
+    return build_scene(name, cfg, params, x, mat, boundary_x=paper_x, paper=None if paper_x is None else
+                       np.ones(len(paper_x), bool), pigment=pig, v=v, default_steps=steps,
+                       info={"materials": names, **(info or {})})
+
+
+def _water(**kw):
+    return {"viscosity": 1e-3, "diffusivity_weight": 1e-6, "capillary_radius": 1e-7,
+            "surface_tension": 0.07275, **kw}
+
+
+@preset("watercolor_drop")
+def watercolor_drop(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                    fitted: Iterable[str] = (), **kw) -> Scene:
+    """A drop of watercolour paint (binder + pigment, C0 = 0.3) resting on a thin solvent film
+    (two particle layers) on absorbent paper; physical scale, d_p = 1 mm (0.5 mm full)."""
+    dp = spacing or (0.5e-3 if full else 1e-3)
+    dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
+    half = (20 if dim == 2 else 10) * dp
+    y = (-half, half) if dim == 3 else (None, None)
+    film = _layer(dim, -half, half, 0.0, 2 * dp, dp, *y)
+    r = 4 * dp
+    centre = (0.0, 2 * dp + r) if dim == 2 else (0.0, 0.0, 2 * dp + r)
+    drop = _ball(dim, centre, r, dp)
+    materials = {"binder": {"viscosity": 0.05, "diffusivity_weight": 2e-7, "capillary_radius": 0.0,
+                            "surface_tension": 0.028},
+                 "solvent": _water()}
+    paper = _paper(dim, -half - 4 * dp, half + 4 * dp, dp, -half - 4 * dp, half + 4 * dp)
+    return paint_scene("watercolor_drop", dim, dp, dt, materials,
+                       [(film, "solvent", 0.0, 0.0), (drop, "binder", PAINT_C0, 0.0)], paper,
+                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
+                       info={"extent": [-half - 4 * dp, half + 4 * dp] * (1 if dim == 2 else 2)}, **kw)
+
+
+@preset("watercolor_stroke")
+def watercolor_stroke(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                      fitted: Iterable[str] = (), width: float | None = None, length: float | None = None,
+                      load: float = 1.0, **kw) -> Scene:
+    """A brush stroke of paint (two layers thick) laid along a gently curved path on wet paper
+    (one solvent layer); MODEL.md §10b. In 2D the stroke is its centre-line section."""
+    dp = spacing or (0.5e-3 if full else 1e-3)
+    dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
+    L = length or 30 * dp
+    w = width or 8 * dp
+    half = L / 2 + 8 * dp
+    y = (-half / 2, half / 2) if dim == 3 else (None, None)
+    film = _layer(dim, -half, half, 0.0, dp, dp, *y)
+    if dim == 2:
+        stroke = _layer(2, -L / 2, L / 2, dp, 3 * dp, dp)
+    else:
+        raw = _layer(3, -L / 2, L / 2, dp, 3 * dp, dp, -w / 2, w / 2)
+        s = raw[:, 0] / L  # gentle bend: y offset along the stroke
+        raw[:, 1] += 0.25 * w * np.sin(np.pi * s)
+        stroke = raw
+    keep = np.ones(len(stroke), bool)
+    if load < 1.0:  # dry brush: drop paint where the load has run out along the stroke
+        keep = (stroke[:, 0] - stroke[:, 0].min()) / L <= load
+    materials = {"binder": {"viscosity": 0.05, "diffusivity_weight": 2e-7, "capillary_radius": 0.0,
+                            "surface_tension": 0.028},
+                 "solvent": _water()}
+    paper = _paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
+    return paint_scene("watercolor_stroke", dim, dp, dt, materials,
+                       [(film, "solvent", 0.0, 0.0), (stroke[keep], "binder", PAINT_C0, 0.0)], paper,
+                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted, **kw)
+
+
+@preset("pollock_pour")
+def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                 fitted: Iterable[str] = (), **kw) -> Scene:
+    """Viscoelastic acrylic (Table 1: μ_v = 80, μ_e = 1000, ω_D = 0.001) poured as a falling
+    stream onto canvas (no absorption). ``--full`` in 3D has the paper's counts: 29,263 paint
+    and 20,716 canvas particles (d_p = 5 mm)."""
+    dp = spacing or (5e-3 if full else 1e-2)
+    dt = dt or 1e-3
+    materials = {"binder": dict(TABLE1["pollock_binder"])}
+    if dim == 3 and full and spacing is None:
+        # paper's counts: a 29,263-particle stream and a 20,716-particle two-layer canvas
+        canvas_n = int(round(math.sqrt(20716 / 2)))
+        side = canvas_n * dp
+        paper = _paper(3, -side / 2, side / 2, dp, -side / 2, side / 2)
+        col_r = 4.5 * dp
+        ring = _ball(2, (0.0, 0.0), col_r, dp)
+        nz = int(math.ceil(29263 / len(ring)))
+        z = 0.05 + (np.arange(nz) + 0.5) * dp
+        stream = np.concatenate([np.column_stack([ring, np.full(len(ring), zz)]) for zz in z])[:29263]
+    else:
+        side = 40 * dp
+        if dim == 2:
+            paper = _paper(2, -side / 2, side / 2, dp)
+            stream = _layer(2, -2 * dp, 2 * dp, 0.1, 0.1 + 30 * dp, dp)
+        else:
+            paper = _paper(3, -side / 2, side / 2, dp, -side / 2, side / 2)
+            ring = _ball(2, (0.0, 0.0), 2.5 * dp, dp)
+            z = 0.1 + (np.arange(24) + 0.5) * dp
+            stream = np.concatenate([np.column_stack([ring, np.full(len(ring), zz)]) for zz in z])
+    vel = np.zeros(dim)
+    vel[0] = 0.3  # the painter's hand moves sideways: ropes and drips, not a pile
+    vel[-1] = -1.0
+    return paint_scene("pollock_pour", dim, dp, dt, materials, [(stream, "binder", PAINT_C0, vel)], paper,
+                       steps=int(round(0.6 / dt)), viscosity="implicit", fitted=fitted, **kw)
+
+
+@preset("flower")
+def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+           fitted: Iterable[str] = (), **kw) -> Scene:
+    """The paper's flower (Fig. 7): petals of binder paint dropped into a solvent layer on
+    absorbent paper, Table 1 values (binder μ_v 10, ω_D 0.038; solvent μ_v 5, ω_D 0.05,
+    r_c 2.5e-5 m, γ_s 0.07275)."""
+    dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
+    dt = dt or 2e-3
+    half = 24 * dp
+    y = (-half, half) if dim == 3 else (None, None)
+    film = _layer(dim, -half, half, 0.0, 2 * dp, dp, *y)
+    petals = []
+    n_petals = 5 if dim == 3 else 3
+    for k in range(n_petals):
+        ang = 2 * math.pi * k / n_petals
+        rr = 0.0 if dim == 2 and k == 1 else 9 * dp
+        if dim == 2:
+            c = ((k - 1) * 12 * dp, 2 * dp + 3 * dp)
+        else:
+            c = (rr * math.cos(ang), rr * math.sin(ang), 2 * dp + 3 * dp)
+        petals.append(_ball(dim, c, 3 * dp, dp))
+    materials = {"binder": dict(TABLE1["flower_binder"]), "solvent": dict(TABLE1["flower_solvent"])}
+    paper = _paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
+    blocks = [(film, "solvent", 0.0, 0.0)] + [(p, "binder", PAINT_C0, 0.0) for p in petals]
+    return paint_scene("flower", dim, dp, dt, materials, blocks, paper, steps=int(round(1.0 / dt)),
+                       viscosity="implicit", fitted=fitted, **kw)
+
+
+@preset("logo_drop")
+def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+              fitted: Iterable[str] = (), **kw) -> Scene:
+    """The paper's CASA scene (Fig. 8): drops of viscous paint (binder μ_v 40, ω_D 0.002) falling
+    one after another into a solvent pool (μ_v 5, ω_D 0.01, r_c 2.5e-4 m) on paper."""
+    dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
+    dt = dt or 1e-3
+    half = 20 * dp
+    y = (-half, half) if dim == 3 else (None, None)
+    pool = _layer(dim, -half, half, 0.0, 4 * dp, dp, *y)
+    drops = []
+    for k in range(4):
+        xk = (k - 1.5) * 8 * dp
+        zk = 4 * dp + 4 * dp + k * 10 * dp  # later drops start higher: they land one after another
+        c = (xk, zk) if dim == 2 else (xk, 0.0, zk)
+        drops.append(_ball(dim, c, 2.5 * dp, dp))
+    materials = {"binder": dict(TABLE1["casa_binder"]), "solvent": dict(TABLE1["casa_solvent"])}
+    paper = _paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
+    blocks = [(pool, "solvent", 0.0, 0.0)] + [(d, "binder", PAINT_C0, 0.0) for d in drops]
+    return paint_scene("logo_drop", dim, dp, dt, materials, blocks, paper, steps=int(round(0.6 / dt)),
+                       viscosity="implicit", fitted=fitted, **kw)
+
+
+@preset("viscoelastic_compare")
+def viscoelastic_compare(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                         fitted: Iterable[str] = (), drop_height: float | None = None, **kw) -> Scene:
+    """The paper's Fig. 5: three equal blobs dropped side by side onto canvas — viscoelastic
+    (μ_v 5, μ_e 1000), viscous (μ_v 5, μ_e 0) and plain (μ_v 0.05) paint."""
+    dp = spacing or (2.5e-3 if full else 5e-3)
+    dt = dt or 5e-4
+    r = 5 * dp
+    z0 = drop_height if drop_height is not None else 2 * r
+    blobs = []
+    names = ["elastic_paint", "viscous_paint", "plain_paint"]
+    for k, name in enumerate(names):
+        xk = (k - 1) * 4 * r
+        c = (xk, z0 + r) if dim == 2 else (xk, 0.0, z0 + r)
+        blobs.append((_ball(dim, c, r, dp), name, PAINT_C0, 0.0))
+    materials = {
+        "elastic_paint": {"viscosity": 5.0, "elasticity": 1000.0, "yield_point": 0.5, "plastic_decay": 1.0},
+        "viscous_paint": {"viscosity": 5.0, "elasticity": 0.0},
+        "plain_paint": {"viscosity": 0.05, "elasticity": 0.0},
+    }
+    side = 8 * r
+    paper = _paper(dim, -side, side, dp, -2 * r, 2 * r)
+    return paint_scene("viscoelastic_compare", dim, dp, dt, materials, blobs, paper, steps=int(round(0.5 / dt)),
+                       viscosity="implicit", fitted=fitted, info={"blob_radius": r, "drop_height": z0}, **kw)

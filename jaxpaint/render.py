@@ -1,0 +1,355 @@
+"""The top view of the paper: pigment-density and height images (MODEL.md §9).
+
+An image covers the physical rectangle ``extent = (x0, x1, y0, y1)`` (m) of the paper plane
+with ``shape = (H, W)`` pixels. Row 0 is the *top* of the picture (largest y, as in a photo or
+a PNG seen from above with y pointing up the page) and column 0 the left (smallest x): pixel
+(j, i) has its centre at ``x = x0 + (i + ½)Δx``, ``y = y1 − (j + ½)Δy`` with
+``Δx = (x1 − x0)/W``, ``Δy = (y1 − y0)/H``.
+
+Splatting (MODEL.md §9, "Deposited pigment on the paper")
+---------------------------------------------------------
+Each particle's amount is spread with the 2D poly6 profile ``(r_g² − s²)³`` over the in-plane
+distance s, normalised *discretely*: its weights over the pixel centres of an unbounded pixel
+lattice are divided by their sum, which replaces the analytic constant ``4/(π r_g⁸)`` (the two
+agree as Δx/r_g → 0). So a particle whose support lies inside the extent puts exactly its
+amount into the image (Σ density × pixel area = amount, to round-off), and one partly outside
+loses exactly the share that falls on pixels outside. The weights are smooth in the particle's
+position (the profile and its derivative vanish at s = r_g, so pixels entering or leaving a
+particle's window do so with zero weight and zero slope), which makes the image differentiable
+in positions as well as in amounts. The splat radius is raised to at least one pixel diagonal
+so that every particle touches a pixel (no 0/0 and no lost particle on coarse images).
+
+What is drawn
+-------------
+- deposited pigment: ``boundary.pigment [M, P]`` (kg) at the boundary particles' positions;
+- wet pigment: ``mass·(1 − absorbed)·pigment [N, P]`` (kg) of every fluid particle, projected
+  along z onto the paper plane (the column density σ_wet of MODEL.md §9.1);
+- pigment that entered the paper with the liquid (``state.pigment_internal``) is not visible
+  and is not drawn.
+
+Two-dimensional scenes
+----------------------
+A 2D scene is an x–z slice whose masses are per unit depth (kg/m). Its image is one row,
+``[1, W, P]``, over ``x0..x1``: amount per unit depth per unit x-length, i.e. again an *areal*
+density in kg/m² (that of a paint layer uniform in depth), splatted with the 1D profile
+``(r_g² − s²)³``. ``shape[0]`` and the extent's y-range are ignored; the "pixel area" is
+Δx × 1 m (:func:`pixel_area`). :func:`image_extent` returns ``y0, y1 = −0.5, 0.5`` for 2D so
+that ``(x1 − x0)/W × (y1 − y0)/1`` is that area.
+
+All image functions are pure JAX: jittable with ``extent``, ``shape`` and ``radius`` static,
+``vmap``-able over a batch of states, and differentiable with respect to positions, pigment
+fractions, absorbed fractions, masses and deposited pigment.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from . import colour as km
+from .state import State
+
+Extent = tuple[float, float, float, float]
+
+
+# ---------------------------------------------------------------------------------------------
+# Geometry helpers (host side)
+# ---------------------------------------------------------------------------------------------
+
+def _concrete(a) -> np.ndarray | None:
+    try:
+        return np.asarray(a)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
+
+
+def estimate_spacing(state: State) -> float:
+    """Particle spacing d_p (m) estimated from the particle volumes m/ρ: ``median(m/ρ)^(1/dim)``
+    (host side; needs a concrete state)."""
+    m = _concrete(state.fluid.mass)
+    rho = _concrete(state.fluid.rho)
+    if m is None or rho is None:
+        raise ValueError("estimating the particle spacing needs a concrete state: pass radius= explicitly "
+                         "under jit/vmap/grad")
+    dim = state.fluid.x.shape[-1]
+    ok = rho > 0
+    vol = np.median(m[ok] / rho[ok]) if np.any(ok) else np.median(m) / 1000.0
+    return float(vol ** (1.0 / dim))
+
+
+def default_radius(state: State) -> float:
+    """Default splat radius r_g = 2 d_p (m), the SPH support radius of the default scenes."""
+    return 2.0 * estimate_spacing(state)
+
+
+def image_extent(state: State, margin: float | None = None, include_paper: bool = False) -> Extent:
+    """The paper-plane rectangle ``(x0, x1, y0, y1)`` (m) covering the paint: every fluid
+    particle and every boundary particle holding deposited pigment, plus ``margin`` (m) on
+    each side (default: 1.5 × :func:`default_radius`, so whole splats fit). With
+    ``include_paper`` the whole sheet of paper particles is covered too.
+
+    In 2D (x–z slices) y0, y1 = −0.5, 0.5: a unit depth (see the module docstring).
+    Host side (needs a concrete state).
+    """
+    x = np.asarray(state.fluid.x, np.float64)
+    dim = x.shape[1]
+    pts = [x]
+    xb = np.asarray(state.boundary.x, np.float64)
+    if xb.shape[0]:
+        dep = np.asarray(state.boundary.pigment).sum(-1) > 0 if state.boundary.pigment.shape[-1] else np.zeros(len(xb), bool)
+        pts.append(xb[dep])
+        if include_paper:
+            pts.append(xb[np.asarray(state.boundary.paper)])
+    p = np.concatenate(pts)
+    if margin is None:
+        margin = 1.5 * default_radius(state)
+    lo, hi = p.min(0) - margin, p.max(0) + margin
+    if dim == 2:
+        return (float(lo[0]), float(hi[0]), -0.5, 0.5)
+    return (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+
+
+def image_shape(extent: Extent, resolution: float, dim: int = 3, max_pixels: int = 4096) -> tuple[int, int]:
+    """``(H, W)`` for ``resolution`` pixels per metre over ``extent`` (H = 1 in 2D), each side
+    at least 1 and at most ``max_pixels``."""
+    x0, x1, y0, y1 = extent
+    w = int(min(max(round((x1 - x0) * resolution), 1), max_pixels))
+    h = 1 if dim == 2 else int(min(max(round((y1 - y0) * resolution), 1), max_pixels))
+    return (h, w)
+
+
+def pixel_area(extent: Extent, shape: tuple[int, int], dim: int = 3) -> float:
+    """Area of one pixel (m²); in 2D Δx × 1 m (unit depth)."""
+    x0, x1, y0, y1 = extent
+    h, w = shape
+    dx = (x1 - x0) / w
+    return dx if dim == 2 else dx * (y1 - y0) / h
+
+
+def pixel_centres(extent: Extent, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """x of the columns [W] and y of the rows [H] (row 0 at the top, largest y), m."""
+    x0, x1, y0, y1 = extent
+    h, w = shape
+    dx, dy = (x1 - x0) / w, (y1 - y0) / h
+    return x0 + (np.arange(w) + 0.5) * dx, y1 - (np.arange(h) + 0.5) * dy
+
+
+def _check(extent, shape, dim):
+    if len(extent) != 4:
+        raise ValueError(f"extent must be (x0, x1, y0, y1) in metres, got {extent!r}")
+    x0, x1, y0, y1 = map(float, extent)
+    if not (x1 > x0) or (dim == 3 and not (y1 > y0)):
+        raise ValueError(f"extent must have x1 > x0 and y1 > y0, got {extent!r}")
+    h, w = int(shape[0]), int(shape[1])
+    if w < 1 or (dim == 3 and h < 1):
+        raise ValueError(f"shape must be positive (H, W), got {shape!r}")
+    return (x0, x1, y0, y1), ((1 if dim == 2 else h), w)
+
+
+# ---------------------------------------------------------------------------------------------
+# The splat
+# ---------------------------------------------------------------------------------------------
+
+def splat(u: Float[Array, "n k"], amount: Float[Array, "n c"], extent: Extent, shape: tuple[int, int],
+          radius: float) -> Float[Array, "h w c"]:
+    """Areal density image ``[H, W, C]`` (amount per m²) of point amounts ``amount [N, C]`` at
+    paper-plane positions ``u [N, k]`` (m; k = 2, or k = 1 for a 2D scene's single row),
+    each spread with the discretely normalised poly6 profile ``(r² − s²)³`` of radius
+    ``radius`` (m, raised to one pixel diagonal). See the module docstring.
+
+    Cost: N × (window pixels) × C, the window being about (2r/Δx + 2)^k pixels.
+    """
+    k = u.shape[-1]
+    (x0, x1, y0, y1), (h, w) = _check(extent, shape, 3 if k == 2 else 2)
+    dx = (x1 - x0) / w
+    dy = (y1 - y0) / h if k == 2 else 0.0
+    r = max(float(radius), math.hypot(dx, dy))
+    r2 = r * r
+    kx = int(math.floor(2.0 * r / dx)) + 2
+    dt = u.dtype
+    # first column whose centre is ≥ u - r (a discrete choice: no gradient flows through it)
+    ux = u[:, 0]
+    c0 = jnp.ceil((jax.lax.stop_gradient(ux) - r - x0) / dx - 0.5).astype(jnp.int32)
+    cols = c0[:, None] + jnp.arange(kx, dtype=jnp.int32)[None, :]  # [N, kx]
+    sx = (x0 + (cols.astype(dt) + 0.5) * dx) - ux[:, None]
+    if k == 1:
+        wgt = jnp.maximum(r2 - sx * sx, 0.0) ** 3  # [N, kx]
+        flat = jnp.where((cols >= 0) & (cols < w), cols, w)
+        npix = w
+    else:
+        ky = int(math.floor(2.0 * r / dy)) + 2
+        uy = u[:, 1]
+        r0 = jnp.ceil((y1 - jax.lax.stop_gradient(uy) - r) / dy - 0.5).astype(jnp.int32)
+        rows = r0[:, None] + jnp.arange(ky, dtype=jnp.int32)[None, :]  # [N, ky]
+        sy = (y1 - (rows.astype(dt) + 0.5) * dy) - uy[:, None]
+        s2 = sx[:, None, :] ** 2 + sy[:, :, None] ** 2  # [N, ky, kx]
+        wgt = jnp.maximum(r2 - s2, 0.0) ** 3
+        inside = ((rows >= 0) & (rows < h))[:, :, None] & ((cols >= 0) & (cols < w))[:, None, :]
+        flat = jnp.where(inside, rows[:, :, None] * w + cols[:, None, :], h * w)
+        npix = h * w
+    n = u.shape[0]
+    wgt = wgt.reshape(n, -1)
+    norm = jnp.sum(wgt, axis=1, keepdims=True)
+    wgt = wgt / jnp.where(norm > 0, norm, 1.0)
+    contrib = wgt[:, :, None] * amount[:, None, :]  # [N, window, C]
+    img = jnp.zeros((npix, amount.shape[-1]), contrib.dtype)
+    img = img.at[flat.reshape(-1)].add(contrib.reshape(-1, amount.shape[-1]), mode="drop")
+    area = dx * dy if k == 2 else dx
+    return (img / area).reshape(h, w, amount.shape[-1])
+
+
+def _plane(x: Float[Array, "n dim"]) -> Float[Array, "n k"]:
+    """Paper-plane coordinates: (x, y) in 3D, x in a 2D x–z slice."""
+    return x[:, :2] if x.shape[-1] == 3 else x[:, :1]
+
+
+def _radius(state, radius):
+    return default_radius(state) if radius is None else float(radius)
+
+
+def fluid_pigment_mass(state: State) -> Float[Array, "n p"]:
+    """Pigment still in the liquid, per particle (kg; kg/m in 2D): ``m (1 − a) C``."""
+    f = state.fluid
+    return (f.mass * (1.0 - f.absorbed))[:, None] * f.pigment
+
+
+def density_layers(state: State, extent: Extent, shape: tuple[int, int], radius: float | None = None
+                   ) -> tuple[Float[Array, "h w p"], Float[Array, "h w p"]]:
+    """``(deposited, wet)`` areal pigment densities ``[H, W, P]`` (kg/m²): pigment on the paper
+    (MODEL.md §9 σ_dep) and the column density of pigment in the liquid above it (§9.1
+    σ_wet), each splatted with the 2D poly6 profile of radius ``radius`` (m; default
+    :func:`default_radius`). In 2D scenes ``[1, W, P]`` (module docstring)."""
+    r = _radius(state, radius)
+    dep = splat(_plane(state.boundary.x), state.boundary.pigment, extent, shape, r)
+    wet = splat(_plane(state.fluid.x), fluid_pigment_mass(state), extent, shape, r)
+    return dep, wet
+
+
+def density_image(state: State, extent: Extent, shape: tuple[int, int], radius: float | None = None
+                  ) -> Float[Array, "h w p"]:
+    """Areal pigment density ``[H, W, P]`` (kg/m²) seen from above: deposited plus wet pigment
+    (the sum of :func:`density_layers`). ``Σ density × pixel_area`` equals the fluid plus
+    deposited pigment to round-off when ``extent`` covers every splat (MODEL.md §10.1).
+    2D scenes give ``[1, W, P]`` (kg/m², per unit depth)."""
+    r = _radius(state, radius)
+    u = jnp.concatenate([_plane(state.boundary.x), _plane(state.fluid.x)])
+    amount = jnp.concatenate([state.boundary.pigment, fluid_pigment_mass(state)])
+    return splat(u, amount, extent, shape, r)
+
+
+def total_pigment(state: State) -> Float[Array, " p"]:
+    """Fluid plus deposited pigment (kg; kg/m in 2D): what :func:`density_image` integrates to."""
+    return jnp.sum(fluid_pigment_mass(state), 0) + jnp.sum(state.boundary.pigment, 0)
+
+
+def liquid_volume(state: State, rest_density=None) -> Float[Array, " n"]:
+    """Remaining (non-absorbed) liquid volume per particle (m³; m² in 2D): ``(1 − a) m / ρ0``.
+
+    ``rest_density`` is ρ0 per material (``[n_materials]``, e.g. ``scene.params.rest_density``)
+    or a scalar (kg/m³); ``None`` uses each particle's current SPH density ``fluid.rho``.
+    """
+    f = state.fluid
+    if rest_density is None:
+        rho = f.rho
+    else:
+        rd = jnp.asarray(rest_density, f.mass.dtype)
+        rho = rd[f.material] if rd.ndim else rd
+    return (1.0 - f.absorbed) * f.mass / rho
+
+
+def height_map(state: State, extent: Extent, shape: tuple[int, int], radius: float | None = None,
+               rest_density=None) -> Float[Array, "h w"]:
+    """Thickness of the liquid still on the paper (m), ``[H, W]`` (``[1, W]`` in 2D): the
+    non-absorbed particle volumes (:func:`liquid_volume`) splatted like the pigment, so
+    ``Σ height × pixel_area`` is the remaining liquid volume (m³; m² per unit depth in 2D)."""
+    r = _radius(state, radius)
+    vol = liquid_volume(state, rest_density)[:, None]
+    return splat(_plane(state.fluid.x), vol, extent, shape, r)[..., 0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Shading and a one-call render
+# ---------------------------------------------------------------------------------------------
+
+def shade(rgb: Float[Array, "h w 3"], height: Float[Array, "h w"], extent: Extent, light=(-1.0, 1.0, 1.5),
+          relief: float = 1.0, ambient: float = 0.45, gloss: float = 0.15) -> Float[Array, "h w 3"]:
+    """Impasto-style shading of a linear colour image by its height map (m): Lambert lighting
+    of the surface z = relief · height from direction ``light`` (x right, y up the image,
+    z towards the viewer), plus a small specular term; flat areas keep their colour exactly
+    (the shading factor is normalised to 1 for a flat surface)."""
+    h, w = height.shape
+    x0, x1, y0, y1 = extent
+    dx = (x1 - x0) / w
+    dy = (y1 - y0) / h if h > 1 else dx
+    z = relief * height
+    zx = (jnp.roll(z, -1, 1) - jnp.roll(z, 1, 1)) / (2 * dx)
+    zx = zx.at[:, 0].set((z[:, 1] - z[:, 0]) / dx if w > 1 else 0.0).at[:, -1].set((z[:, -1] - z[:, -2]) / dx if w > 1 else 0.0)
+    zy = -(jnp.roll(z, -1, 0) - jnp.roll(z, 1, 0)) / (2 * dy)  # rows run down, y up
+    if h > 1:
+        zy = zy.at[0].set(-(z[1] - z[0]) / dy).at[-1].set(-(z[-1] - z[-2]) / dy)
+    else:
+        zy = jnp.zeros_like(z)
+    nrm = jnp.sqrt(1.0 + zx * zx + zy * zy)
+    lx, ly, lz = (np.asarray(light, np.float64) / np.linalg.norm(light)).tolist()
+    lam = (-zx * lx - zy * ly + lz) / nrm
+    flat = lz
+    # Blinn–Phong highlight with the viewer along +z
+    hx, hy, hz = lx, ly, lz + 1.0
+    hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+    spec = jnp.maximum((-zx * hx - zy * hy + hz) / (hn * nrm), 0.0) ** 40
+    spec0 = (hz / hn) ** 40
+    factor = (ambient + (1 - ambient) * jnp.maximum(lam, 0.0) / flat)
+    out = rgb * factor[..., None] + gloss * (spec - spec0)[..., None] * (height > 0)[..., None]
+    return jnp.clip(out, 0.0, 1.0)
+
+
+def render_state(state: State, pigments: km.Pigments | None = None, extent: Extent | None = None,
+                 shape: tuple[int, int] | None = None, radius: float | None = None, resolution: float | None = None,
+                 paper_reflectance=km.DEFAULT_PAPER_REFLECTANCE, rest_density=None, relief: float = 0.0) -> dict:
+    """Everything the CLI writes for one state (host side): ``density`` [H, W, P] (kg/m²),
+    ``deposited``, ``wet``, ``height`` [H, W] (m), ``linear`` and ``srgb`` [H, W, 3], the
+    ``extent`` (m) and ``shape``. Colour: paper, deposited layer, wet layer (MODEL.md §9.1).
+
+    Defaults: ``extent`` from :func:`image_extent`; ``shape`` from ``resolution`` (pixels per
+    metre; default 4 pixels per particle spacing, at most 1024 a side); ``pigments`` the
+    library's :func:`~jaxpaint.colour.default_pigments` at a reference density suggested by
+    the image. ``relief`` > 0 adds :func:`shade` (impasto view).
+    """
+    dim = state.fluid.x.shape[-1]
+    r = _radius(state, radius)
+    if extent is None:
+        extent = image_extent(state)
+    if shape is None:
+        res = resolution if resolution is not None else 4.0 / estimate_spacing(state)
+        shape = image_shape(extent, res, dim, max_pixels=1024)
+    extent, shape = _check(extent, shape, dim)
+    dep, wet = density_layers(state, extent, shape, r)
+    dens = dep + wet
+    npig = dens.shape[-1]
+    height = height_map(state, extent, shape, r, rest_density)
+    if npig == 0:
+        lin = jnp.broadcast_to(jnp.broadcast_to(jnp.asarray(paper_reflectance, dens.dtype), (3,)), dens.shape[:2] + (3,))
+    else:
+        if pigments is None:
+            pigments = km.default_pigments(npig, km.suggest_reference_density(dens))
+        lin = km.render_layers(dep, wet, pigments, paper_reflectance)
+    if relief > 0:
+        lin = shade(lin, height, extent, relief=relief)
+    return {"density": dens, "deposited": dep, "wet": wet, "height": height, "linear": lin,
+            "srgb": km.to_srgb(lin), "extent": list(extent), "shape": list(shape), "radius": r,
+            "pigments": None if npig == 0 else list(pigments.names)}
+
+
+def batch_density_images(states: State, extent: Extent, shape: tuple[int, int], radius: float) -> Float[Array, "b h w p"]:
+    """``vmap`` of :func:`density_image` over a batch of states (leaves stacked on axis 0)."""
+    return jax.vmap(lambda s: density_image(s, extent, shape, radius))(states)
+
+
+__all__: Sequence[str] = ("density_image", "density_layers", "height_map", "image_extent", "image_shape", "pixel_area",
+                          "pixel_centres", "splat", "shade", "render_state", "total_pigment", "fluid_pigment_mass",
+                          "liquid_volume", "default_radius", "estimate_spacing", "batch_density_images")

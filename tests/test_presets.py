@@ -1,0 +1,123 @@
+"""Paint presets: every preset runs, budgets are exact over long runs, stages follow the
+scene, viscoelastic paint rebounds, gradients reach the paint parameters."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxpaint as jp
+from jaxpaint.io import conservation
+from jaxpaint.step import step
+
+PAINT_PRESETS = ["watercolor_drop", "watercolor_stroke", "pollock_pour", "flower", "logo_drop",
+                 "viscoelastic_compare"]
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("name", PAINT_PRESETS)
+def test_every_preset_runs_its_default_size_without_nan(name, dim):
+    scene = jp.make_scene(name, dim=dim)
+    res = jp.simulate(scene, 40, chunk=40)
+    f = res.state.fluid
+    for leaf in jax.tree.leaves(f):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert float(res.state.health.max_density_error) < 0.1
+    assert np.asarray(f.pigment).max() > 0  # every paint preset carries pigment
+
+
+def _budget(scene, steps):
+    before = conservation(scene.state)
+    after = conservation(jp.simulate(scene, steps, chunk=250).state)
+    return before, after
+
+
+@pytest.mark.parametrize("precision, tol", [("float32", 1e-6), ("float64", 1e-12)])
+def test_watercolor_drop_conserves_pigment_and_liquid_over_1000_steps(precision, tol):
+    with jax.enable_x64(precision == "float64"):
+        scene = jp.make_scene("watercolor_drop", dim=2)
+        # a faster-soaking paper so that absorption and deposition are well under way
+        scene = scene.with_params(scene.params.set("solvent.capillary_radius", 1e-6))
+        before, after = _budget(scene, 1000)
+    assert after["absorbed_mass_kg"] > 0.05 * before["total_liquid_mass_kg"]
+    assert after["pigment_paper_kg"][0] > 0.0
+    assert after["pigment_total_kg"][0] == pytest.approx(before["pigment_total_kg"][0], rel=tol)
+    assert after["total_liquid_mass_kg"] == pytest.approx(before["total_liquid_mass_kg"], rel=tol)
+
+
+def test_scene_without_elasticity_has_no_strain_and_compiles_less_work():
+    plain = jp.make_scene("watercolor_drop", dim=2)
+    forced = jp.make_scene("watercolor_drop", dim=2, fitted=["binder.elasticity"])
+    assert not plain.cfg.features.elastic and forced.cfg.features.elastic
+    assert plain.state.fluid.strain is None
+    assert forced.state.fluid.strain is not None
+
+    def flops(scene):
+        compiled = jax.jit(lambda p, s: step(scene.cfg, p, s)).lower(scene.params, scene.state).compile()
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return float(cost["flops"])
+
+    assert flops(plain) < flops(forced)
+
+
+def test_fitted_parameter_keeps_its_stage_even_at_zero():
+    scene = jp.make_scene("pollock_pour", dim=2)  # no absorbing liquid on canvas
+    assert not scene.cfg.features.absorption
+    fitted = jp.make_scene("pollock_pour", dim=2, fitted=["binder.capillary_radius"])
+    assert fitted.cfg.features.absorption
+
+
+@pytest.fixture(scope="module")
+def compare_3d():
+    scene = jp.make_scene("viscoelastic_compare", dim=3)
+    mat = np.asarray(scene.state.fluid.material)
+    res = jp.simulate(scene, scene.default_steps, chunk=250, frames=26)
+    heights = np.stack([[x[mat == k][:, -1].max() for k in range(3)] for x in res.frames_x])
+    return scene, heights
+
+
+def test_viscoelastic_blob_rebounds_and_viscous_blob_does_not(compare_3d):
+    scene, heights = compare_3d
+    diameter = 2 * scene.info["blob_radius"]
+
+    def rebound(h):
+        k = int(np.argmin(h[: len(h) * 2 // 3]))  # deepest point of the impact
+        return (h[k:].max() - h[k]) / diameter
+
+    elastic, viscous = heights[:, 0], heights[:, 1]
+    assert rebound(elastic) > 0.15
+    assert rebound(viscous) < 0.05
+    assert elastic[-1] > 2 * viscous[-1]  # the elastic blob keeps its shape, the viscous one spreads
+
+
+@pytest.fixture(scope="module")
+def drop_loss():
+    """Pigment on the paper after 24 steps of watercolor_drop (float64, fixed-count PCISPH)."""
+    jax.config.update("jax_enable_x64", True)
+    scene = jp.make_scene("watercolor_drop", dim=2)
+    params = scene.params.set("solvent.capillary_radius", 2.5e-6)
+    cfg = replace(scene.cfg, pci_fixed=True, pci_iterations=3)
+
+    @jax.jit
+    def run(p):
+        s, _ = jp.rollout(cfg, p, scene.state, 24, checkpoint="step")
+        return jnp.sum(s.boundary.pigment)
+
+    yield lambda key, value: run(params.set(key, value)), params
+    jax.config.update("jax_enable_x64", False)
+
+
+@pytest.mark.parametrize("key", ["solvent.diffusivity_weight", "solvent.viscosity", "solvent.capillary_radius"])
+def test_watercolor_drop_gradients_are_alive_and_match_finite_differences(drop_loss, key):
+    loss, params = drop_loss
+    value = float(params.get(key))
+    g = float(jax.grad(lambda v: loss(key, v))(value))
+    eps = 1e-2 * value  # central differences; see test_paint_stages for the step size
+    fd = float((loss(key, value + eps) - loss(key, value - eps)) / (2 * eps))
+    assert np.isfinite(g) and g != 0.0
+    assert g == pytest.approx(fd, rel=1e-3)
