@@ -113,7 +113,12 @@ def layer(tau_k: Float[ArrayLike, "..."], tau_s: Float[ArrayLike, "..."]
 
 def composite(r1, t1, r2, t2):
     """Layer 1 on top of layer 2 (Kubelka 1954; Curtis et al. 1997):
-    R = R1 + T1² R2/(1 − R1R2), T = T1T2/(1 − R1R2)."""
+    R = R1 + T1² R2/(1 − R1R2), T = T1T2/(1 − R1R2).
+
+    R is the pair's reflectance seen from above. Seen from below the pair reflects
+    R2 + T2² R1/(1 − R1R2), which differs unless the layers are equal, so stack layers on an
+    opaque ground from the bottom up with :func:`over` (as :func:`glaze` does) rather than
+    compositing a pair and then putting it over the ground."""
     den = 1.0 - r1 * r2
     return r1 + t1 * t1 * r2 / den, t1 * t2 / den
 

@@ -217,7 +217,7 @@ def animate(frames_x, path, material=None, values=None, boundary_x=None, times=N
             ax.set_title(label)
         fig.tight_layout()
         frames.append(_fig_to_array(fig))
-        return _save_gif(frames, path, fps)
+    return _save_gif(frames, path, fps)
 
 
 def animate_images(images, path, fps: float = 10.0, min_height: int = 1) -> Path:

@@ -43,6 +43,7 @@ fractions, absorbed fractions, masses and deposited pigment.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -162,10 +163,18 @@ def splat(u: Float[Array, "n k"], amount: Float[Array, "n c"], extent: Extent, s
     each spread with the discretely normalised poly6 profile ``(r² − s²)³`` of radius
     ``radius`` (m, raised to one pixel diagonal). See the module docstring.
 
-    Cost: N × (window pixels) × C, the window being about (2r/Δx + 2)^k pixels.
+    Cost: N × (window pixels) × C, the window being about (2r/Δx + 2)^k pixels. Compiled once
+    per (extent, shape, radius) and array shapes; inlined when called under an outer ``jit``.
     """
     k = u.shape[-1]
-    (x0, x1, y0, y1), (h, w) = _check(extent, shape, 3 if k == 2 else 2)
+    extent, shape = _check(extent, shape, 3 if k == 2 else 2)
+    return _splat(u, amount, extent, shape, float(radius))
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4))
+def _splat(u, amount, extent, shape, radius):
+    k = u.shape[-1]
+    (x0, x1, y0, y1), (h, w) = extent, shape
     dx = (x1 - x0) / w
     dy = (y1 - y0) / h if k == 2 else 0.0
     r = max(float(radius), math.hypot(dx, dy))
@@ -282,6 +291,12 @@ def shade(rgb: Float[Array, "h w 3"], height: Float[Array, "h w"], extent: Exten
     of the surface z = relief · height from direction ``light`` (x right, y up the image,
     z towards the viewer), plus a small specular term; flat areas keep their colour exactly
     (the shading factor is normalised to 1 for a flat surface)."""
+    return _shade(rgb, height, tuple(map(float, extent)), tuple(map(float, light)), float(relief), float(ambient),
+                  float(gloss))
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6))
+def _shade(rgb, height, extent, light, relief, ambient, gloss):
     h, w = height.shape
     x0, x1, y0, y1 = extent
     dx = (x1 - x0) / w
