@@ -66,19 +66,26 @@ def save_image(srgb, path, min_height: int = 1) -> Path:
     return path
 
 
-def _imshow_extent(extent, shape):
-    x0, x1, y0, y1 = extent
-    return [x0, x1, y0, y1]
+def _unit(span: float) -> tuple[str, float]:
+    """Axis unit for a length span (m): millimetres below half a metre."""
+    return ("mm", 1e3) if span < 0.5 else ("m", 1.0)
+
+
+def _imshow_extent(extent):
+    x0, x1, y0, y1 = (float(e) for e in extent)
+    name, k = _unit(max(x1 - x0, y1 - y0 if y1 > y0 else 0.0))
+    return [k * x0, k * x1, k * y0, k * y1], name
 
 
 def colour_figure(srgb, extent, path, title: str | None = None, dpi: int = 120) -> Path:
     """The colour image with axes in metres (row 0 at the top = largest y)."""
     img = _np(srgb)
     fig, ax = _subplots(figsize=(6, 6 * max(img.shape[0], 1) / max(img.shape[1], 1) + 0.8), dpi=dpi)
-    ax.imshow(np.clip(img, 0, 1), extent=_imshow_extent(extent, img.shape), origin="upper",
+    ext, unit = _imshow_extent(extent)
+    ax.imshow(np.clip(img, 0, 1), extent=ext, origin="upper",
               aspect="auto" if img.shape[0] == 1 else "equal", interpolation="nearest")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)" if img.shape[0] > 1 else "")
+    ax.set_xlabel(f"x ({unit})")
+    ax.set_ylabel(f"y ({unit})" if img.shape[0] > 1 else "")
     if title:
         ax.set_title(title)
     fig.tight_layout()
@@ -97,18 +104,18 @@ def density_figure(density, extent, path, names: Sequence[str] | None = None, cm
     if p == 0:
         raise ValueError("the density image has no pigments")
     fig, axes = _subplots(1, p, figsize=(4.2 * p, 3.8), dpi=dpi, squeeze=False)
-    x0, x1, y0, y1 = extent
+    (x0, x1, y0, y1), unit = _imshow_extent(extent)
     for k, ax in enumerate(axes[0]):
         if d.shape[0] == 1:
             xs = x0 + (np.arange(d.shape[1]) + 0.5) * (x1 - x0) / d.shape[1]
             ax.plot(xs, d[0, :, k])
-            ax.set_xlabel("x (m)")
+            ax.set_xlabel(f"x ({unit})")
             ax.set_ylabel("kg/m²")
         else:
             im = ax.imshow(d[..., k], extent=[x0, x1, y0, y1], origin="upper", cmap=cmap, interpolation="nearest")
             fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="kg/m²")
-            ax.set_xlabel("x (m)")
-            ax.set_ylabel("y (m)")
+            ax.set_xlabel(f"x ({unit})")
+            ax.set_ylabel(f"y ({unit})")
         ax.set_title(names[k] if k < len(names) else f"pigment {k}")
     fig.tight_layout()
     path = _mkdir(path)
@@ -122,7 +129,14 @@ def _side_axes(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _draw_side(ax, x, values=None, material=None, boundary_x=None, cmap="viridis", vmin=None, vmax=None,
-               size=None, limits=None):
+               size=None, limits=None, unit=None):
+    """Scatter a side view; ``unit`` = (name, metres→unit factor), chosen from the data if None."""
+    if unit is None:
+        allp = x if boundary_x is None or not len(boundary_x) else np.concatenate([x, _np(boundary_x)])
+        unit = _unit(float(np.ptp(allp[:, 0])) if len(allp) else 1.0)
+    uname, scale = unit
+    x = x * scale
+    boundary_x = None if boundary_x is None else _np(boundary_x) * scale
     h, v = _side_axes(x)
     s = size if size is not None else max(2.0, 6000.0 / max(len(x), 1))
     if boundary_x is not None and len(boundary_x):
@@ -137,10 +151,10 @@ def _draw_side(ax, x, values=None, material=None, boundary_x=None, cmap="viridis
         ax.scatter(h, v, s=s, c=cols, linewidths=0)
     ax.set_aspect("equal")
     if limits is not None:
-        ax.set_xlim(*limits[0])
-        ax.set_ylim(*limits[1])
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("z (m)")
+        ax.set_xlim(*(scale * np.asarray(limits[0])))
+        ax.set_ylim(*(scale * np.asarray(limits[1])))
+    ax.set_xlabel(f"x ({uname})")
+    ax.set_ylabel(f"z ({uname})")
     return art
 
 
@@ -150,16 +164,21 @@ def side_view(x, path, material=None, values=None, boundary_x=None, value_label:
     coloured by ``material`` (default) or by ``values`` [N] (e.g. ``pigment[:, k]`` or
     ``absorbed``) with a colour bar. Boundary particles, if given, are drawn in grey."""
     x = _np(x)
-    fig, ax = _subplots(figsize=(7, 4), dpi=dpi)
+    allp = x if boundary_x is None or not len(boundary_x) else np.concatenate([x, _np(boundary_x)])
+    aspect = float(np.ptp(allp[:, -1])) / max(float(np.ptp(allp[:, 0])), 1e-12)
+    fig, ax = _subplots(figsize=(7, float(np.clip(5.5 * aspect + 1.2, 2.2, 8.0))), dpi=dpi)
     art = _draw_side(ax, x, None if values is None else _np(values), material, boundary_x, cmap)
     if art is not None:
-        fig.colorbar(art, ax=ax, label=value_label)
+        from mpl_toolkits.axes_grid1 import make_axes_locatable
+
+        cax = make_axes_locatable(ax).append_axes("right", size="2.5%", pad=0.1)
+        fig.colorbar(art, cax=cax, label=value_label)
     elif material is not None:
         mats = np.unique(np.asarray(material, int))
         for m in mats:
             label = material_names[m] if material_names is not None and m < len(material_names) else f"material {m}"
             ax.scatter([], [], c=MATERIAL_COLOURS[m % len(MATERIAL_COLOURS)], label=label)
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
     if title:
         ax.set_title(title)
     fig.tight_layout()
@@ -205,11 +224,12 @@ def animate(frames_x, path, material=None, values=None, boundary_x=None, times=N
     if vals is not None:
         vmin, vmax = float(np.min(vals)), float(np.max(vals))
     aspect = (limits[1][1] - limits[1][0]) / (limits[0][1] - limits[0][0])
+    unit = _unit(limits[0][1] - limits[0][0])
     frames = []
     for f in range(fx.shape[0]):
         fig, ax = _subplots(figsize=(6, max(1.5, min(6 * aspect, 8)) + 0.6), dpi=dpi)
         vf = None if vals is None else (vals[f] if vals.ndim == 2 else vals)
-        _draw_side(ax, fx[f], vf, material, boundary_x, cmap, vmin, vmax, limits=limits)
+        _draw_side(ax, fx[f], vf, material, boundary_x, cmap, vmin, vmax, limits=limits, unit=unit)
         label = title or ""
         if times is not None:
             label = f"{label}  t = {float(_np(times)[f]):.4g} s".strip()
