@@ -27,6 +27,12 @@ What is drawn
 - pigment that entered the paper with the liquid (``state.pigment_internal``) is not visible
   and is not drawn.
 
+Every fluid particle is projected, whatever its height: the column integral of MODEL.md §9.1
+over φ < 0 is, for particle amounts, the sum over the non-absorbed particles, and their
+(1 − a) weight already removes absorbed liquid. Particles that left the paper (ran off its edge
+or through it) are still drawn at their (x, y), so the budget stays exact; choose the extent
+to leave them out if they should not be seen.
+
 Two-dimensional scenes
 ----------------------
 A 2D scene is an x–z slice whose masses are per unit depth (kg/m). Its image is one row,
@@ -168,6 +174,8 @@ def splat(u: Float[Array, "n k"], amount: Float[Array, "n c"], extent: Extent, s
     """
     k = u.shape[-1]
     extent, shape = _check(extent, shape, 3 if k == 2 else 2)
+    if amount.shape[-1] == 0 or u.shape[0] == 0:  # no pigments, or no particles
+        return jnp.zeros(tuple(shape) + (amount.shape[-1],), jnp.result_type(u, amount))
     return _splat(u, amount, extent, shape, float(radius))
 
 
@@ -333,7 +341,7 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
     Defaults: ``extent`` from :func:`image_extent`; ``shape`` from ``resolution`` (pixels per
     metre; default 4 pixels per particle spacing, at most 1024 a side); ``pigments`` the
     library's :func:`~jaxpaint.colour.default_pigments` at a reference density suggested by
-    the image. ``relief`` > 0 adds :func:`shade` (impasto view).
+    the image. ``relief`` > 0 adds :func:`shade` (impasto view) of the liquid height map.
     """
     dim = state.fluid.x.shape[-1]
     r = _radius(state, radius)
@@ -354,7 +362,10 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
             pigments = km.default_pigments(npig, km.suggest_reference_density(dens))
         lin = km.render_layers(dep, wet, pigments, paper_reflectance)
     if relief > 0:
-        lin = shade(lin, height, extent, relief=relief)
+        # shade a smoother height field (1.75 r): the r = 2 d_p splat keeps a ~1 % lattice
+        # ripple that lighting would turn into a visible grid
+        smooth = height_map(state, extent, shape, 1.75 * r, rest_density)
+        lin = shade(lin, smooth, extent, relief=relief)
     return {"density": dens, "deposited": dep, "wet": wet, "height": height, "linear": lin,
             "srgb": km.to_srgb(lin), "extent": list(extent), "shape": list(shape), "radius": r,
             "pigments": None if npig == 0 else list(pigments.names)}

@@ -24,6 +24,7 @@ with normals pointing to φ > 0 (outwards), so :func:`mesh_volume` is positive.
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
 
@@ -37,25 +38,42 @@ from .state import State
 
 def implicit_function(x: Float[Array, "n 3"], weight: Float[Array, " n"], origin, grid_spacing: float,
                       shape: tuple[int, int, int], search_radius: float, particle_radius: float,
-                      far: float | None = None) -> Float[Array, "gx gy gz"]:
+                      far: float | None = None, chunk: int = 4096) -> Float[Array, "gx gy gz"]:
     """Zhu–Bridson φ (Eq. 11; m) at the nodes ``origin + (i, j, k)·grid_spacing`` of a grid of
     ``shape``. ``weight`` (0..1) multiplies each particle's kernel (1 − a_j for the soft
     absorbed fraction), ``search_radius`` is R and ``particle_radius`` r_j = r (m).
 
-    Computed by scattering from each particle onto the grid nodes within R (window of
-    about (2R/Δ + 2)³ nodes per particle), so cost is N × window, not N × grid.
+    Computed by scattering from each particle onto the grid nodes within R (a window of
+    about (2R/Δ + 2)³ nodes per particle), ``chunk`` particles at a time, so the cost is
+    N × window and the memory chunk × window, never N × grid. The sums are of offsets
+    x_j − x_node, so φ keeps its precision far from the origin in float32.
     """
     gshape = tuple(int(s) for s in shape)
     d = float(grid_spacing)
     rr = float(search_radius)
     far = rr - particle_radius if far is None else float(far)
     o = jnp.asarray(origin, x.dtype)
+    ng = gshape[0] * gshape[1] * gshape[2]
+    sw = jnp.zeros((ng,), x.dtype)
+    swd = jnp.zeros((ng, 3), x.dtype)
+    n = x.shape[0]
+    for c0 in range(0, n, chunk):
+        a, b = _accumulate(x[c0:c0 + chunk], weight[c0:c0 + chunk], o, d, gshape, rr)
+        sw, swd = sw + a, swd + b
+    has = sw > 0
+    off = swd / jnp.where(has, sw, 1.0)[:, None]  # x̄ − x_node
+    dist = jnp.sqrt(jnp.maximum(jnp.sum(off * off, -1), 1e-30))
+    phi = jnp.where(has, dist - particle_radius, far)  # r̄ = Σ w_j r = r for equal radii
+    return phi.reshape(gshape)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4, 5))
+def _accumulate(x, weight, o, d, gshape, rr):
+    """Σ_j k_j and Σ_j k_j (x_j − x_node) on the grid nodes, k_j = w_j max(0, 1 − s²)³."""
     kw = int(math.floor(2.0 * rr / d)) + 2
     start = jnp.ceil((jax.lax.stop_gradient(x) - rr - o) / d).astype(jnp.int32)  # [N, 3]
-    off = jnp.arange(kw, dtype=jnp.int32)
-    idx = start[:, None, :] + off[None, :, None]  # [N, kw, 3]
-    pos = o + idx.astype(x.dtype) * d  # node coordinates per axis
-    dl = pos - x[:, None, :]  # [N, kw, 3]
+    idx = start[:, None, :] + jnp.arange(kw, dtype=jnp.int32)[None, :, None]  # [N, kw, 3]
+    dl = x[:, None, :] - (o + idx.astype(x.dtype) * d)  # particle − node, per axis [N, kw, 3]
     s2 = (dl[:, :, None, None, 0] ** 2 + dl[:, None, :, None, 1] ** 2 + dl[:, None, None, :, 2] ** 2) / (rr * rr)
     k = jnp.maximum(1.0 - s2, 0.0) ** 3 * weight[:, None, None, None]  # [N, kw, kw, kw]
     ok = [(idx[:, :, a] >= 0) & (idx[:, :, a] < gshape[a]) for a in range(3)]
@@ -63,17 +81,10 @@ def implicit_function(x: Float[Array, "n 3"], weight: Float[Array, " n"], origin
     flat = (idx[:, :, None, None, 0] * gshape[1] + idx[:, None, :, None, 1]) * gshape[2] + idx[:, None, None, :, 2]
     ng = gshape[0] * gshape[1] * gshape[2]
     flat = jnp.where(inside, flat, ng).reshape(-1)
-    k = k.reshape(-1)
-    xs = jnp.broadcast_to(x[:, None, None, None, :], (x.shape[0], kw, kw, kw, 3)).reshape(-1, 3)
-    sw = jnp.zeros((ng,), x.dtype).at[flat].add(k, mode="drop")
-    swx = jnp.zeros((ng, 3), x.dtype).at[flat].add(k[:, None] * xs, mode="drop")
-    has = sw > 0
-    xbar = swx / jnp.where(has, sw, 1.0)[:, None]
-    axes = [o[a] + jnp.arange(gshape[a], dtype=x.dtype) * d for a in range(3)]
-    g = jnp.stack(jnp.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    dist = jnp.sqrt(jnp.maximum(jnp.sum((g - xbar) ** 2, -1), 1e-30))
-    phi = jnp.where(has, dist - particle_radius, far)  # r̄ = Σ w_j r = r for equal radii
-    return phi.reshape(gshape)
+    kd = jnp.stack([k * dl[:, :, None, None, 0], k * dl[:, None, :, None, 1], k * dl[:, None, None, :, 2]], -1)
+    sw = jnp.zeros((ng,), x.dtype).at[flat].add(k.reshape(-1), mode="drop")
+    swd = jnp.zeros((ng, 3), x.dtype).at[flat].add(kd.reshape(-1, 3), mode="drop")
+    return sw, swd
 
 
 def _tet_table():

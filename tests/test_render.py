@@ -55,6 +55,21 @@ def wet2d():
     return sc.with_state(st)
 
 
+def with_fluid(scene, x, absorbed=0.0, pigment=None):
+    """``scene``'s state with its fluid replaced by particles at ``x`` (lattice masses; a fresh,
+    self-consistent :class:`jaxpaint.Fluid`; only the neighbour lists, which rendering does
+    not read, are left stale). Saves building and compiling a scene per test."""
+    n = len(x)
+    rho0 = float(scene.params.rest_density[0])
+    z = jnp.zeros((n,), jnp.float32)
+    fluid = jp.Fluid(x=jnp.asarray(x, jnp.float32), v=jnp.zeros((n, x.shape[1]), jnp.float32),
+                     mass=jnp.full((n,), rho0 * scene.cfg.particle_volume, jnp.float32),
+                     material=jnp.zeros((n,), jnp.int32), rho=jnp.full((n,), rho0, jnp.float32), pressure=z,
+                     pigment=jnp.zeros((n, P), jnp.float32) if pigment is None else jnp.asarray(pigment, jnp.float32),
+                     absorbed=jnp.full((n,), absorbed, jnp.float32), penetration=z)
+    return eqx.tree_at(lambda s: s.fluid, scene.state, fluid)
+
+
 def expected_total(st) -> np.ndarray:
     """Fluid pigment m (1 − a) C plus deposited pigment (README: state contract)."""
     f, b = st.fluid, st.boundary
@@ -126,15 +141,15 @@ def test_splat_on_the_edge_keeps_exactly_the_inside_half():
     np.testing.assert_allclose(total, [0.5, 1.0], rtol=1e-5)
 
 
-def test_height_map_of_a_uniform_layer():
+def test_height_map_of_a_uniform_layer(wet3d):
     """Inside a layer of n_z lattice layers the height is the liquid volume per area,
     (1 − a) n_z V / d_p² (V = m/ρ0, the lattice volume: 0.967 d_p³ for Wendland at h = 2 d_p);
     the map integrates to the remaining liquid volume."""
     nz = 3
     x = lattice_block(np.zeros(3), (16, 16, nz), DP)
-    sc = _scene(3, x, plane([0.0, 0.0], [0.016, 0.016], DP, height=-0.5 * DP), None)
+    sc = wet3d
     a = 0.25
-    st = eqx.tree_at(lambda s: s.fluid.absorbed, sc.state, jnp.full((len(x),), a, jnp.float32))
+    st = with_fluid(sc, x, absorbed=a)
     ext = (-0.004, 0.020, -0.004, 0.020)  # the layer spans 0..0.016 m; whole splats fit
     h = np.asarray(render.height_map(st, ext, (96, 96), 2 * DP, rest_density=sc.params.rest_density))
     centre = h[36:60, 36:60]  # 0.005..0.011 m
@@ -222,6 +237,9 @@ def test_render_state_colour_and_empty_paper(wet3d):
     assert out["srgb"].shape == (h, w, 3) and out["density"].shape == (h, w, P) and out["height"].shape == (h, w)
     srgb = np.asarray(out["srgb"])
     assert srgb.std() > 0.05
+    # the default extent (image_extent) covers the paint: nothing is lost
+    total = np.asarray(out["density"], np.float64).sum((0, 1)) * render.pixel_area(out["extent"], out["shape"])
+    np.testing.assert_allclose(total, expected_total(st), rtol=1e-4)
     # pixels no splat reaches are exactly the paper's colour
     empty = np.asarray(out["density"]).sum(-1) == 0
     assert empty.any()
@@ -248,17 +266,12 @@ def test_shading_keeps_flat_paint_and_lights_a_bump():
 # Liquid surface mesh (Eq. 11)
 # --------------------------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def drop3d():
+def test_surface_of_a_drop_is_closed_with_the_drops_volume(wet3d, tmp_path):
     n = 12
     x = lattice_block(np.full(3, -n / 2 * DP), (n, n, n), DP)
-    x = x[np.linalg.norm(x, axis=1) <= 5.0 * DP]
-    paper = plane([-0.008, -0.008], [0.008, 0.008], DP, height=-8 * DP)
-    return _scene(3, x, paper, None)
-
-
-def test_surface_of_a_drop_is_closed_with_the_drops_volume(drop3d, tmp_path):
-    st = drop3d.state
+    x = x[np.linalg.norm(x, axis=1) <= 5.0 * DP]  # a spherical drop of radius 5 d_p
+    drop3d = wet3d
+    st = with_fluid(wet3d, x)
     v, f = surface.liquid_surface(st, spacing=DP)
     assert len(f) > 1000
     counts = surface.edge_face_counts(f)
@@ -279,6 +292,11 @@ def test_surface_of_a_drop_is_closed_with_the_drops_volume(drop3d, tmp_path):
         np.testing.assert_array_equal(f2, f)
     obj = surface.write_obj(tmp_path / "drop.obj", v, f).read_text().splitlines()
     assert sum(l.startswith("v ") for l in obj) == len(v) and sum(l.startswith("f ") for l in obj) == len(f)
+    # chunked accumulation gives the same φ
+    lo = np.asarray(st.fluid.x).min(0) - 3 * DP
+    args = (st.fluid.x, jnp.ones(st.fluid.n), lo, DP / 2, (36, 36, 36), 2 * DP, DP / 2)
+    np.testing.assert_allclose(np.asarray(surface.implicit_function(*args, chunk=97)),
+                               np.asarray(surface.implicit_function(*args)), rtol=1e-5, atol=1e-9)
     # absorbed particles leave the surface: absorb the upper half of the drop
     upper = np.asarray(st.fluid.x[:, 2]) > 0
     half = eqx.tree_at(lambda s: s.fluid.absorbed, st, jnp.asarray(upper, jnp.float32))

@@ -1,0 +1,424 @@
+"""Targets from photos and scans (issue 5, item 2): reading, density, cropping, scale, alignment.
+
+Small synthetic images are written with Pillow into tmp_path; one test reads the real 400 dpi
+stroke scan in ``../shared/data/strokes`` (skipped when it is not there).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from jaxpaint.inverse import targets as T
+
+DATA = Path(__file__).parents[1].parent / "shared" / "data"
+
+
+def _srgb8(linear) -> np.ndarray:
+    """Linear [0, 1] → 8-bit sRGB (the forward OETF, rounded)."""
+    x = np.clip(np.asarray(linear, np.float64), 0, 1)
+    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+    return np.clip(np.rint(s * 255), 0, 255).astype(np.uint8)
+
+
+def _save(tmp_path, name, arr, **kw) -> Path:
+    p = tmp_path / name
+    Image.fromarray(arr).save(p, **kw)
+    return p
+
+
+def _ellipse(shape, centre, a, b, angle_deg, value=1.0):
+    """Filled ellipse (semi-axes a, b px) rotated angle_deg counter-clockwise with y up."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, y = xx + 0.5 - centre[0], -(yy + 0.5 - centre[1])  # y up
+    t = math.radians(angle_deg)
+    u, v = x * math.cos(t) + y * math.sin(t), -x * math.sin(t) + y * math.cos(t)
+    return np.where((u / a) ** 2 + (v / b) ** 2 <= 1.0, value, 0.0)
+
+
+def _rect(shape, centre, length, width, angle_deg, value=1.0, ss=4):
+    """Rotated rectangle, anti-aliased by ss×ss supersampling (area coverage)."""
+    h, w = shape
+    off = (np.arange(ss) + 0.5) / ss
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    t = math.radians(angle_deg)
+    acc = np.zeros(shape)
+    for oy in off:
+        for ox in off:
+            x, y = xx + ox - centre[0], -(yy + oy - centre[1])
+            u, v = x * math.cos(t) + y * math.sin(t), -x * math.sin(t) + y * math.cos(t)
+            acc += (np.abs(u) <= length / 2) & (np.abs(v) <= width / 2)
+    return value * acc / ss ** 2
+
+
+# --- reading ----------------------------------------------------------------------------------
+
+def test_missing_file_is_file_not_found_naming_the_path(tmp_path):
+    p = tmp_path / "nope" / "stroke.jpg"
+    with pytest.raises(FileNotFoundError, match="stroke.jpg"):
+        T.load_image(p)
+    with pytest.raises(FileNotFoundError, match="stroke.jpg"):
+        T.load_target({"image": str(p)})
+
+
+def test_corrupt_and_non_image_files_are_value_errors_naming_the_file(tmp_path):
+    good = _save(tmp_path, "good.jpg", np.full((64, 64, 3), 200, np.uint8), quality=90)
+    data = good.read_bytes()
+    trunc = tmp_path / "truncated.jpg"
+    trunc.write_bytes(data[: len(data) // 2])
+    text = tmp_path / "notes.jpg"
+    text.write_text("this is not a JPEG\n")
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    for p in (trunc, text, empty):
+        with pytest.raises(ValueError, match=p.name):
+            T.load_image(p)
+        with pytest.raises(ValueError, match=p.name):
+            T.load_target(p, pixel_size=1e-4)
+    with pytest.raises(ValueError, match="directory"):
+        T.load_image(tmp_path)
+    assert T.load_image(good).rgb.shape == (64, 64, 3)
+
+
+def test_modes_grey_rgba_palette_16bit(tmp_path):
+    g = np.tile(np.arange(0, 256, 16, dtype=np.uint8), (8, 1))
+    ph = T.load_image(_save(tmp_path, "grey.png", g))
+    assert ph.rgb.shape == (8, 16, 3) and ph.rgb.dtype == np.float32
+    assert np.array_equal(ph.rgb[..., 0], ph.rgb[..., 2]) and np.allclose(ph.rgb[..., 1], g / 255.0)
+
+    rgba = np.zeros((4, 4, 4), np.uint8)  # black paint, alpha 0 | 128 | 255 → composited on white
+    rgba[:, 1, 3] = 128
+    rgba[:, 2:, 3] = 255
+    ph = T.load_image(_save(tmp_path, "rgba.png", rgba))
+    assert np.allclose(ph.rgb[:, 0], 1.0) and np.allclose(ph.rgb[:, 1], 1 - 128 / 255, atol=1e-6)
+    assert np.allclose(ph.rgb[:, 2:], 0.0)
+
+    pal = Image.fromarray(np.full((5, 5, 3), (10, 200, 30), np.uint8)).convert("P", palette=Image.Palette.ADAPTIVE)
+    pal.save(tmp_path / "pal.png")
+    assert np.allclose(T.load_image(tmp_path / "pal.png").rgb[2, 2], np.array([10, 200, 30]) / 255, atol=1e-6)
+
+    g16 = (np.arange(12, dtype=np.uint16).reshape(3, 4) * 5000)
+    Image.fromarray(g16).save(tmp_path / "g16.png")
+    ph = T.load_image(tmp_path / "g16.png")
+    assert np.allclose(ph.rgb[..., 1], g16 / 65535.0, atol=1e-6)
+
+
+def test_dpi_metadata(tmp_path):
+    img = np.full((20, 30, 3), 255, np.uint8)
+    jpg = T.load_image(_save(tmp_path, "a.jpg", img, dpi=(400, 400)))
+    png = T.load_image(_save(tmp_path, "a.png", img, dpi=(300, 300)))  # pHYs: pixels per metre
+    bare = T.load_image(_save(tmp_path, "b.png", img))
+    assert jpg.dpi == (400.0, 400.0) and png.dpi == (300.0, 300.0) and bare.dpi is None
+    assert T.pixel_size_m(400) == pytest.approx(63.5e-6, rel=1e-12)
+    assert jpg.pixel_size == pytest.approx(63.5e-6, rel=1e-12)
+    with pytest.raises(ValueError, match="anisotropic"):
+        T.pixel_size_m((300, 600))
+    with pytest.raises(ValueError, match="positive"):
+        T.pixel_size_m(0)
+
+
+# --- colour → density ---------------------------------------------------------------------------
+
+def test_srgb_to_linear_matches_colour_module():
+    from jaxpaint.colour import from_srgb
+    c = np.linspace(0, 1, 1001)
+    assert np.allclose(T.srgb_to_linear(c), np.asarray(from_srgb(c)), atol=1e-6)
+    assert T.srgb_to_linear(np.float32(0.5)).dtype == np.float32
+
+
+def test_optical_density_recovers_reflectance_ratio(tmp_path):
+    paper = np.array([0.86, 0.84, 0.80])
+    lin = np.broadcast_to(paper, (60, 90, 3)).copy()
+    lin[10:30, 10:40] *= 0.25  # a dark patch at a quarter of the paper's reflectance
+    lin[35:55, 50:80] *= 0.5
+    p = _save(tmp_path, "patch.png", _srgb8(lin))
+    ph = T.load_image(p)
+    rgb_lin = T.srgb_to_linear(ph.rgb)
+    white = T.paper_white(rgb_lin)
+    assert np.allclose(white, paper, atol=5e-3)  # 8-bit steps are 0.008 here
+    od = T.optical_density(rgb_lin, white)
+    assert od.shape == (60, 90) and od.min() >= 0.0
+    assert np.median(od[12:28, 12:38]) == pytest.approx(-math.log10(0.25), abs=0.01)
+    assert np.median(od[37:53, 52:78]) == pytest.approx(-math.log10(0.5), abs=0.01)
+    assert np.median(od[:8]) == pytest.approx(0.0, abs=0.005)
+    km = T.km_density(rgb_lin, white)
+    assert np.median(km[12:28, 12:38]) == pytest.approx(0.75 ** 2 / 0.5, rel=0.03)
+    assert np.median(km[37:53, 52:78]) == pytest.approx(0.25, rel=0.03)
+    per_band = T.optical_density(rgb_lin, white, band="mean")
+    assert np.median(per_band[12:28, 12:38]) == pytest.approx(-math.log10(0.25), abs=0.01)
+    # the lean path for big scans gives the same density
+    fast, w2 = T.photo_density(ph)
+    assert np.allclose(w2, white, atol=1e-6) and np.allclose(fast, od, atol=1e-5)
+    t = T.load_target(p, pixel_size=1e-4, crop="none", measure="km")
+    assert t.kind == "km" and np.allclose(t.density, km, atol=1e-5)
+
+
+def test_paper_white_robust_to_dark_pixels_and_noise():
+    rng = np.random.default_rng(1)
+    paper = np.array([0.82, 0.80, 0.76])
+    img = paper + 0.02 * rng.standard_normal((200, 200, 3))
+    dark = rng.random((200, 200)) < 0.05
+    img[dark] = 0.05 + 0.01 * rng.random((int(dark.sum()), 3))
+    img[0, :5] = 1.0  # a few specular specks
+    w = T.paper_white(np.clip(img, 0, 1))
+    assert np.allclose(w, paper, atol=4e-3), w
+    assert abs(T.optical_density(img.clip(0, 1), w)[~dark].mean()) < 0.02
+    with pytest.raises(ValueError, match="no paper"):
+        T.paper_white(np.zeros((10, 10, 3)))
+
+
+# --- regions ----------------------------------------------------------------------------------
+
+def test_largest_region_finds_the_big_blob_among_two():
+    d = np.zeros((120, 160))
+    d[20:60, 30:90] = 1.2   # big: 40 × 60
+    d[80:95, 120:135] = 1.5  # small but darker
+    rng = np.random.default_rng(2)
+    d += 0.01 * rng.standard_normal(d.shape)
+    box, mask = T.largest_dark_region(d, margin=5, return_mask=True)
+    assert box == (15, 65, 25, 95)
+    assert mask.sum() == 40 * 60
+    assert T.largest_dark_region(d, threshold=0.5, margin=0) == (20, 60, 30, 90)
+    assert T.crop_box(d, box).shape == (50, 70)
+    # automatic margin: 5 % of the longer side, at least 4 px
+    assert T.largest_dark_region(d) == (16, 64, 26, 94)
+
+
+def test_bridge_joins_dry_brush_streaks():
+    d = np.zeros((60, 200))
+    for k in range(6):  # six streaks, 3 px apart
+        d[10 + 7 * k: 14 + 7 * k, 20:180] = 1.0
+    assert T.largest_dark_region(d, threshold=0.5, margin=0)[:2] == (10, 14)
+    assert T.largest_dark_region(d, threshold=0.5, margin=0, bridge=2) == (10, 49, 20, 180)
+
+
+def test_numpy_labelling_matches_scipy():
+    pytest.importorskip("scipy")
+    rng = np.random.default_rng(3)
+    for p in (0.35, 0.55, 0.6):
+        m = rng.random((90, 130)) < p
+        a, na = T.label_components(m, backend="numpy")
+        b, nb = T.label_components(m, backend="scipy")
+        assert na == nb
+        assert len(set(zip(a[m].tolist(), b[m].tolist()))) == na  # the same partition
+        assert (a[~m] == 0).all()
+    snake = np.zeros((41, 41), bool)  # one long serpentine component
+    snake[::2, 1:-1] = True
+    for k, i in enumerate(range(1, 41, 2)):
+        snake[i, 39 if k % 2 == 0 else 1] = True
+    assert T.label_components(snake, backend="numpy")[1] == 1
+
+
+def test_image_without_paint_is_an_error(tmp_path):
+    rng = np.random.default_rng(4)
+    blank = 0.9 + 0.004 * rng.standard_normal((80, 100, 3))
+    lin = T.srgb_to_linear(np.clip(blank, 0, 1))
+    od = T.optical_density(lin, T.paper_white(lin))
+    with pytest.raises(ValueError, match="no paint found"):
+        T.largest_dark_region(od)
+    p = _save(tmp_path, "blank.jpg", _srgb8(lin), quality=92, dpi=(300, 300))
+    with pytest.raises(ValueError, match="no paint found"):
+        T.load_target(p)
+    speck = np.zeros((50, 50))
+    speck[10:12, 10:12] = 2.0  # 4 pixels: a speck, not a stroke
+    with pytest.raises(ValueError, match="no paint found"):
+        T.largest_dark_region(speck)
+
+
+# --- alignment --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("angle", [-60.0, -30.0, 0.0, 30.0, 75.0])
+def test_principal_axis_of_rotated_ellipse(angle):
+    d = _ellipse((160, 200), (110.0, 70.0), 60.0, 15.0, angle, value=0.8)
+    px = 1e-4
+    (cx, cy), a, length, width = T.centroid_and_axis(d, px)
+    assert math.degrees(a) == pytest.approx(angle, abs=1.0)
+    assert cx == pytest.approx(110.0 * px, abs=0.5 * px)
+    assert cy == pytest.approx((160 - 70.0) * px, abs=0.5 * px)
+    assert length == pytest.approx(math.sqrt(3) * 60 * px, rel=0.02)  # √(12 a²/4)
+    assert width == pytest.approx(math.sqrt(3) * 15 * px, rel=0.05)
+
+
+def test_rectangle_length_width_and_extent_frame():
+    d = _rect((100, 160), (80.0, 50.0), 120.0, 30.0, 20.0)
+    ext = (-0.01, 0.006, 0.002, 0.012)  # 1e-4 m pixels, origin elsewhere
+    (cx, cy), a, length, width = T.centroid_and_axis(d, extent=ext)
+    assert (cx, cy) == pytest.approx((-0.01 + 80e-4, 0.012 - 50e-4), abs=2e-6)
+    assert math.degrees(a) == pytest.approx(20.0, abs=0.2)
+    assert length == pytest.approx(120e-4, rel=0.01) and width == pytest.approx(30e-4, rel=0.02)
+    with pytest.raises(ValueError, match="zero everywhere"):
+        T.centroid_and_axis(np.zeros((4, 4)), 1e-4)
+
+
+def test_resample_identity_shift_constant_and_mass():
+    rng = np.random.default_rng(5)
+    d = rng.random((40, 60))
+    ext = (0.0, 0.06, 0.0, 0.04)
+    assert np.allclose(T.resample(d, ext, ext, d.shape), d)
+    # a whole-pixel shift of the destination window reads the neighbouring pixels
+    sh = T.resample(d, ext, (0.001, 0.061, 0.0, 0.04), d.shape)
+    assert np.allclose(sh[:, :-1], d[:, 1:]) and np.allclose(sh[:, -1], 0.0)  # outside: paper
+    half = T.resample(d, ext, (0.0005, 0.0605, 0.0, 0.04), d.shape)  # half a pixel: the mean
+    assert np.allclose(half[:, :-1], 0.5 * (d[:, :-1] + d[:, 1:])) and np.allclose(half[:, -1], 0.5 * d[:, -1])
+    up = T.resample(d, ext, (0.0, 0.06, 0.0, 0.04), (40, 60))  # rows: y1 is row 0
+    assert np.allclose(T.resample(d, ext, (0.0, 0.06, 0.001, 0.041), (40, 60))[1:], up[:-1])
+    # a constant field stays constant inside; 3-channel images work
+    c = T.resample(np.full((40, 60, 2), 3.0), ext, (0.01, 0.05, 0.01, 0.03), (17, 23))
+    assert c.shape == (17, 23, 2) and np.allclose(c, 3.0)
+    # down-sampling a blob by 4 keeps Σ density × area (anti-aliased)
+    blob = _ellipse((200, 200), (100, 100), 40, 20, 30.0)
+    e = (0.0, 0.02, 0.0, 0.02)
+    small = T.resample(blob, e, e, (50, 50))
+    assert small.sum() * 16 == pytest.approx(blob.sum(), rel=1e-3)
+    with pytest.raises(ValueError, match="extent_dst"):
+        T.resample(d, ext, (0.0, -1.0, 0.0, 1.0), (4, 4))
+
+
+# --- targets ----------------------------------------------------------------------------------
+
+def test_load_target_from_arrays_and_files(tmp_path):
+    d = np.zeros((30, 40))
+    d[10:20, 5:35] = 0.02
+    np.save(tmp_path / "d.npy", d)
+    t = T.load_target(tmp_path / "d.npy", pixel_size=2e-4)
+    assert t.density.shape == (30, 40) and t.extent == pytest.approx((0, 8e-3, 0, 6e-3))
+    assert t.total() == pytest.approx(0.02 * 300 * 4e-8)
+    t2 = T.load_target({"image": "d.npy", "extent": [-4e-3, 4e-3, -3e-3, 3e-3]}, base_dir=tmp_path)
+    assert t2.pixel_size == pytest.approx(2e-4) and t2.moments()[0] == pytest.approx([0.0, 0.0], abs=1e-12)
+    lay = np.stack([d, 2 * d], -1)
+    t3 = T.load_target(lay, pixel_size=1e-4, crop="auto", margin=2)
+    assert t3.layers.shape[-1] == 2 and np.allclose(t3.density, t3.layers.sum(-1))
+    assert t3.shape == (14, 34) and t3.extent == pytest.approx((3e-4, 3.7e-3, 0.8e-3, 2.2e-3))
+    # npz round trip keeps the extent
+    c = T.save_target(t.centred(), tmp_path / "t")
+    back = T.load_target(c)
+    assert np.array_equal(back.density, d) and back.extent == pytest.approx(t.centred().extent)
+
+    for bad, msg in [(np.zeros(5), "shape"), (np.zeros((2, 3, 4, 5)), "shape"), (np.zeros((0, 4)), "empty"),
+                     (np.array([[1.0, np.nan]]), "non-finite"), (np.ones((3, 3), bool), "dtype")]:
+        np.save(tmp_path / "bad.npy", bad)
+        with pytest.raises(ValueError, match=msg) as e:
+            T.load_target(tmp_path / "bad.npy", pixel_size=1e-4)
+        assert "bad.npy" in str(e.value)
+    with pytest.raises(ValueError, match="pixel_size"):
+        T.load_target(tmp_path / "d.npy")
+    with pytest.raises(ValueError, match="'imgae'"):
+        T.load_target({"imgae": "d.npy"})
+    with pytest.raises(ValueError, match="'colour'"):
+        T.load_target(tmp_path / "d.npy", pixel_size=1e-4, colour="red")
+    (tmp_path / "junk.npy").write_bytes(b"\x93NUMPY garbage")
+    with pytest.raises(ValueError, match="junk.npy"):
+        T.load_target(tmp_path / "junk.npy", pixel_size=1e-4)
+
+
+def test_load_target_from_photo_crops_and_scales(tmp_path):
+    paper = 0.85
+    lin = np.full((120, 200), paper)
+    lin -= (paper - 0.1) * _rect((120, 200), (90.0, 70.0), 100.0, 24.0, 15.0)
+    p = _save(tmp_path, "stroke.png", _srgb8(np.repeat(lin[..., None], 3, -1)), dpi=(254, 254))
+    t = T.load_target(p, margin=6)
+    assert t.kind == "od" and t.pixel_size == pytest.approx(1e-4)
+    (cx, cy), a, length, width = t.moments()
+    assert (cx, cy) == pytest.approx((90e-4, 50e-4), abs=0.3e-4)  # on the photo's frame
+    assert math.degrees(a) == pytest.approx(15.0, abs=1.0)
+    assert t.density.max() == pytest.approx(-math.log10(0.1 / paper), abs=0.02)
+    y0, y1, x0, x1 = t.meta["box"]
+    assert t.extent == pytest.approx((x0 * 1e-4, x1 * 1e-4, (120 - y1) * 1e-4, (120 - y0) * 1e-4))
+    assert T.load_target(p, crop="none").shape == (120, 200)
+    assert T.load_target(p, box=(0, 60, 0, 100)).shape == (60, 100)
+    nodpi = _save(tmp_path, "nodpi.png", _srgb8(np.repeat(lin[..., None], 3, -1)))
+    with pytest.raises(ValueError, match="no resolution"):
+        T.load_target(nodpi)
+    assert T.load_target(nodpi, dpi=254).pixel_size == pytest.approx(1e-4)
+
+
+def _synthetic_sheet(dpi=100):
+    """A stroke sheet at ``dpi``: 2-inch cells in a 4 × 5 grid of thin lines, a cell number in
+    each bottom-right corner, a 2-inch scale bar above the grid, one stroke per cell."""
+    cell = 2 * dpi
+    top, left = 40, 12
+    h, w = top + 5 * cell + 60, left + 4 * cell + 12
+    lin = np.full((h, w), 0.88)
+    ys = [top + r * cell for r in range(6)]
+    xs = [left + c * cell for c in range(5)]
+    for y in ys:
+        lin[y, left:xs[-1] + 1] = 0.02
+    for x in xs:
+        lin[top:ys[-1] + 1, x] = 0.02
+    bar0 = w // 2 - dpi
+    lin[15:25, bar0:bar0 + 2 * dpi] = 0.02  # 2 inch long, 10 px thick
+    lin[5:10, bar0 + 20:bar0 + 23] = 0.02  # a tick of lettering
+    truth = {}
+    for r in range(5):
+        for c in range(4):
+            k = 4 * r + c + 1
+            y, x = ys[r], xs[c]
+            lin[y + cell - 16:y + cell - 6, x + cell - 20:x + cell - 5] = 0.05  # the number
+            ang = -60 + 7 * k
+            length = 0.6 * cell
+            s = _rect((cell, cell), (cell / 2, cell / 2), length, 0.18 * cell, ang)
+            lin[y:y + cell, x:x + cell] -= 0.8 * s
+            truth[k] = (ang, length, (x + cell / 2, y + cell / 2))
+    return np.repeat(np.clip(lin, 0, 1)[..., None], 3, -1), truth, ys, xs
+
+
+def test_synthetic_sheet_grid_scale_bar_and_strokes(tmp_path):
+    img, truth, ys, xs = _synthetic_sheet(dpi=100)
+    p = _save(tmp_path, "sheet.png", _srgb8(img), dpi=(100, 100))
+    ph = T.load_image(p)
+    dens, _ = T.photo_density(ph)
+    gy, gx = T.grid_lines(dens)
+    assert list(gy) == ys and list(gx) == xs
+    cells = T.grid_cells(dens)
+    assert len(cells) == 20 and cells[0][0] > ys[0] and cells[0][1] < ys[1] and cells[5][2] > xs[1]
+    even = T.grid_cells(dens, detect=False)
+    assert len(even) == 20
+    assert T.scale_from_bar(dens, rows=(0, ys[0] - 3)) == pytest.approx(T.pixel_size_m(100), rel=0.01)
+    assert T.sheet_scale(dens) == pytest.approx(T.pixel_size_m(100), rel=0.01)
+    px = T.pixel_size_m(100)
+    h = img.shape[0]
+    for k, t in zip((1, 7, 20), T.strokes_from_sheet(ph, [1, 7, 20])):
+        ang, length, (cxp, cyp) = truth[k]
+        (cx, cy), a, L, _ = t.moments()
+        assert math.degrees(a) == pytest.approx(ang, abs=1.0), k
+        assert L == pytest.approx(length * px, rel=0.03), k
+        assert (cx, cy) == pytest.approx((cxp * px, (h - cyp) * px), abs=px), k
+        assert t.source.endswith(f"#{k:02d}")
+    # the printed number is not part of the target, even when the crop reaches it
+    t = T.stroke_from_sheet(p, 20, scale="bar", margin_m=0.015)
+    y0, y1, x0, x1 = t.meta["box"]
+    ny0, ny1, nx0, nx1 = ys[5] - 16, ys[5] - 6, xs[4] - 20, xs[4] - 5  # the number, on the sheet
+    iy0, iy1, ix0, ix1 = max(ny0, y0), min(ny1, y1), max(nx0, x0), min(nx1, x1)
+    assert iy1 - iy0 >= 5 and ix1 - ix0 >= 5  # the crop covers much of it
+    assert float(t.density[iy0 - y0:iy1 - y0, ix0 - x0:ix1 - x0].max()) == 0.0
+    assert t.pixel_size == pytest.approx(px, rel=0.01)
+    with pytest.raises(ValueError, match="1..20"):
+        T.stroke_from_sheet(ph, 21)
+
+
+def test_real_scan_stroke_one():
+    path = DATA / "strokes" / "sheet-01.jpg"
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    ph = T.load_image(path)
+    assert ph.shape == (4347, 3275) and ph.dpi == (400.0, 400.0)
+    dens, white = T.photo_density(ph)
+    assert 0.8 < white.mean() < 1.0
+    assert T.sheet_scale(dens) == pytest.approx(63.5e-6, rel=0.01)  # the printed 2-inch bar
+    # the even split inside SHEET_MARGINS (the fallback) is within 1 % of the detected cells
+    found, even = np.array(T.grid_cells(dens)), np.array(T.grid_cells(dens, detect=False))
+    assert np.abs(found - even).max() < 0.01 * 3275
+    t = T.stroke_from_sheet(ph, 1)
+    assert t.pixel_size == pytest.approx(63.5e-6)
+    (cx, cy), a, length, width = t.moments()
+    y0, y1, x0, x1 = t.meta["box"]
+    cy0, cy1, cx0, cx1 = t.meta["cell_box"]
+    assert cy0 <= y0 < y1 <= cy1 and cx0 <= x0 < x1 <= cx1 and cy1 < 1000 and cx1 < 900
+    assert 0.02 < length < 0.06 and 0.005 < width < 0.025  # a few cm long
+    assert 15 < math.degrees(a) < 45  # rises to the right
+    assert 1.5 < np.percentile(t.density, 90) < 2.6  # dense black body, optical density ≈ 2
