@@ -74,6 +74,7 @@ def cmd_simulate(args) -> int:
     write_npz(out / "state.npz", **state_arrays(st))
     if args.frames:
         write_npz(out / "frames.npz", t=res.frames_t, x=res.frames_x)
+    image = _write_images(out, res, args)
     h = st.health
     summary = {
         "scene": scene.name, "dim": scene.cfg.dim, "n_fluid": scene.n_fluid, "n_boundary": scene.n_boundary,
@@ -88,12 +89,35 @@ def cmd_simulate(args) -> int:
         "diagnostics": {"max_density_error": float(h.max_density_error), "max_speed": float(h.max_speed),
                         "pci_max_iterations_used": int(h.pci_iterations), "last_pci_residual": float(h.pci_residual)},
         "conservation": {"initial": conservation(scene.state), "final": conservation(st)},
+        "image": image,
         "machine": {"platform": platform.platform(), "python": platform.python_version()},
         "jaxpaint_version": __version__,
     }
     write_json(out / "summary.json", summary)
     print(f"wrote {out}/summary.json ({res.wall_s:.2f} s wall, {res.compile_s:.2f} s compile)", file=sys.stderr)
     return 0
+
+
+def _write_images(out: Path, res, args) -> dict:
+    """final.png (sRGB), density.npy [H, W, P] (kg/m²), height.npy [H, W] (m), and with frames a
+    side-view animation rollout.gif. Returns the summary's ``"image"`` entry."""
+    import numpy as np
+
+    from .figures import animate, save_image
+    from .render import render_state
+
+    st = res.state
+    no_pigment = st.fluid.pigment.shape[-1] == 0 or float(np.asarray(st.fluid.pigment).max(initial=0.0)) == 0.0
+    img = render_state(st, resolution=args.resolution, rest_density=res.scene.params.rest_density,
+                       relief=1.0 if no_pigment else 0.0)
+    save_image(img["srgb"], out / "final.png", min_height=32)
+    np.save(out / "density.npy", np.asarray(img["density"]))
+    np.save(out / "height.npy", np.asarray(img["height"]))
+    if args.frames:
+        animate(res.frames_x, out / "rollout.gif", material=np.asarray(st.fluid.material),
+                boundary_x=np.asarray(st.boundary.x), times=res.frames_t)
+    return {"extent": [float(v) for v in img["extent"]], "shape": [int(v) for v in img["shape"]],
+            "units": "m", "png": "final.png"}
 
 
 def cmd_bench(args) -> int:
@@ -120,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="MATERIAL.PARAM=VALUE", help="set a material parameter (repeatable)")
     s.add_argument("--frames", type=int, default=0, help="record F frames evenly spaced over the run (first at t=0)")
     s.add_argument("--full", action="store_true", help="the preset's full size instead of the small default")
+    s.add_argument("--resolution", type=float, help="image pixels per metre (default 4 per particle spacing)")
     s.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk (progress and checks between)")
     s.add_argument("--out", default="out", help="output directory (default ./out)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -86,6 +86,22 @@ def _paper(dim, x0, x1, dp, y0=None, y1=None):
     return plane((x0, y0), (x1, y1), dp, height=-dp / 2, layers=2)
 
 
+def _rim(paper_x: np.ndarray, dp: float, height_layers: int = 4, width_layers: int = 2) -> np.ndarray:
+    """A low non-absorbing wall around the paper sheet (the paper lies in a tray), continuing
+    the lattice: ``width_layers`` particles wide, from the paper's lowest layer up to
+    ``height_layers`` spacings above z = 0, so liquid that spreads to the edge stays on it."""
+    dim = paper_x.shape[1]
+    lo = paper_x[:, :-1].min(0) - 0.5 * dp
+    hi = paper_x[:, :-1].max(0) + 0.5 * dp
+    z = np.arange(paper_x[:, -1].min() / dp - 0.5, height_layers) * dp + 0.5 * dp
+    axes = [np.arange(lo[d] - width_layers * dp, hi[d] + width_layers * dp - 1e-9 * dp, dp) + 0.5 * dp
+            for d in range(dim - 1)]
+    g = np.meshgrid(*axes, z, indexing="ij")
+    pts = np.stack([a.ravel() for a in g], -1)
+    inside = np.all((pts[:, :-1] > lo) & (pts[:, :-1] < hi), axis=1)
+    return pts[~inside]
+
+
 def _diffusion_substeps(dt, h, materials, curvature_coeff=1.0, kappa_max=3.0):
     w = max(float(m.get("diffusivity_weight", 0.0)) for m in materials.values())
     if w <= 0:
@@ -108,9 +124,13 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: dict, bloc
     substeps = _diffusion_substeps(dt, 2 * dp, materials) if feats.diffusion else 1
     cfg = SimConfig(dim=dim, spacing=dp, dt=dt, features=feats, diffusion_substeps=substeps, **cfg_kw)
     params = Materials.create(materials)
-    return build_scene(name, cfg, params, x, mat, boundary_x=paper_x, paper=None if paper_x is None else
-                       np.ones(len(paper_x), bool), pigment=pig, v=v, default_steps=steps,
-                       info={"materials": names, **(info or {})})
+    boundary, paper = None, None
+    if has_paper:
+        rim = _rim(np.asarray(paper_x), dp, height_layers=8)
+        boundary = np.concatenate([paper_x, rim])
+        paper = np.concatenate([np.ones(len(paper_x), bool), np.zeros(len(rim), bool)])
+    return build_scene(name, cfg, params, x, mat, boundary_x=boundary, paper=paper, pigment=pig, v=v,
+                       default_steps=steps, info={"materials": names, **(info or {})})
 
 
 def _water(**kw):
