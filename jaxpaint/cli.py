@@ -120,6 +120,20 @@ def _write_images(out: Path, res, args) -> dict:
             "units": "m", "png": "final.png"}
 
 
+def cmd_fit(args) -> int:
+    from .inverse.fitdir import run_fit_dir
+
+    try:
+        out = run_fit_dir(args.fit_dir, out=args.out, resume=args.resume, progress=not args.quiet)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    vals = ", ".join(f"{k} = {v['value']:.4g} ± {v['std']:.2g}" for k, v in out.items() if isinstance(v, dict)
+                     and "value" in v)
+    print(f"fitted {vals}; loss {out['loss']:.4g} in {out['wall_time_s']:.1f} s", file=sys.stderr)
+    return 0
+
+
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
@@ -149,6 +163,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="out", help="output directory (default ./out)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
+
+    f = sub.add_parser("fit", help="fit paint parameters to a target image (FIT_DIR/fit.toml)",
+                       description="Read FIT_DIR/fit.toml, fit by gradients through the simulation, and write "
+                                   "params.json, history.jsonl, compare.png and loss.png to FIT_DIR/results "
+                                   "(or --out).")
+    f.add_argument("fit_dir", help="directory holding fit.toml and the target")
+    f.add_argument("--out", help="results directory (default FIT_DIR/results)")
+    f.add_argument("--resume", action="store_true", help="continue from results/checkpoint.npz without repeating work")
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.set_defaults(func=cmd_fit)
 
     b = sub.add_parser("bench", help="benchmarks: speed (accuracy and stability to come)")
     b.add_argument("kind", choices=("speed",), help="which benchmark")

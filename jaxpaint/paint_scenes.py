@@ -164,22 +164,26 @@ def watercolor_drop(dim: int = 2, spacing: float | None = None, dt: float | None
 @preset("watercolor_stroke")
 def watercolor_stroke(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
                       fitted: Iterable[str] = (), width: float | None = None, length: float | None = None,
-                      load: float = 1.0, **kw) -> Scene:
+                      load: float = 1.0, angle: float = 0.0, bend: float = 0.25, **kw) -> Scene:
     """A brush stroke of paint (two layers thick) laid along a gently curved path on wet paper
-    (one solvent layer); MODEL.md §10b. In 2D the stroke is its centre-line section."""
+    (one solvent layer); MODEL.md §10b. In 2D the stroke is its centre-line section. In 3D the
+    stroke of ``length`` × ``width`` (m) bends sideways by ``bend`` × width and is turned by
+    ``angle`` (rad, counter-clockwise from x) about its centre; ``load`` < 1 leaves the tail dry."""
     dp = spacing or (0.5e-3 if full else 1e-3)
     dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
     L = length or 30 * dp
     w = width or 8 * dp
-    half = L / 2 + 8 * dp
-    y = (-half / 2, half / 2) if dim == 3 else (None, None)
+    half = max(L, w) / 2 + 8 * dp
+    y = (-half, half) if dim == 3 and (angle or w > L / 2) else ((-half / 2, half / 2) if dim == 3 else (None, None))
     film = _layer(dim, -half, half, 0.0, dp, dp, *y)
     if dim == 2:
         stroke = _layer(2, -L / 2, L / 2, dp, 3 * dp, dp)
     else:
         raw = _layer(3, -L / 2, L / 2, dp, 3 * dp, dp, -w / 2, w / 2)
         s = raw[:, 0] / L  # gentle bend: y offset along the stroke
-        raw[:, 1] += 0.25 * w * np.sin(np.pi * s)
+        raw[:, 1] += bend * w * np.sin(np.pi * s)
+        c, sn = math.cos(angle), math.sin(angle)
+        raw[:, :2] = raw[:, :2] @ np.array([[c, sn], [-sn, c]])
         stroke = raw
     keep = np.ones(len(stroke), bool)
     if load < 1.0:  # dry brush: drop paint where the load has run out along the stroke

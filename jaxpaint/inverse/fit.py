@@ -100,6 +100,7 @@ class FitProblem:
     radius: float | None = None
     levels: int = 3
     layer: str = "total"  # "total" (deposited + wet, what a photo sees) or "deposited" (paper only)
+    normalise: bool = False  # compare shapes only: scale the simulation to the target's total
 
     def __post_init__(self):
         t = np.asarray(self.target)
@@ -137,7 +138,14 @@ class FitProblem:
         return jnp.sum(density_image(state, self.extent, self.shape, self.radius), axis=-1)
 
     def loss(self, u):
-        return image_loss(self.observe(u), jnp.asarray(self.target), self.pixel_size, self.loss_weights, self.levels)
+        return image_loss(self.compared(u), jnp.asarray(self.target), self.pixel_size, self.loss_weights, self.levels)
+
+    def compared(self, u):
+        """The simulated image as compared with the target (scaled when ``normalise``)."""
+        sim = self.observe(u)
+        if self.normalise:  # a photo's optical density is proportional to pigment, not equal
+            sim = sim * (float(np.sum(self.target)) / (jnp.sum(sim) + 1e-30))
+        return sim
 
 
 def differentiable(scene: Scene, pci_iterations: int = 4) -> Scene:
@@ -295,7 +303,7 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
     target = jnp.asarray(problem.target)
 
     def residual(uu):
-        return (problem.observe(uu) - target).ravel()
+        return (problem.compared(uu) - target).ravel()
 
     r = residual(u)
     J = jax.jacfwd(residual)(u)

@@ -1,0 +1,196 @@
+"""``jaxpaint fit FIT_DIR``: read ``fit.toml``, fit, write ``results/`` (DESIGN.md CLI contract).
+
+``fit.toml``::
+
+    [scene]                 # a preset and its options
+    preset = "watercolor_stroke"
+    dim = 3
+    steps = 60
+    spacing = 2e-3          # optional: metres
+    dt = 1e-3               # optional: seconds
+    from_target = true      # strokes: length, width and angle from the target's moments
+    options = {}            # optional: further preset keywords
+
+    [target]                # jaxpaint.inverse.targets.load_target keys
+    image = "target.png"
+    kind = "photo"          # "photo" | "density"
+    pixels = 48             # optional: width of the fitting grid (default 48)
+
+    [fit]
+    params = ["solvent.capillary_radius"]
+    iterations = 30
+    lr = 0.1                # optional
+    starts = 1              # optional: multi-start
+    layer = "total"         # optional: "total" | "deposited"
+    loss = { l2 = 1.0 }     # optional: l2, sinkhorn, mass weights
+    [fit.init]              # optional start values (default: the preset's)
+    "solvent.capillary_radius" = 5e-6
+    [fit.bounds]            # optional [lower, upper] (default: start / 100 .. start * 100)
+    "solvent.capillary_radius" = [1e-8, 1e-3]
+
+Results: ``params.json`` (value and std per parameter, correlation, final loss, wall time),
+``history.jsonl`` and ``checkpoint.npz`` (resumable), ``compare.png`` and ``loss.png``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options"}
+TARGET_EXTRA = {"pixels"}
+FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip"}
+TOP_KEYS = {"scene", "target", "fit"}
+
+
+def _check_keys(table: dict, allowed: set, where: str):
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ValueError(f"fit.toml [{where}]: unknown key(s) {', '.join(map(repr, unknown))}; "
+                         f"known: {', '.join(sorted(allowed))}")
+
+
+def read_fit_toml(fit_dir: Path) -> dict:
+    """Parse and validate ``fit_dir/fit.toml``; every unknown key or bad value is named."""
+    path = Path(fit_dir) / "fit.toml"
+    if not path.exists():
+        raise FileNotFoundError(f"no fit.toml in {fit_dir}")
+    try:
+        cfg = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"{path}: not valid TOML: {e}") from None
+    _check_keys(cfg, TOP_KEYS, "top level")
+    for t in TOP_KEYS:
+        if t not in cfg:
+            raise ValueError(f"fit.toml: missing [{t}] table")
+    _check_keys(cfg["scene"], SCENE_KEYS, "scene")
+    _check_keys(cfg["fit"], FIT_KEYS, "fit")
+    if "preset" not in cfg["scene"]:
+        raise ValueError("fit.toml [scene]: 'preset' is required")
+    fit = cfg["fit"]
+    if not fit.get("params"):
+        raise ValueError("fit.toml [fit]: 'params' must list at least one MATERIAL.PARAM")
+    it = fit.get("iterations", 30)
+    if not isinstance(it, int) or it < 1:
+        raise ValueError(f"fit.toml [fit]: iterations must be a positive integer, got {it!r}")
+    for name, (lo, hi) in fit.get("bounds", {}).items():
+        if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and 0 < lo < hi):
+            raise ValueError(f"fit.toml [fit.bounds] {name}: need 0 < lower < upper, got [{lo}, {hi}]")
+    for name, v in fit.get("init", {}).items():
+        if name not in fit["params"]:
+            raise ValueError(f"fit.toml [fit.init] {name}: not among the fitted params {fit['params']}")
+        if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
+            raise ValueError(f"fit.toml [fit.init] {name}: start value must be positive, got {v!r}")
+    return cfg
+
+
+def build_problem(fit_dir: Path, cfg: dict):
+    """The :class:`FitProblem` and start values that ``fit.toml`` describes."""
+    from ..scenes import make_scene
+    from .fit import FitProblem, ParamSpace, differentiable
+    from .targets import load_target
+
+    sc, tg, ft = cfg["scene"], dict(cfg["target"]), cfg["fit"]
+    pixels = int(tg.pop("pixels", 48))
+    target = load_target(tg, base_dir=fit_dir).centred()
+    kw = dict(sc.get("options", {}))
+    dim = int(sc.get("dim", 3))
+    if sc.get("from_target"):
+        _, angle, length, width = target.moments()
+        kw.setdefault("length", float(length))
+        kw.setdefault("width", float(width))
+        if dim == 3:
+            kw.setdefault("angle", float(angle))
+    scene = make_scene(sc["preset"], dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
+    scene = differentiable(scene)
+    # the fitting grid: the target's extent at ``pixels`` columns (square pixels)
+    x0, x1, y0, y1 = target.extent
+    w = min(pixels, target.density.shape[1])
+    h = max(1, int(round(w * (y1 - y0) / (x1 - x0))))
+    if dim == 2:  # a 2D scene sees one row: the target's profile along x, averaged over y
+        row = target.resampled(target.extent, (h, w)).density.mean(axis=0, keepdims=True)
+        image, extent = row, (x0, x1, -0.5, 0.5)
+    else:
+        image, extent = target.resampled(target.extent, (h, w)).density, target.extent
+    start = {k: float(ft.get("init", {}).get(k, float(scene.params.get(k)))) for k in ft["params"]}
+    for k, v in start.items():
+        if not v > 0:
+            raise ValueError(f"{k}: the preset's value is {v}; give a positive start in [fit.init] "
+                             "(parameters are fitted in log space)")
+    bounds = {k: tuple(v) for k, v in ft.get("bounds", {}).items()}
+    space = ParamSpace.create(ft["params"], bounds=bounds, around=start)
+    problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 60)), target=np.asarray(image),
+                         extent=tuple(extent), loss_weights=dict(ft.get("loss", {"l2": 1.0})),
+                         layer=ft.get("layer", "total"), normalise=target.kind != "density")
+    return problem, start, target
+
+
+def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress: bool = True) -> dict:
+    """Run the fit of ``fit_dir`` and write its results; returns the params.json content."""
+    from .fit import run_fit
+
+    fit_dir = Path(fit_dir)
+    cfg = read_fit_toml(fit_dir)
+    out_dir = Path(out) if out else fit_dir / "results"
+    t0 = time.perf_counter()
+    problem, start, target = build_problem(fit_dir, cfg)
+    ft = cfg["fit"]
+    res = run_fit(problem, start, int(ft.get("iterations", 30)), lr=float(ft.get("lr", 0.1)),
+                  clip=float(ft.get("clip", 1.0)), out_dir=out_dir, resume=resume, starts=int(ft.get("starts", 1)),
+                  progress=progress)
+    wall = time.perf_counter() - t0
+    keys = problem.space.keys
+    out = {k: {"value": res.values[k], "std": res.std[k], "start": start[k]} for k in keys}
+    out["loss"] = res.loss
+    out["iterations"] = res.iterations
+    out["correlation"] = {"params": list(keys), "matrix": np.asarray(res.correlation).tolist()}
+    out["wall_time_s"] = wall
+    out["target"] = {"source": str(target.source), "kind": target.kind, "extent_m": list(target.extent)}
+    from ..io import write_json
+
+    write_json(out_dir / "params.json", out)
+    _figures(problem, res, out_dir)
+    return out
+
+
+def _figures(problem, res, out_dir: Path):
+    import jax.numpy as jnp
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sim = np.asarray(problem.compared(jnp.asarray(res.u)))
+    tgt = np.asarray(problem.target)
+    ext = [v * 1e3 for v in problem.extent]
+    two_d = sim.shape[0] == 1
+    fig, axs = plt.subplots(1, 3, figsize=(12, 3.6))
+    vmax = max(float(tgt.max()), float(sim.max()), 1e-30)
+    for ax, img, title in zip(axs, [tgt, sim, sim - tgt], ["target", "fit", "fit − target"]):
+        if two_d:
+            xs = np.linspace(ext[0], ext[1], img.shape[1])
+            ax.plot(xs, img[0])
+            ax.set_xlabel("x (mm)")
+        else:
+            lim = vmax if title != "fit − target" else float(np.abs(img).max()) or 1.0
+            cmap = "magma_r" if title != "fit − target" else "RdBu_r"
+            im = ax.imshow(img, extent=ext, cmap=cmap, vmin=0 if title != "fit − target" else -lim, vmax=lim)
+            fig.colorbar(im, ax=ax, shrink=0.8)
+            ax.set_xlabel("x (mm)")
+            ax.set_ylabel("y (mm)")
+        ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(out_dir / "compare.png", dpi=110)
+    plt.close(fig)
+    hist = [h for h in res.history if h.get("loss") is not None]
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    ax.semilogy([h["iteration"] for h in hist], [h["loss"] for h in hist], "o-", ms=3)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    fig.tight_layout()
+    fig.savefig(out_dir / "loss.png", dpi=110)
+    plt.close(fig)
