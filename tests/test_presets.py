@@ -20,7 +20,7 @@ PAINT_PRESETS = ["watercolor_drop", "watercolor_stroke", "pollock_pour", "flower
 
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("name", PAINT_PRESETS)
-def test_every_preset_runs_its_default_size_without_nan(name, dim):
+def test_every_preset_runs_its_default_size_without_nan(name, dim, tmp_path):
     scene = jp.make_scene(name, dim=dim)
     res = jp.simulate(scene, 40, chunk=40)
     f = res.state.fluid
@@ -28,6 +28,17 @@ def test_every_preset_runs_its_default_size_without_nan(name, dim):
         assert np.all(np.isfinite(np.asarray(leaf)))
     assert float(res.state.health.max_density_error) < 0.1
     assert np.asarray(f.pigment).max() > 0  # every paint preset carries pigment
+    # its picture is a valid, non-blank image (what `simulate` writes as final.png)
+    from PIL import Image
+
+    from jaxpaint.figures import save_image
+    from jaxpaint.render import render_state
+
+    img = render_state(res.state, rest_density=res.scene.params.rest_density)
+    path = save_image(img["srgb"], tmp_path / "final.png", min_height=32)
+    pixels = np.asarray(Image.open(path).convert("RGB"), np.float64) / 255.0
+    assert pixels.shape[0] >= 32 and pixels.shape[2] == 3
+    assert pixels.std() > 0.02  # paint is visible against the paper
 
 
 def _budget(scene, steps):
