@@ -369,11 +369,9 @@ def test_overflow_sets_flag_and_true_counts_then_grown_spec_is_complete():
     assert int(nl.max_row) > spec.row_capacity  # the row capacity is exceeded too here
 
 
-@pytest.mark.xfail(strict=True, reason="update: when a row holds more than row_capacity sources the "
-                                       "candidates past row_capacity are never counted, so max_count "
-                                       "underestimates the true count and spec.grown(max_count, max_row) "
-                                       "overflows again")
 def test_overflow_max_count_is_true_count_and_one_growth_suffices():
+    """Both capacities exceeded: max_count is still the true count (candidates past the row
+    capacity are examined too), so one growth from the reported counts is complete."""
     r, sparse, dense, spec = _sparse_then_dense()
     nl = UPDATE(spec, jnp.asarray(dense), jnp.asarray(dense))
     assert bool(nl.overflow)
@@ -406,6 +404,91 @@ def test_grown_never_shrinks_and_adds_slack():
     assert u.capacity > 100 and u.row_capacity > 40
     assert (u.radius, u.grid, u.exclude_self) == (s.radius, s.grid, s.exclude_self)
     assert s.capacity == 50  # unchanged (frozen)
+
+
+def test_max_row_is_the_candidate_capacity_needed():
+    """A row capacity of exactly max_row holds every candidate; one less overflows, and the
+    counts stay exact either way."""
+    x = scenario("clusters", 3)
+    spec = shared_spec(3)
+    nl = UPDATE(spec, jnp.asarray(x), jnp.asarray(x))
+    need = int(nl.max_row)
+    assert 0 < need <= nb._block_bound(x, spec.grid)
+    ok = UPDATE(replace(spec, row_capacity=need), jnp.asarray(x), jnp.asarray(x))
+    check_list(ok, x, x, R3, True)
+    short = UPDATE(replace(spec, row_capacity=need - 1), jnp.asarray(x), jnp.asarray(x))
+    assert bool(short.overflow)
+    assert (int(short.max_count), int(short.max_row)) == (int(nl.max_count), need)
+
+
+# ---- search internals: batches, row subdivision, sorting -----------------------------------
+
+@pytest.mark.parametrize("dim,row_subdivision,batch_size", [(3, 4, 37), (3, 1, 4096), (3, 3, 100), (2, 4, 37)])
+def test_batches_and_row_subdivisions(dim, row_subdivision, batch_size):
+    """Targets spread over many batches (the count not a multiple of the batch size), and
+    cells that are not subdivided (1) or subdivided 3 times, give the same complete lists."""
+    base = shared_spec(dim)
+    spec = replace(base, grid=replace(base.grid, row_subdivision=row_subdivision), batch_size=batch_size)
+    assert spec.grid.search_subdivision == row_subdivision
+    x = scenario("clusters", dim)
+    nl = UPDATE(spec, jnp.asarray(x), jnp.asarray(x))
+    check_list(nl, x, x, spec.radius, True)
+
+
+def test_non_finite_targets_get_no_neighbours():
+    """A NaN or Inf particle has an empty row and is nobody's neighbour; the others are intact
+    (same spec and particle count as the shared 3D scenarios: no new compilation)."""
+    spec = shared_spec(3)
+    x = scenario("random_negative", 3).copy()
+    bad = [3, 100]
+    x[3, 0] = np.nan
+    x[100, 2] = np.inf
+    nl = UPDATE(spec, jnp.asarray(x), jnp.asarray(x))
+    idx = np.asarray(nl.idx)
+    assert (idx[bad] == len(x)).all()
+    far = x.copy()
+    far[bad] = 1e6  # the reference without them
+    sure, amb = reference(far, far, spec.radius, True)
+    for i in set(range(len(x))) - set(bad):
+        got = set(idx[i][idx[i] < len(x)].tolist())
+        assert sure[i] <= got <= sure[i] | amb[i], i
+
+
+def test_float64_positions_under_x64():
+    """With 64-bit types enabled (as the float64 engine tests run) the list is unchanged."""
+    spec = shared_spec(3)
+    x = scenario("faces", 3).astype(np.float64)
+    with jax.enable_x64(True):
+        nl = jax.jit(update, static_argnums=0)(spec, jnp.asarray(x), jnp.asarray(x))
+        assert nl.idx.dtype == jnp.int32 and nl.max_count.dtype == jnp.int32
+        check_list(nl, x, x, spec.radius, True)
+
+
+def test_cell_list_of_another_grid_is_rejected():
+    spec = shared_spec(3)
+    x = jnp.asarray(scenario("faces", 3))
+    cells = nb.build_cells(x, replace(spec.grid, row_subdivision=2))
+    with pytest.raises(ValueError, match="another grid"):
+        update(spec, x, x, cells)
+
+
+def test_search_subdivision_is_lowered_for_huge_tables(monkeypatch):
+    g = make_grid([0.0, 0.0, 0.0], [0.1, 0.1, 0.1], 0.01)
+    assert g.row_subdivision == 4 and g.search_subdivision == 4
+    assert g.search_shape[g.row_axis] == 4 * g.shape[g.row_axis]
+    monkeypatch.setattr(nb, "MAX_SEARCH_CELLS", 2 * g.n_cells)
+    assert g.search_subdivision == 2 and g.n_search_cells == 2 * g.n_cells
+    monkeypatch.setattr(nb, "MAX_SEARCH_CELLS", 1)
+    assert g.search_subdivision == 1 and g.search_shape == g.shape
+
+
+@pytest.mark.parametrize("n,bound", [(1, 1), (7, 3), (1000, 5), (1000, 2 ** 20), (70_000, 400_000),
+                                     (300_000, 2 ** 30)])
+def test_argsort_ints_is_a_stable_argsort(n, bound):
+    """One, two and three radix passes (the key and index bits do not fit one int32 word)."""
+    keys = np.random.default_rng(n).integers(0, bound, n).astype(np.int32)
+    got = jax.jit(nb.argsort_ints, static_argnums=1)(jnp.asarray(keys), bound)
+    np.testing.assert_array_equal(np.asarray(got), np.argsort(keys, kind="stable"))
 
 
 # ---- outside the grid, thin layers, coarse grids -------------------------------------------
@@ -470,6 +553,8 @@ def test_grid_rejects_all_periodic_and_short_periodic_axes():
         Grid(origin=(0.0, 0.0), cell_size=0.1, shape=(5, 5), periodic=(True, True))
     with pytest.raises(ValueError, match="axis 1"):
         Grid(origin=(0.0, 0.0), cell_size=0.1, shape=(5, 2), periodic=(False, True))
+    with pytest.raises(ValueError, match="row_subdivision"):
+        Grid(origin=(0.0, 0.0), cell_size=0.1, shape=(5, 5), row_subdivision=0)
 
 
 def test_allocate_rejects_nan_and_bad_shapes():

@@ -5,20 +5,33 @@ the capacities from the actual configuration; :func:`update` runs inside ``jit``
 static capacities and reports overflow as data (``NeighborList.overflow``), never dropping
 neighbours silently. The driver re-allocates with a larger capacity and re-runs the chunk.
 
-Layout: sources are sorted by their cell index (cells numbered x-fastest), so the three cells
-``(cx-1..cx+1, cy, cz)`` of a row are one contiguous range of the sorted array. A target
-gathers candidates from the ``3^(dim-1)`` rows around its cell, ``row_capacity`` slots per row,
-keeps those within ``radius`` and compacts them into ``capacity`` slots with a cumulative sum.
-Padding entries hold the index ``n_sources``.
+Search layout. Cells are at least one search radius wide; along the row axis (the first
+non-periodic axis) each is further split into ``row_subdivision`` sub-cells. Sources are
+sorted by sub-cell index (row axis fastest) and ``CellList.start`` holds each sub-cell's first
+sorted slot, so any run of consecutive sub-cells along the row axis is one contiguous range of
+the sorted sources. A target searches the ``3^(dim-1)`` *rows* through the cells around it;
+each row is trimmed to the target's search sphere: dropped when its cross-section is farther
+than the radius, otherwise cut to the sub-cells within ``sqrt(r² - ρ²)`` of the target along
+the row axis (ρ: the row's lateral distance). The target's *candidates* are these ranges laid
+end to end (``NeighborList.max_row`` is the largest candidate count and
+``NeighborSpec.row_capacity`` its capacity). In the ``db3d`` block that is about 4.5 candidates
+per neighbour, against 8 in the ``3^dim`` cells around the target.
 
-Particles outside the grid are clamped into its border cells. Clamping is 1-Lipschitz per
-coordinate, so two particles within one cell size of each other stay in adjacent cells and
-no neighbour is lost; only the border cells get fuller (and that overflow is reported).
+Candidates are examined 32 at a time (one bit word of "within the radius" flags per target),
+in batches of targets sorted by candidate count, each batch looping only over the chunks its
+targets need; the first ``capacity`` set bits are then extracted with population counts. Every
+candidate is examined even past ``row_capacity`` (which only sizes the stored flags, so a
+generous one is cheap), so ``max_count`` is always the true largest neighbour count and one
+growth of the spec suffices after an overflow. Padding entries hold the index ``n_sources``.
+
+Particles outside the grid are clamped into its border cells, which are treated as extending
+to infinity when rows are trimmed (clamping is monotone, so a sub-cell range along the row axis
+still holds every source whose coordinate lies in it), so no neighbour is lost; only the border
+cells get fuller (and that overflow is reported).
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass, replace
 
@@ -29,21 +42,27 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 MAX_CELLS = 4_000_000
+MAX_SEARCH_CELLS = 4_000_000  # sub-cells in the search table; less row subdivision beyond that
+CHUNK = 32  # candidates per bit word
 
 
 @dataclass(frozen=True)
 class Grid:
-    """A regular grid of cubic cells (static). ``origin`` is the lower corner, in metres.
+    """A regular grid of cells at least one search radius wide (static). ``origin`` is the
+    lower corner, in metres.
 
     ``periodic[d]`` marks a periodic axis: its cells wrap around and the grid spans exactly the
     periodic length (at least 3 cells). Rows of contiguous cells run along ``row_axis``, the
-    first axis that is not periodic.
+    first axis that is not periodic. The neighbour search splits every cell into
+    ``row_subdivision`` sub-cells along the row axis (see :attr:`search_subdivision`), which
+    lets it trim each row to the search sphere; it changes the cost, never the result.
     """
 
     origin: tuple[float, ...]
     cell_size: tuple[float, ...] | float
     shape: tuple[int, ...]
     periodic: tuple[bool, ...] = ()
+    row_subdivision: int = 4
 
     def __post_init__(self):
         if not self.periodic:
@@ -55,6 +74,8 @@ class Grid:
         for d, p in enumerate(self.periodic):
             if p and self.shape[d] < 3:
                 raise ValueError(f"periodic axis {d} needs at least 3 cells of the search radius")
+        if int(self.row_subdivision) != self.row_subdivision or self.row_subdivision < 1:
+            raise ValueError(f"row_subdivision must be a positive integer, got {self.row_subdivision}")
 
     @property
     def dim(self) -> int:
@@ -80,21 +101,55 @@ class Grid:
 
     @property
     def strides(self) -> np.ndarray:
-        st = np.zeros(self.dim, np.int64)
-        acc = 1
-        for d in self.order:
-            st[d] = acc
-            acc *= self.shape[d]
-        return st.astype(np.int32)
+        return _strides(self.shape, self.order)
+
+    # -- the search grid: cells split into search_subdivision sub-cells along the row axis ----
+
+    @property
+    def search_subdivision(self) -> int:
+        """``row_subdivision``, lowered (to 1 at least) while the sub-cell table would exceed
+        ``MAX_SEARCH_CELLS`` entries."""
+        s = int(self.row_subdivision)
+        while s > 1 and self.n_cells * s > MAX_SEARCH_CELLS:
+            s -= 1
+        return s
+
+    @property
+    def search_shape(self) -> tuple[int, ...]:
+        s = self.search_subdivision
+        return tuple(n * s if d == self.row_axis else n for d, n in enumerate(self.shape))
+
+    @property
+    def search_cell_size(self) -> tuple[float, ...]:
+        s = self.search_subdivision
+        return tuple(c / s if d == self.row_axis else c for d, c in enumerate(self.cell_size))
+
+    @property
+    def search_strides(self) -> np.ndarray:
+        return _strides(self.search_shape, self.order)
+
+    @property
+    def n_search_cells(self) -> int:
+        return int(np.prod(self.search_shape))
 
 
-def make_grid(lower, upper, cell_size: float, margin_cells: int = 1, periodic_length=None) -> Grid:
+def _strides(shape, order) -> np.ndarray:
+    st = np.zeros(len(shape), np.int64)
+    acc = 1
+    for d in order:
+        st[d] = acc
+        acc *= shape[d]
+    return st.astype(np.int32)
+
+
+def make_grid(lower, upper, cell_size: float, margin_cells: int = 1, periodic_length=None,
+              row_subdivision: int = 4) -> Grid:
     """A grid covering the box ``[lower, upper]`` (any signs) plus a margin, cells ≥ ``cell_size``.
 
     A box thinner than one cell in some direction still gets at least one cell there (thin
     paint films are fine). Very large boxes get coarser cells so the grid stays under
     ``MAX_CELLS`` cells. ``periodic_length[d] > 0`` makes axis ``d`` periodic with that length,
-    starting at ``lower[d]``.
+    starting at ``lower[d]``. ``row_subdivision``: see :class:`Grid`.
     """
     lower = np.asarray(lower, np.float64)
     upper = np.asarray(upper, np.float64)
@@ -127,16 +182,13 @@ def make_grid(lower, upper, cell_size: float, margin_cells: int = 1, periodic_le
         if int(np.prod(shape)) <= MAX_CELLS:
             break
         size *= 1.25
-    return Grid(origin=tuple(origin), cell_size=tuple(sizes), shape=tuple(shape), periodic=periodic)
+    return Grid(origin=tuple(origin), cell_size=tuple(sizes), shape=tuple(shape), periodic=periodic,
+                row_subdivision=row_subdivision)
 
 
 def cell_coords(x: Float[Array, "n dim"], grid: Grid) -> Int[Array, "n dim"]:
     """Integer cell coordinates of positions: clamped into the grid, wrapped on periodic axes."""
-    origin = jnp.asarray(grid.origin, x.dtype)
-    c = jnp.floor((x - origin) / jnp.asarray(grid.cell_size, x.dtype)).astype(jnp.int32)
-    shape = jnp.asarray(grid.shape, jnp.int32)
-    per = jnp.asarray(grid.periodic)
-    return jnp.where(per, jnp.mod(c, shape), jnp.clip(c, 0, shape - 1))
+    return _coords(x, grid.origin, grid.cell_size, grid.shape, grid.periodic)
 
 
 def cell_ids(coords: Int[Array, "n dim"], grid: Grid) -> Int[Array, " n"]:
@@ -144,26 +196,69 @@ def cell_ids(coords: Int[Array, "n dim"], grid: Grid) -> Int[Array, " n"]:
     return jnp.sum(coords * jnp.asarray(grid.strides), axis=-1)
 
 
+def search_cell_ids(x: Float[Array, "n dim"], grid: Grid) -> Int[Array, " n"]:
+    """Linear index of positions' search sub-cells (clamped / wrapped like :func:`cell_coords`),
+    row axis fastest."""
+    c = _coords(x, grid.origin, grid.search_cell_size, grid.search_shape, grid.periodic)
+    return jnp.sum(c * jnp.asarray(grid.search_strides), axis=-1, dtype=jnp.int32)
+
+
+def _coords(x, origin, cell_size, shape, periodic):
+    origin = jnp.asarray(origin, x.dtype)
+    c = jnp.floor((x - origin) / jnp.asarray(cell_size, x.dtype)).astype(jnp.int32)
+    shape = jnp.asarray(shape, jnp.int32)
+    return jnp.where(jnp.asarray(periodic), jnp.mod(c, shape), jnp.clip(c, 0, shape - 1))
+
+
 class CellList(eqx.Module):
-    """Sources sorted by cell: ``order[k]`` is the k-th source in sorted order and
-    ``start[c]`` the first sorted slot of cell ``c`` (``start[n_cells]`` = n_sources)."""
+    """Sources sorted by search sub-cell: ``order[k]`` is the k-th source in sorted order and
+    ``start[c]`` the first sorted slot of sub-cell ``c`` (``start[n_search_cells]`` = n_sources)."""
 
     order: Int[Array, " m"]
     start: Int[Array, " c1"]
 
 
+def argsort_ints(keys: Int[Array, " n"], key_bound: int) -> Int[Array, " n"]:
+    """Stable argsort of integer keys in ``[0, key_bound)`` (jittable).
+
+    XLA:CPU sorts a single int32 operand several times faster than (key, index) pairs, so the
+    keys are sorted as packed words ``digit << b | index`` (``b`` bits hold an index), one
+    least-significant-digit radix pass per ``31 - b`` bits of key.
+    """
+    n = keys.shape[0]
+    index_bits = max(1, (n - 1).bit_length())
+    digit_bits = 31 - index_bits
+    key_bits = max(1, (max(int(key_bound), 1) - 1).bit_length())
+    if digit_bits < 4:  # enormous arrays: the generic sort
+        return jnp.argsort(keys, stable=True).astype(jnp.int32)
+    index = jnp.arange(n, dtype=jnp.int32)
+    perm = None
+    for shift in range(0, key_bits, digit_bits):
+        k = keys if perm is None else keys[perm]
+        digit = (k >> shift) & ((1 << digit_bits) - 1)
+        p = jnp.sort((digit << index_bits) | index) & ((1 << index_bits) - 1)
+        perm = p if perm is None else perm[p]
+    return perm
+
+
 def build_cells(x_src: Float[Array, "m dim"], grid: Grid) -> CellList:
-    """Sort sources by cell index and find each cell's range (jittable)."""
-    ids = cell_ids(cell_coords(x_src, grid), grid)
-    order = jnp.argsort(ids).astype(jnp.int32)
-    sorted_ids = ids[order]
-    start = jnp.searchsorted(sorted_ids, jnp.arange(grid.n_cells + 1, dtype=jnp.int32), side="left")
-    return CellList(order=order, start=start.astype(jnp.int32))
+    """Sort sources by search sub-cell and find each sub-cell's range (jittable): a stable
+    sort (:func:`argsort_ints`), then the range starts from a histogram and a cumulative sum."""
+    ids = search_cell_ids(x_src, grid)
+    order = argsort_ints(ids, grid.n_search_cells)
+    counts = jnp.zeros((grid.n_search_cells,), jnp.int32).at[ids].add(1)
+    start = jnp.concatenate([jnp.zeros((1,), jnp.int32), jnp.cumsum(counts).astype(jnp.int32)])
+    return CellList(order=order, start=start)
 
 
 @dataclass(frozen=True)
 class NeighborSpec:
-    """Static description of one neighbour list: radius (m), capacities, grid, self-exclusion."""
+    """Static description of one neighbour list: radius (m), capacities, grid, self-exclusion.
+
+    ``capacity`` is the number of neighbour slots per target; ``row_capacity`` the number of
+    candidates per target that are stored for compaction (sources in its trimmed search rows,
+    see the module docstring); ``batch_size`` targets are processed together.
+    """
 
     radius: float
     capacity: int
@@ -182,9 +277,10 @@ class NeighborSpec:
 class NeighborList(eqx.Module):
     """Fixed-capacity neighbour list. ``idx[i, k]`` is a source index or ``n_sources`` (padding).
 
-    ``max_count``/``max_row`` are the largest counts seen since allocation (for re-allocation),
-    ``overflow`` is true when either exceeded its capacity: the list is then incomplete and the
-    chunk that used it must be re-run with a larger spec.
+    ``max_count``/``max_row`` are the largest neighbour and candidate counts seen since allocation
+    (true counts, also past the capacities, for re-allocation); ``overflow`` is true when either
+    exceeded its capacity: the list is then incomplete and the chunk that used it must be re-run
+    with a larger spec (``spec.grown(max_count, max_row)`` is large enough).
     """
 
     idx: Int[Array, "n k"]
@@ -193,51 +289,164 @@ class NeighborList(eqx.Module):
     overflow: Bool[Array, ""]
 
 
-def _row_offsets(dim: int) -> np.ndarray:
-    return np.array(list(itertools.product((-1, 0, 1), repeat=dim - 1)), np.int32).reshape(-1, dim - 1)
+# ---- the search ------------------------------------------------------------------------------
+
+def _search_pad(spec: NeighborSpec) -> float:
+    """Safety margin (m) added to the radius when rows are trimmed, so that float32 rounding of
+    cell bounds never drops a pair that the exact float32 distance test accepts."""
+    g = spec.grid
+    span = max(abs(o) + n * c for o, n, c in zip(g.origin, g.shape, g.cell_size))
+    return 1e-3 * spec.radius + 1e-6 * span
 
 
-def _query_one(spec: NeighborSpec, xi, ci, self_index, x_src, cells: CellList, n_src: int, box_length):
-    """Neighbours of one target: (idx [K], count, max row occupancy)."""
-    grid = spec.grid
-    dim = grid.dim
-    ra = grid.row_axis
-    others = [d for d in range(dim) if d != ra]
-    shape = jnp.asarray(grid.shape, jnp.int32)
-    per = jnp.asarray(grid.periodic)
-    offs = jnp.asarray(_row_offsets(dim))  # [R, dim-1]
-    other = ci[None, jnp.asarray(others)] + offs  # [R, dim-1]
-    o_shape = shape[jnp.asarray(others)][None, :]
-    o_per = per[jnp.asarray(others)][None, :]
-    inside = (other >= 0) & (other < o_shape)
-    valid_row = jnp.all(inside | o_per, axis=-1)
-    other = jnp.where(o_per, jnp.mod(other, o_shape), jnp.clip(other, 0, o_shape - 1))
-    lo = jnp.maximum(ci[ra] - 1, 0)
-    hi = jnp.minimum(ci[ra] + 1, shape[ra] - 1)
-    strides = jnp.asarray(grid.strides)
-    base = jnp.sum(other * strides[jnp.asarray(others)][None, :], axis=-1)
-    id_lo = base + lo * strides[ra]
-    id_hi = base + hi * strides[ra]
-    first = cells.start[id_lo]
-    last = cells.start[id_hi + 1]
-    row_count = jnp.where(valid_row, last - first, 0)
-    slots = first[:, None] + jnp.arange(spec.row_capacity, dtype=jnp.int32)[None, :]
-    in_row = (slots < last[:, None]) & valid_row[:, None]
-    cand = cells.order[jnp.clip(slots, 0, n_src - 1)].reshape(-1)
-    in_row = in_row.reshape(-1)
-    d = x_src[cand] - xi[None, :]
-    if any(grid.periodic):
-        L = jnp.asarray(box_length, d.dtype)
-        safe = jnp.where(L > 0, L, 1.0)
-        d = jnp.where(L > 0, d - safe * jnp.round(d / safe), d)
-    close = in_row & (jnp.sum(d * d, -1) < spec.radius * spec.radius)
-    if spec.exclude_self:
-        close = close & (cand != self_index)
-    pos = jnp.cumsum(close.astype(jnp.int32)) - 1
-    count = pos[-1] + 1
-    pos = jnp.where(close, pos, spec.capacity)
-    idx = jnp.full((spec.capacity + 1,), n_src, jnp.int32).at[pos].set(cand, mode="drop")
-    return idx[: spec.capacity], count, jnp.max(row_count)
+def _search_rows(spec: NeighborSpec, x: Float[Array, "n dim"], start: Int[Array, " c1"]):
+    """Trimmed search rows of targets ``x``: (first sorted slot [n, R], length [n, R]).
+
+    Along each lateral axis the 3 cells from the one holding ``x - r`` cover ``[x - r, x + r]``;
+    their lateral distance ``ρ`` to ``x`` (border cells extend to infinity, since out-of-grid
+    particles are clamped into them) drops rows with ``ρ ≥ r`` and limits the others to the
+    sub-cells within ``sqrt(r² - ρ²)`` of ``x`` along the row axis. Non-finite targets get no
+    candidates.
+    """
+    g = spec.grid
+    shape, cs, strides, origin = g.search_shape, g.search_cell_size, g.search_strides, g.origin
+    ra = g.row_axis
+    n = x.shape[0]
+    r = spec.radius
+    rr = r + _search_pad(spec)
+    m = jnp.arange(3, dtype=jnp.int32)[None, :]
+    rho2 = jnp.zeros((n, 1), x.dtype)
+    base = jnp.zeros((n, 1), jnp.int32)
+    for a in range(g.dim):
+        if a == ra:
+            continue
+        xa = x[:, a:a + 1]
+        k0 = jnp.floor((xa - origin[a] - r) / cs[a]).astype(jnp.int32)  # cell of x - r
+        if g.periodic[a]:  # unwrapped cell bounds, wrapped index
+            k = k0 + m
+            lower = origin[a] + k.astype(x.dtype) * cs[a]
+            rho = jnp.maximum(jnp.maximum(lower - xa, xa - (lower + cs[a])), 0.0)
+            cell = jnp.mod(k, shape[a])
+        else:
+            k = jnp.clip(k0, 0, shape[a] - 1) + m
+            kf = k.astype(x.dtype)
+            lower = jnp.where(k == 0, -jnp.inf, origin[a] + kf * cs[a])
+            upper = jnp.where(k >= shape[a] - 1, jnp.inf, origin[a] + (kf + 1) * cs[a])
+            rho = jnp.maximum(jnp.maximum(lower - xa, xa - upper), 0.0)
+            rho = jnp.where(k < shape[a], rho, jnp.inf)  # past the grid's end: no row
+            cell = jnp.minimum(k, shape[a] - 1)
+        rho2 = (rho2[:, :, None] + (rho * rho)[:, None, :]).reshape(n, -1)
+        base = (base[:, :, None] + (cell * int(strides[a]))[:, None, :]).reshape(n, -1)
+    inside = (rho2 < rr * rr) & jnp.all(jnp.isfinite(x), axis=1, keepdims=True)
+    w = jnp.sqrt(jnp.maximum(rr * rr - rho2, 0.0))
+    xr = x[:, ra:ra + 1]
+    lo = jnp.clip(jnp.floor((xr - w - origin[ra]) / cs[ra]).astype(jnp.int32), 0, shape[ra] - 1)
+    hi = jnp.clip(jnp.floor((xr + w - origin[ra]) / cs[ra]).astype(jnp.int32), 0, shape[ra] - 1)
+    # the row axis is the fastest in the sub-cell index (stride 1): a row is one slot range
+    first = start.at[base + lo].get(mode="promise_in_bounds")
+    last = start.at[base + hi + 1].get(mode="promise_in_bounds")
+    return first, jnp.where(inside, last - first, 0)
+
+
+def _row_offsets(first: Int[Array, "b r"], length: Int[Array, "b r"]):
+    """Rows laid end to end: (candidates before each row [b, r], slot-offset steps [b, r]).
+
+    Candidate ``t`` of a target lies in the last row ``q`` with ``before[q] <= t`` and is
+    sorted slot ``t + first[q] - before[q]``, i.e. ``t`` plus the steps of rows ``0..q``
+    (``step[q]`` = ``first[q]`` minus the previous row's end); empty rows share ``before``
+    with the next row, so their steps are summed with it.
+    """
+    n = first.shape[0]
+    before, step = [], []
+    seen = jnp.zeros((n, 1), jnp.int32)
+    end = jnp.zeros((n, 1), jnp.int32)
+    for q in range(first.shape[1]):
+        before.append(seen)
+        step.append(first[:, q:q + 1] - end)
+        seen = seen + length[:, q:q + 1]
+        end = first[:, q:q + 1] + length[:, q:q + 1]
+    return jnp.concatenate(before, axis=1), jnp.concatenate(step, axis=1)
+
+
+def _candidate_slots(t: Int[Array, "b c"], before: Int[Array, "b r"], step: Int[Array, "b r"]):
+    """Sorted source slot of candidate ``t`` of each target (see :func:`_row_offsets`); one
+    compare-and-add per row, vectorised along ``t``."""
+    slot = t
+    for q in range(before.shape[1]):
+        slot = slot + jnp.where(before[:, q:q + 1] <= t, step[:, q:q + 1], 0)
+    return slot
+
+
+def _first_set_bits(words: Int[Array, "b g"], k: int) -> Int[Array, "b k"]:
+    """Positions (bit ``j`` of word ``w`` is position ``32 w + j``) of the first ``k`` set bits of
+    each row of ``words``; ``32 g`` where a row has fewer. Population counts locate the word
+    (one select per word), then a 5-step binary search the bit in it."""
+    b, g = words.shape
+    j = jnp.arange(k, dtype=jnp.int32)[None, :]
+    word = jnp.zeros((b, k), jnp.uint32)
+    rank = j  # rank of the wanted bit within its word
+    where_word = jnp.full((b, k), g, jnp.int32)
+    seen = jnp.zeros((b, 1), jnp.int32)
+    for w in range(g):
+        here = words[:, w:w + 1]
+        n_here = jax.lax.population_count(here).astype(jnp.int32)
+        hit = (seen <= j) & (j < seen + n_here)
+        word = jnp.where(hit, here, word)
+        rank = jnp.where(hit, j - seen, rank)
+        where_word = jnp.where(hit, w, where_word)
+        seen = seen + n_here
+    pos = jnp.zeros((b, k), jnp.int32)
+    for step in (16, 8, 4, 2, 1):
+        trial = pos + step
+        below = jax.lax.population_count(word & ((jnp.uint32(1) << trial.astype(jnp.uint32)) - 1))
+        pos = jnp.where(below.astype(jnp.int32) <= rank, trial, pos)
+    return where_word * CHUNK + jnp.where(where_word < g, pos, 0)
+
+
+def _query_batch(spec: NeighborSpec, xs, n_src: int, batch):
+    """Neighbours of one batch of targets: (sorted source slots [b, K] or ``n_src``, counts).
+
+    Candidates are tested ``CHUNK`` at a time for as many chunks as the batch's largest
+    candidate count needs; the first ``row_capacity`` candidates' flags are kept as bit words,
+    the rest are only counted (so the counts are exact past the capacity).
+    """
+    x, first, length, total, self_slot = batch
+    b = x.shape[0]
+    before, step = _row_offsets(first, length)
+    n_words = -(-spec.row_capacity // CHUNK)
+    lane = jnp.arange(CHUNK, dtype=jnp.int32)
+    bit = jnp.uint32(1) << lane.astype(jnp.uint32)
+    box = spec.grid.box_length
+
+    def chunk_word(c):
+        t = c.astype(jnp.int32) * CHUNK + lane[None, :]
+        slot = _candidate_slots(t, before, step)
+        slot_c = jnp.clip(slot, 0, n_src - 1)
+        d2 = jnp.zeros((b, CHUNK), x.dtype)
+        for a in range(spec.grid.dim):
+            d = xs[a].at[slot_c].get(mode="promise_in_bounds") - x[:, a:a + 1]
+            if box[a] > 0:
+                d = d - box[a] * jnp.round(d / box[a])
+            d2 = d2 + d * d
+        close = (t < total[:, None]) & (d2 < spec.radius * spec.radius)
+        if self_slot is not None:
+            close = close & (slot != self_slot[:, None])
+        return jnp.sum(jnp.where(close, bit, jnp.uint32(0)), axis=1, dtype=jnp.uint32)
+
+    n_chunks = (jnp.max(total) + CHUNK - 1) // CHUNK
+
+    def stored(c, words):
+        return jax.lax.dynamic_update_index_in_dim(words, chunk_word(c), c, axis=1)
+
+    def counted(c, extra):
+        return extra + jax.lax.population_count(chunk_word(c)).astype(jnp.int32)
+
+    words = jax.lax.fori_loop(0, jnp.minimum(n_chunks, n_words), stored, jnp.zeros((b, n_words), jnp.uint32))
+    extra = jax.lax.fori_loop(n_words, jnp.maximum(n_chunks, n_words), counted, jnp.zeros((b,), jnp.int32))
+    count = jnp.sum(jax.lax.population_count(words).astype(jnp.int32), axis=1, dtype=jnp.int32) + extra
+    t = _first_set_bits(words, spec.capacity)
+    slot = _candidate_slots(t, before, step)
+    return jnp.where(t < n_words * CHUNK, slot, n_src), count
 
 
 def update(spec: NeighborSpec, x_t: Float[Array, "n dim"], x_src: Float[Array, "m dim"],
@@ -249,34 +458,73 @@ def update(spec: NeighborSpec, x_t: Float[Array, "n dim"], x_src: Float[Array, "
     """
     x_t = jax.lax.stop_gradient(x_t)
     x_src = jax.lax.stop_gradient(x_src)
-    n_src = x_src.shape[0]
+    n, n_src = x_t.shape[0], x_src.shape[0]
+    if n_src == 0 or n == 0:
+        return NeighborList(idx=jnp.full((n, spec.capacity), n_src, jnp.int32), max_count=jnp.int32(0),
+                            max_row=jnp.int32(0), overflow=jnp.bool_(False))
     if cells is None:
         cells = build_cells(x_src, spec.grid)
-    coords = cell_coords(x_t, spec.grid)
-    self_index = jnp.arange(x_t.shape[0], dtype=jnp.int32)
-    box_length = spec.grid.box_length
+    if cells.start.shape != (spec.grid.n_search_cells + 1,) or cells.order.shape != (n_src,):
+        raise ValueError("the cell list was built for another grid or another set of sources")
+    order = cells.order
+    xs = tuple(x_src[:, a][order] for a in range(spec.grid.dim))  # sources in sorted order
+    first, length = _search_rows(spec, x_t, cells.start)
+    total = jnp.sum(length, axis=1, dtype=jnp.int32)
+    # batches of targets with similar candidate counts, so that each loops over few chunks
+    b = max(1, min(spec.batch_size, n))
+    n_batch = -(-n // b)
+    key_bound = 1 << (31 - max(1, (n - 1).bit_length()))  # one radix pass
+    by_count = argsort_ints(jnp.minimum((total + CHUNK - 1) // CHUNK, key_bound - 1), key_bound)
+    # padded to whole batches; the padding targets (index 0 again) get no candidates
+    pick = jnp.concatenate([by_count, jnp.zeros((n_batch * b - n,), jnp.int32)])
+    real = jnp.arange(n_batch * b) < n
+    self_slot = None
+    if spec.exclude_self:  # targets are the sources: target i sits at sorted slot rank[i]
+        rank = jnp.zeros((n,), jnp.int32).at[order].set(jnp.arange(n, dtype=jnp.int32))
+        self_slot = rank[pick].reshape(n_batch, b)
 
-    def one(args):
-        xi, ci, si = args
-        return _query_one(spec, xi, ci, si, x_src, cells, n_src, box_length)
+    def batched(v):
+        return v.reshape((n_batch, b) + v.shape[1:])
 
-    if n_src == 0:
-        n = x_t.shape[0]
-        return NeighborList(idx=jnp.zeros((n, spec.capacity), jnp.int32), max_count=jnp.int32(0),
-                            max_row=jnp.int32(0), overflow=jnp.bool_(False))
-    idx, count, row = jax.lax.map(one, (x_t, coords, self_index), batch_size=min(spec.batch_size, max(1, x_t.shape[0])))
-    max_count = jnp.max(count, initial=0).astype(jnp.int32)
-    max_row = jnp.max(row, initial=0).astype(jnp.int32)
+    batches = (batched(x_t[pick]), batched(first[pick]), batched(length[pick]),
+               batched(jnp.where(real, total[pick], 0)), self_slot)
+    slot, count = jax.lax.map(lambda bt: _query_batch(spec, xs, n_src, bt), batches)
+    # back to the targets' order: target by_count[i] is row i
+    row_of = jnp.zeros((n,), jnp.int32).at[by_count].set(jnp.arange(n, dtype=jnp.int32))
+    slot = slot.reshape(n_batch * b, spec.capacity)[row_of]
+    idx = jnp.where(slot < n_src, order[jnp.clip(slot, 0, n_src - 1)], n_src)
+    max_count = jnp.max(count).astype(jnp.int32)
+    max_row = jnp.max(total).astype(jnp.int32)
     overflow = (max_count > spec.capacity) | (max_row > spec.row_capacity)
     return NeighborList(idx=idx, max_count=max_count, max_row=max_row, overflow=overflow)
+
+
+def _block_bound(x_src: np.ndarray, grid: Grid) -> int:
+    """Most sources in any block of ``3^(dim-1)`` cells across the row axis by ``2s+1``
+    sub-cells along it (clamped at the grid's ends, wrapped on periodic axes): a bound on any
+    target's candidate count at these sources."""
+    s = grid.search_subdivision
+    ids = np.asarray(search_cell_ids(jnp.asarray(x_src), grid))
+    counts = np.bincount(ids, minlength=grid.n_search_cells)
+    axes = list(reversed(grid.order))  # the C-order axes of the linear index (row axis last)
+    counts = counts.reshape([grid.search_shape[d] for d in axes])
+    for i, d in enumerate(axes):
+        half = s if d == grid.row_axis else 1
+        mode = "wrap" if grid.periodic[d] else "constant"
+        padded = np.pad(counts, [(half, half) if j == i else (0, 0) for j in range(grid.dim)], mode=mode)
+        counts = sum(np.take(padded, np.arange(counts.shape[i]) + j, axis=i) for j in range(2 * half + 1))
+    return int(counts.max(initial=0))
 
 
 def allocate(x_t, x_src, radius: float, grid: Grid, exclude_self: bool, slack: float = 1.25,
              min_capacity: int = 4) -> NeighborSpec:
     """Size a :class:`NeighborSpec` for the given configuration (host side, not jittable).
 
-    The row capacity is the exact largest row occupancy from a histogram of cell counts; the
-    neighbour capacity is the largest neighbour count times ``slack``.
+    One probe :func:`update` gives the exact largest neighbour and candidate counts (they are
+    exact whatever the capacities). The neighbour capacity is the largest count times
+    ``slack``; the row capacity is the larger of the largest candidate count plus 15 % and the
+    most sources in any block of sub-cells a target can search (cheap: a larger row capacity
+    only stores a few more bit words).
     """
     x_t = np.asarray(x_t)
     x_src = np.asarray(x_src)
@@ -286,21 +534,11 @@ def allocate(x_t, x_src, radius: float, grid: Grid, exclude_self: bool, slack: f
         raise ValueError("cannot build neighbours: a particle position is NaN or Inf")
     if x_src.shape[0] == 0:
         return NeighborSpec(radius=radius, capacity=1, row_capacity=1, grid=grid, exclude_self=exclude_self)
-    c = np.asarray(cell_coords(jnp.asarray(x_src), grid))
-    counts = np.zeros(grid.shape, np.int64)
-    np.add.at(counts, tuple(c.T), 1)
-    # row occupancy: sum over 3 consecutive cells along the row axis (clamped at its ends)
-    counts = np.moveaxis(counts, grid.row_axis, -1)
-    padded = np.pad(counts, [(0, 0)] * (grid.dim - 1) + [(1, 1)])
-    rows = padded[..., :-2] + padded[..., 1:-1] + padded[..., 2:]
-    row_cap = int(rows.max())
-    probe = NeighborSpec(radius=radius, capacity=max(1, row_cap * 3 ** (grid.dim - 1)), row_capacity=row_cap,
-                         grid=grid, exclude_self=exclude_self)
+    probe = NeighborSpec(radius=radius, capacity=1, row_capacity=1, grid=grid, exclude_self=exclude_self)
     nl = jax.jit(update, static_argnums=0)(probe, jnp.asarray(x_t), jnp.asarray(x_src))
-    need = int(nl.max_count)
-    cap = max(min_capacity, int(math.ceil(need * slack)))
-    return NeighborSpec(radius=radius, capacity=cap, row_capacity=int(math.ceil(row_cap * 1.15)) + 1,
-                        grid=grid, exclude_self=exclude_self)
+    cap = max(min_capacity, int(math.ceil(int(nl.max_count) * slack)))
+    row = max(int(math.ceil(int(nl.max_row) * 1.15)) + 1, _block_bound(x_src, grid))
+    return NeighborSpec(radius=radius, capacity=cap, row_capacity=row, grid=grid, exclude_self=exclude_self)
 
 
 def brute_force(x_t, x_src, radius: float, exclude_self: bool) -> list[set[int]]:
