@@ -208,9 +208,12 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
     materials = {"binder": dict(TABLE1["pollock_binder"])}
     if dim == 3 and full and spacing is None:
         # paper's counts: a 29,263-particle stream and a 20,716-particle two-layer canvas
-        canvas_n = int(round(math.sqrt(20716 / 2)))
+        canvas_n = int(math.ceil(math.sqrt(20716 / 2)))
         side = canvas_n * dp
         paper = _paper(3, -side / 2, side / 2, dp, -side / 2, side / 2)
+        # the paper's count exactly: trim the surplus from the edge of the lower layer
+        order = np.lexsort((paper[:, 0], paper[:, 1], -paper[:, 2]))
+        paper = paper[np.sort(order[:20716])]
         col_r = 4.5 * dp
         ring = _ball(2, (0.0, 0.0), col_r, dp)
         nz = int(math.ceil(29263 / len(ring)))
