@@ -174,8 +174,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_fit)
 
-    b = sub.add_parser("bench", help="benchmarks: speed (accuracy and stability to come)")
-    b.add_argument("kind", choices=("speed",), help="which benchmark")
+    b = sub.add_parser("bench", help="benchmarks: accuracy (run time vs error), stability (largest stable dt), speed")
+    b.add_argument("kind", choices=("accuracy", "stability", "speed"),
+                   help="accuracy: error vs run time per validation case; stability: dt x viscosity x elasticity x "
+                        "resolution grid for the paint presets; speed: ms per step")
     b.add_argument("--quick", action="store_true", help="small sizes, a few minutes on 2 cores")
     b.add_argument("--json", help="write the records to this JSON file")
     b.add_argument("--out", help="directory for plots")

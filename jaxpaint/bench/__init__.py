@@ -8,4 +8,12 @@ def run_bench(args) -> int:
         from .speed import main
 
         return main(args)
+    if args.kind == "accuracy":
+        from .accuracy import main
+
+        return main(args)
+    if args.kind == "stability":
+        from .stability import main
+
+        return main(args)
     raise SystemExit(f"unknown benchmark {args.kind!r}")

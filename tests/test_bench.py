@@ -1,0 +1,154 @@
+"""Benchmarks of issue 6: the stability grid (tiny version), the accuracy cases with analytic
+answers at one small level, and a property test that a step never returns NaN silently."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
+
+import jaxpaint as jp
+from jaxpaint.bench import accuracy, stability
+from jaxpaint.config import SimConfig
+from jaxpaint.physics.boundary import box_walls
+from jaxpaint.physics.diffusion import laplacian_lattice_scale
+from jaxpaint.scene import build_scene
+from jaxpaint.sph.neighbors import allocate, make_grid
+
+
+# ---------------------------------------------------------------- stability grid (quick version, tiny)
+def test_stability_tiny_grid_writes_documented_json(tmp_path):
+    grid = {"presets": {"viscoelastic_compare": 0.01}, "solvers": ("implicit",), "spacing_factors": (1.0,),
+            "ladder": (0, 1), "walk": False, "params": ((1.0, 1.0, "lattice"), (1.0, 1.0, "jitter")),
+            "force_elastic": False}
+    cells, summary = stability.run_grid(grid, progress=False)
+    path = tmp_path / "stab.json"
+    md = stability.write_outputs(cells, summary, str(path), str(tmp_path / "out"), quick=True)
+    data = json.loads(path.read_text())
+    assert set(data) == {"meta", "cells", "summary"}
+    assert len(data["cells"]) == 4  # 2 dt x 2 starts
+    assert sorted({c["dt"] for c in data["cells"]}) == pytest.approx([5e-4, 1e-3])
+    for c in data["cells"]:
+        assert set(stability.CELL_KEYS) <= set(c), set(stability.CELL_KEYS) - set(c)
+        assert c["status"] in stability.STATUS and c["stable"] == (c["status"] == "stable")
+        assert c["steps"] >= 2 and c["wall_s"] >= 0
+    (s,) = data["summary"]
+    assert set(stability.SUMMARY_KEYS) <= set(s)
+    assert set(s["bounds"]) == {"cfl", "viscous", "elastic", "diffusion"}
+    assert s["bounds"]["viscous"] is None  # implicit viscosity has no viscous limit
+    assert s["bounds"]["elastic"] == pytest.approx(0.4 * 0.01 / math.sqrt(1000.0 / 1000.0))
+    assert 0 < s["speed_limit"] < math.inf  # the grid arms the speed check the presets leave at inf
+    # the preset is stable at its own step from a lattice start
+    own = [c for c in data["cells"] if c["dt"] == pytest.approx(5e-4) and c["perturbation"] == "lattice"]
+    assert own[0]["stable"], own[0]
+    assert "largest stable" in md and (tmp_path / "out" / "stability.png").stat().st_size > 0
+
+
+def test_perturbations_are_seeded_and_bounded():
+    x = np.stack(np.meshgrid(np.arange(6) * 0.01, np.arange(6) * 0.01, indexing="ij"), -1).reshape(-1, 2)
+    j = stability.perturb(x, 0.01, "jitter")
+    assert np.array_equal(j, stability.perturb(x, 0.01, "jitter"))
+    assert np.max(np.abs(j - x)) <= stability.JITTER * 0.01 + 1e-15 and np.any(j != x)
+    c = stability.perturb(x, 0.01, "cluster")
+    d = np.linalg.norm(c[:, None] - c[None], axis=-1) + np.eye(len(c))
+    moved = np.any(c != x, axis=1)
+    assert 0 < moved.sum() <= round(stability.CLUSTER_FRACTION * len(x))
+    nearest = d.min(axis=1)
+    assert np.all(nearest[moved] <= stability.CLUSTER_DISTANCE * 0.01 * (1 + 1e-9)) and d.min() > 0.2 * 0.01
+    with pytest.raises(ValueError, match="unknown perturbation"):
+        stability.perturb(x, 0.01, "shaken")
+
+
+def test_cli_offers_the_three_benchmarks():
+    from jaxpaint.cli import build_parser
+
+    for kind in ("accuracy", "stability", "speed"):
+        args = build_parser().parse_args(["bench", kind, "--quick", "--json", "x.json", "--out", "d"])
+        assert args.kind == kind and args.quick and args.json == "x.json" and args.out == "d"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["bench", "accurate"])
+
+
+# ---------------------------------------------------------------- accuracy cases with analytic answers
+def test_accuracy_diffusion_at_one_small_level():
+    lv = {"spacing": (2e-3,), "courant": (1.0,), "mid_courant": ()}
+    recs = accuracy.case_diffusion(True, levels=lv, axes=(("wendland", False),))
+    by = {(r["case"], r["variant"]): r for r in recs}
+    cal = by["diffusion", "calibrated"]
+    assert cal["error"] < 0.02 and cal["extra"]["mass_drift"] < 1e-5
+    assert by["diffusion_field", "calibrated"]["error"] < 0.05
+    # the engine's uncalibrated operator spreads slower by exactly its lattice factor (MODEL.md's 0.01 h² guard)
+    kern = SimConfig(dim=2, spacing=2e-3, dt=1.0).kern
+    assert by["diffusion", "engine"]["error"] == pytest.approx(1 - 1 / laplacian_lattice_scale(kern, 2e-3), abs=2e-3)
+    for r in recs:
+        assert {"case", "spacing", "dt", "kernel", "dtype", "wall_s", "error"} <= set(r)
+
+
+def test_accuracy_washburn_at_one_small_level():
+    lv = {"spacing": (1e-3,), "dt": (1e-2,), "mid_dt": ()}
+    recs = accuracy.case_washburn(True, levels=lv, dtypes=(False,))
+    assert {r["variant"] for r in recs} == {"soft contact", "hard contact"}
+    for r in recs:
+        assert r["error"] < 0.02, r
+        assert r["extra"]["n_contact"] > 0 and r["extra"]["n_no_contact_with_l"] == 0
+
+
+def test_accuracy_analysis_helpers():
+    recs = [accuracy._record("c", "v", s, 1e-3, 1.0, "wendland", "float32", w, 0.0, e, "m", 10, 10, 1.0)
+            for s, w, e in ((4e-3, 0.1, 0.16), (2e-3, 0.4, 0.04), (1e-3, 1.6, 0.01))]
+    (o,) = accuracy.convergence_orders(recs)
+    assert o["order"] == pytest.approx(2.0, rel=1e-9)
+    (b,) = accuracy.best_within(recs)
+    assert b["within"] and b["record"]["spacing"] == 1e-3
+    assert "| c |" in accuracy.markdown(recs, [o], [b])
+    # the Martin & Moyce table is monotone and cited
+    t, z = np.array(accuracy.MARTIN_MOYCE_N2_2).T
+    assert np.all(np.diff(t) > 0) and np.all(np.diff(z) > 0) and "1952" in accuracy.MARTIN_MOYCE_CITATION
+
+
+# ---------------------------------------------------------------- property: finite or loud, never silent NaN
+N_RANDOM, DP = 6, 0.01
+L_BOX = 8 * DP
+
+
+def _fixed_specs(cfg: SimConfig, walls: np.ndarray):
+    """Neighbour specs with room for every particle, on one fixed grid: shapes (and compiled
+    code) are the same for every random scene."""
+    lower, upper = np.full(2, -3 * DP), np.full(2, L_BOX + 3 * DP)
+    grid = make_grid(lower, upper, cfg.search_radius, margin_cells=1)
+    probe = np.asarray([[L_BOX / 2, L_BOX / 2]], np.float32)
+    ff = allocate(probe, probe, cfg.search_radius, grid, exclude_self=True).grown(N_RANDOM, N_RANDOM + len(walls))
+    fb = allocate(probe, walls, cfg.search_radius, grid, exclude_self=False).grown(len(walls), len(walls))
+    return ff, fb
+
+
+WALLS = box_walls((0.0, 0.0), (L_BOX, L_BOX), DP, layers=2, open_top=False)
+
+
+@settings(max_examples=10, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(xy=st.lists(st.tuples(st.floats(0.0, L_BOX), st.floats(0.0, L_BOX)), min_size=N_RANDOM, max_size=N_RANDOM),
+       speed=st.floats(0.0, 20.0), viscosity=st.floats(0.0, 5.0), dt=st.sampled_from([2e-4, 2e-3]),
+       seed=st.integers(0, 2**16))
+def test_random_small_scene_is_finite_or_fails_loudly(xy, speed, viscosity, dt, seed):
+    x = np.asarray(xy, np.float64)
+    v = np.random.default_rng(seed).normal(0.0, 1.0, x.shape) * speed
+    cfg = SimConfig(dim=2, spacing=DP, dt=dt)
+    ff, fb = _fixed_specs(cfg, WALLS)
+    cfg = SimConfig(dim=2, spacing=DP, dt=dt, fluid_neighbors=ff, boundary_neighbors=fb)
+    params = jp.Materials.create({"w": {"viscosity": viscosity}})
+    scene = build_scene("random", cfg, params, x, np.zeros(N_RANDOM, np.int32), boundary_x=WALLS, v=v)
+    try:
+        res = jp.simulate(scene, 20, chunk=20)
+    except jp.SimulationError as e:
+        event(f"loud failure: {e.quantity}")
+        assert 0 <= e.step < 20 and e.count >= 1
+        assert math.isfinite(e.suggested_dt) and 0 < e.suggested_dt <= dt
+        return
+    event("finite")
+    f = res.state.fluid
+    for name in ("x", "v", "rho", "pressure"):
+        assert np.all(np.isfinite(np.asarray(getattr(f, name)))), name
