@@ -80,7 +80,7 @@ def _imshow_extent(extent):
 def colour_figure(srgb, extent, path, title: str | None = None, dpi: int = 120) -> Path:
     """The colour image with axes in metres (row 0 at the top = largest y)."""
     img = _np(srgb)
-    fig, ax = _subplots(figsize=(6, 6 * max(img.shape[0], 1) / max(img.shape[1], 1) + 0.8), dpi=dpi)
+    fig, ax = _subplots(figsize=(6, max(6 * max(img.shape[0], 1) / max(img.shape[1], 1) + 0.8, 1.8)), dpi=dpi)
     ext, unit = _imshow_extent(extent)
     ax.imshow(np.clip(img, 0, 1), extent=ext, origin="upper",
               aspect="auto" if img.shape[0] == 1 else "equal", interpolation="nearest")
