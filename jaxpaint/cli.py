@@ -66,7 +66,12 @@ def cmd_simulate(args) -> int:
     print(f"{scene.name}: {scene.n_fluid} fluid + {scene.n_boundary} boundary particles, dim {scene.cfg.dim}, "
           f"dt = {dt:.3g} s, {steps} steps ({steps * dt:.3g} s)", file=sys.stderr)
     try:
-        res = simulate(scene, steps, chunk=args.chunk, frames=args.frames or 0, progress=not args.quiet)
+        if getattr(args, "adaptive_dt", False):  # the run covers steps * dt seconds, dt picked per chunk
+            t_end = args.time if args.time is not None else steps * dt
+            res = simulate(scene, t_end=t_end, chunk=args.chunk, frames=args.frames or 0,
+                           progress=not args.quiet, adaptive_dt=True)
+        else:
+            res = simulate(scene, steps, chunk=args.chunk, frames=args.frames or 0, progress=not args.quiet)
     except SimulationError as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
@@ -78,7 +83,7 @@ def cmd_simulate(args) -> int:
     h = st.health
     summary = {
         "scene": scene.name, "dim": scene.cfg.dim, "n_fluid": scene.n_fluid, "n_boundary": scene.n_boundary,
-        "n_paper": int(np.asarray(st.boundary.paper).sum()), "dt": dt, "steps": steps,
+        "n_paper": int(np.asarray(st.boundary.paper).sum()), "dt": dt, "steps": res.steps,
         "simulated_time": float(st.time), "wall_time": res.wall_s, "compile_time": res.compile_s,
         "kernel": scene.cfg.kernel, "spacing": scene.cfg.spacing, "support": scene.cfg.support,
         "viscosity_solver": scene.cfg.features.viscosity,
@@ -89,6 +94,7 @@ def cmd_simulate(args) -> int:
         "diagnostics": {"max_density_error": float(h.max_density_error), "max_speed": float(h.max_speed),
                         "pci_max_iterations_used": int(h.pci_iterations), "last_pci_residual": float(h.pci_residual)},
         "conservation": {"initial": conservation(scene.state), "final": conservation(st)},
+        "adaptive_dt": _adaptive_summary(res),
         "image": image,
         "machine": {"platform": platform.platform(), "python": platform.python_version()},
         "jaxpaint_version": __version__,
@@ -96,6 +102,16 @@ def cmd_simulate(args) -> int:
     write_json(out / "summary.json", summary)
     print(f"wrote {out}/summary.json ({res.wall_s:.2f} s wall, {res.compile_s:.2f} s compile)", file=sys.stderr)
     return 0
+
+
+def _adaptive_summary(res):
+    """summary.json's ``"adaptive_dt"``: None for a fixed step, else Δt min / max / mean, the
+    bounds that limited it and the per-chunk log (:func:`jaxpaint.driver.dt_summary`)."""
+    if res.dt_log is None:
+        return None
+    from .driver import dt_summary
+
+    return dt_summary(res.dt_log)
 
 
 def _write_images(out: Path, res, args) -> dict:
@@ -160,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--full", action="store_true", help="the preset's full size instead of the small default")
     s.add_argument("--resolution", type=float, help="image pixels per metre (default 4 per particle spacing)")
     s.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk (progress and checks between)")
+    s.add_argument("--adaptive-dt", action="store_true",
+                   help="pick dt per chunk from the CFL, viscous, elastic and diffusion bounds (MODEL.md §6) for "
+                        "the same simulated time (--time, or --steps x the scene's dt); summary.json records it")
     s.add_argument("--out", default="out", help="output directory (default ./out)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)

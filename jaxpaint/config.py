@@ -14,6 +14,22 @@ from .sph.kernels import KERNEL_NAMES, Kernel, lattice_corrected, lattice_gradie
 from .sph.neighbors import NeighborSpec
 
 VISCOSITY_SOLVERS = ("explicit", "implicit", "none")
+SPEED_LIMIT_FACTOR = 10.0  # paint presets: speed_limit = this × the energy bound of :func:`free_fall_speed_limit`
+
+
+def free_fall_speed_limit(initial_speed: float, height: float, g: float = 9.81,
+                          factor: float = SPEED_LIMIT_FACTOR) -> float:
+    """A speed no particle of a gravity-driven scene reaches while the rollout is healthy (m/s).
+
+    Energy conservation caps a particle's speed at its initial speed plus the free-fall speed
+    √(2 g H) from the top of the scene (height ``height`` above the floor); viscosity and
+    boundaries only take energy away. ``factor`` leaves room for pressure splashes. A blow-up
+    (an explicit-viscosity or a too-large-Δt explosion) sends particles to hundreds or
+    thousands of m/s, so with this limit it fails loudly at once instead of when NaN appears.
+    """
+    if not (initial_speed >= 0 and height >= 0 and math.isfinite(initial_speed) and math.isfinite(height)):
+        raise ValueError(f"initial_speed and height must be finite and >= 0, got {initial_speed}, {height}")
+    return factor * (initial_speed + math.sqrt(2.0 * g * height))
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from .config import Features, SimConfig
+from .config import Features, SimConfig, free_fall_speed_limit
 from .params import PARAMS, Materials
 from .physics.boundary import plane
 from .scene import Scene, build_scene
@@ -122,6 +122,10 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: dict, bloc
     has_paper = paper_x is not None and len(paper_x) > 0
     feats = features_for(materials, 1, has_paper, viscosity, fitted)
     substeps = _diffusion_substeps(dt, 2 * dp, materials) if feats.diffusion else 1
+    if "speed_limit" not in cfg_kw:  # loud failure on a blow-up: 10 x (initial + free-fall speed from the top)
+        floor = float(np.min(np.asarray(paper_x)[:, -1])) if has_paper else float(x[:, -1].min())
+        cfg_kw["speed_limit"] = free_fall_speed_limit(float(np.max(np.linalg.norm(v, axis=1), initial=0.0)),
+                                                      max(float(x[:, -1].max()) - floor, dp))
     cfg = SimConfig(dim=dim, spacing=dp, dt=dt, features=feats, diffusion_substeps=substeps, **cfg_kw)
     params = Materials.create(materials)
     boundary, paper = None, None

@@ -68,13 +68,22 @@ def _replace(module, **changes):
                        is_leaf=lambda v: v is None)
 
 
-def step(cfg: SimConfig, params: Materials, state: State) -> State:
-    """Advance one time step Δt = ``cfg.dt`` (MODEL.md §6, steps 1–9)."""
+def step(cfg: SimConfig, params: Materials, state: State, dt=None) -> State:
+    """Advance one time step Δt = ``cfg.dt`` (MODEL.md §6, steps 1–9).
+
+    ``dt`` (a scalar, may be traced) overrides ``cfg.dt`` without recompiling: the adaptive
+    driver passes each chunk's step as data. PCISPH's δ ∝ 1/Δt² is rescaled from ``cfg.dt``.
+    """
     state = refresh_neighbors(cfg, state)
     kern = cfg.kern
     box = box_of(cfg)
-    dt = cfg.dt
     f, b = state.fluid, state.boundary
+    if dt is None:
+        dt = cfg.dt
+        pci_delta = cfg.pcisph_delta
+    else:
+        dt = jnp.asarray(dt, f.x.dtype)
+        pci_delta = cfg.pcisph_delta * (cfg.dt / dt) ** 2
     mat = f.material
     rho0 = params.rest_density[mat]
     mu = params.viscosity[mat]
@@ -108,7 +117,7 @@ def step(cfg: SimConfig, params: Materials, state: State) -> State:
         a_np = (v_visc - f.v) / dt
 
     # 5. pressure
-    pres = pcisph(kern, box, cfg.pcisph_delta, dt, ff, fb, f.x, f.v, a_np, m_eff, rho0, weight, b.x, b.volume,
+    pres = pcisph(kern, box, pci_delta, dt, ff, fb, f.x, f.v, a_np, m_eff, rho0, weight, b.x, b.volume,
                   iterations=cfg.pci_iterations, min_iterations=cfg.pci_min_iterations, tol=cfg.pci_tol,
                   fixed=cfg.pci_fixed, relaxation=cfg.pci_relaxation)
 
