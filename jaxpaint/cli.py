@@ -194,13 +194,21 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=cmd_fit)
 
     b = sub.add_parser("bench", help="benchmarks: accuracy (run time vs error), stability (largest stable dt), speed")
-    b.add_argument("kind", choices=("accuracy", "stability", "speed"),
+    b.add_argument("kind", choices=("accuracy", "stability", "speed", "report"),
                    help="accuracy: error vs run time per validation case; stability: dt x viscosity x elasticity x "
-                        "resolution grid for the paint presets; speed: ms per step")
+                        "resolution grid for the paint presets; speed: ms per step; report: write the README tables from "
+                        "their JSON")
     b.add_argument("--quick", action="store_true", help="small sizes, a few minutes on 2 cores")
     b.add_argument("--json", help="write the records to this JSON file")
     b.add_argument("--out", help="directory for plots")
     b.add_argument("--steps", type=int, default=20, help="timed steps per case")
+    b.add_argument("--accuracy", metavar="JSON", help="report: the accuracy records (bench accuracy --json)")
+    b.add_argument("--stability", metavar="JSON", help="report: the stability records (bench stability --json)")
+    b.add_argument("--speed", metavar="JSON", help="report: the speed records (bench speed --json), optional")
+    b.add_argument("--readme", metavar="FILE", help="report: rewrite the tables between the bench markers of FILE")
+    b.add_argument("--compare", action="store_true",
+                   help="speed only: the db3d block side by side with an installed peer (pysplishsplash, jax_sph) "
+                        "at matched particle and neighbour count; skipped with a message if none is installed")
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -152,3 +152,103 @@ def test_random_small_scene_is_finite_or_fails_loudly(xy, speed, viscosity, dt, 
     f = res.state.fluid
     for name in ("x", "v", "rho", "pressure"):
         assert np.all(np.isfinite(np.asarray(getattr(f, name)))), name
+
+
+# ---------------------------------------------------------------- README tables from the JSON (bench report)
+def _acc(case, wall, err, spacing=1e-3):
+    return accuracy._record(case, "v", spacing, 1e-3, 1.0, "wendland", "float32", wall, 0.0, err, "m", 10, 10, 1.0)
+
+
+def _stab_row(preset, solver, own, best, lower, tested, viscous=2e-3, vf=1.0):
+    return {"preset": preset, "dim": 2, "solver": solver, "preset_solver": own, "spacing": 5e-3,
+            "viscosity_factor": vf, "elasticity_factor": 1.0, "default_dt": 1e-3, "largest_stable_dt": best,
+            "lower_bound": lower, "smallest_unstable_dt": None, "tested_dts": tested,
+            "bounds": {"cfl": 3e-3, "viscous": viscous if solver == "explicit" else None, "elastic": None,
+                       "diffusion": None}}
+
+
+def test_report_writes_the_right_tables_between_the_markers(tmp_path):
+    from jaxpaint.bench import report
+    from jaxpaint.cli import main
+
+    acc = [_acc("c", 0.1, 0.02), _acc("c", 0.5, 0.005, 5e-4), _acc("c", 0.3, 0.009, 7e-4), _acc("d", 1.0, 0.2),
+           _acc("d", 2.0, 0.05, 5e-4)]
+    stab = {"meta": {"density_limit": 0.05}, "cells": [], "summary": [
+        _stab_row("p", "explicit", "implicit", 1e-3, False, [1e-3, 2e-3]),
+        _stab_row("p", "implicit", "implicit", 4e-3, True, [1e-3, 2e-3, 4e-3]),
+        _stab_row("p", "explicit", "implicit", None, False, [1e-3], vf=10.0),  # not the preset's own parameters
+        _stab_row("q", "explicit", "explicit", None, False, [5e-4, 1e-3]),
+        _stab_row("q", "implicit", "explicit", 2e-3, False, [1e-3, 2e-3])]}
+    (tmp_path / "a.json").write_text(json.dumps(acc))
+    (tmp_path / "s.json").write_text(json.dumps(stab))
+    readme = tmp_path / "README.md"
+    before, middle, after = "# title\n\nkept text\n", "\n## between\n", "\n## Tests\nmore kept text\n"
+    readme.write_text(before + "<!-- bench:accuracy -->\nold typed table\n<!-- /bench:accuracy -->" + middle +
+                      "<!-- bench:stability -->\n<!-- /bench:stability -->" + after)
+    argv = ["bench", "report", "--accuracy", str(tmp_path / "a.json"), "--stability", str(tmp_path / "s.json"),
+            "--readme", str(readme)]
+    assert main(argv) == 0
+    text = readme.read_text()
+    assert text.startswith(before) and text.endswith(after) and middle in text and "old typed table" not in text
+    acc_rows = [ln for ln in text.splitlines() if ln.startswith("| c |") or ln.startswith("| d |")]
+    # c: the fastest of the two runs within 1 % (0.3 s, 0.9 %), not the fastest run (2 %) nor the most accurate
+    assert acc_rows[0] == ("| c | v, d_p = 0.7 mm, Δt = 0.001 s, wendland, float32, N = 10 | 0.3 | 0.9 % |  |")
+    # d: none within 1 %: the most accurate run, said so
+    assert acc_rows[1].startswith("| d | none within 1%; most accurate: v, d_p = 0.5 mm") and "| 2 | 5 % |" in acc_rows[1]
+    stab_rows = [ln for ln in text.splitlines() if ln.startswith("| p |") or ln.startswith("| q |")]
+    assert stab_rows == ["| p | 5 | 1 | 1 | ≥ 4 (preset) | 2 | 3 | - |",
+                         "| q | 5 | 1 | < 0.5 (preset) | 2 | 2 | 3 | - |"]
+    assert main(argv) == 0 and readme.read_text() == text  # idempotent
+    # a wrong or missing marker is an error that names it, and the README is left as it was
+    readme.write_text("no markers here\n")
+    assert main(argv) == 2 and readme.read_text() == "no markers here\n"
+    with pytest.raises(ValueError, match="bench:stability"):
+        report.replace_between("<!-- /bench:stability --> <!-- bench:stability -->", "stability", "x")
+    with pytest.raises(ValueError, match="not found"):
+        report.tables_from(accuracy=str(tmp_path / "missing.json"))
+
+
+def test_report_of_the_committed_benchmark_matches_the_readme():
+    """README's generated section is exactly what `bench report` makes of docs/bench/*.json."""
+    from pathlib import Path
+
+    from jaxpaint.bench import report
+
+    root = Path(__file__).resolve().parents[1]
+    acc, stab = root / "docs/bench/accuracy.json", root / "docs/bench/stability.json"
+    if not (acc.exists() and stab.exists()):
+        pytest.skip("docs/bench JSON not committed")
+    text = (root / "README.md").read_text()
+    tables = report.tables_from(str(acc.relative_to(root)), str(stab.relative_to(root)))
+    for name, body in tables.items():
+        start, end = report.markers(name)
+        assert text[text.index(start) + len(start):text.index(end)].strip("\n") == body.strip("\n"), name
+
+
+# ---------------------------------------------------------------- bench speed --compare without a peer
+def test_speed_compare_skips_cleanly_without_a_peer(monkeypatch, capsys):
+    from jaxpaint.bench import speed
+    from jaxpaint.cli import main
+
+    monkeypatch.setattr(speed, "find_peers", lambda: [])
+    assert main(["bench", "speed", "--compare", "--quick"]) == 0
+    out = capsys.readouterr().out
+    assert "skipped" in out and "pysplishsplash" in out and "jax_sph" in out
+    assert set(speed.PEERS) == {"jax_sph", "pysplishsplash"}
+
+
+def test_find_peers_looks_up_without_importing(monkeypatch):
+    import importlib.util
+
+    from jaxpaint.bench import speed
+
+    seen = []
+
+    def fake(name):
+        seen.append(name)
+        return object() if name == "pysplishsplash" else None
+
+    monkeypatch.setattr(importlib.util, "find_spec", fake)
+    assert speed.find_peers() == ["pysplishsplash"] and seen == list(speed.PEERS)
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    assert speed.find_peers() == []

@@ -16,4 +16,8 @@ def run_bench(args) -> int:
         from .stability import main
 
         return main(args)
+    if args.kind == "report":
+        from .report import main
+
+        return main(args)
     raise SystemExit(f"unknown benchmark {args.kind!r}")

@@ -91,7 +91,113 @@ def cases(quick: bool):
         yield "pollock_pour_3d_full", lambda: make_scene("pollock_pour", dim=3, full=True)
 
 
+PEERS = ("jax_sph", "pysplishsplash")  # import names, in the order tried
+PEER_METHODS = {1: "PCISPH", 4: "DFSPH"}  # SPlisHSPlasH methods run by --compare
+
+
+def find_peers() -> list[str]:
+    """Peer SPH packages importable here (found without importing them: an extension module
+    that crashes on import must not take the CLI down)."""
+    import importlib.util
+
+    out = []
+    for name in PEERS:
+        try:
+            if importlib.util.find_spec(name) is not None:
+                out.append(name)
+        except (ImportError, ValueError):
+            pass
+    return out
+
+
+def _peer_env() -> dict:
+    """pysplishsplash bundles its own libGLdispatch; loading the system one first avoids the
+    segmentation fault its import otherwise hits on this machine (measured with 2.19.0)."""
+    import ctypes.util
+    import os
+
+    env = dict(os.environ)
+    for cand in ("/lib/x86_64-linux-gnu/libGLdispatch.so.0", "/usr/lib/x86_64-linux-gnu/libGLdispatch.so.0",
+                 ctypes.util.find_library("GLdispatch") or ""):
+        if cand and os.path.exists(cand):
+            env["LD_PRELOAD"] = (cand + " " + env.get("LD_PRELOAD", "")).strip()
+            break
+    return env
+
+
+def run_splishsplash(n: int, steps: int, dt: float, method: int, timeout: float = 900.0) -> dict:
+    """The db3d block in SPlisHSPlasH, in a subprocess (:mod:`jaxpaint.bench.peer_splishsplash`)."""
+    import os
+    import subprocess
+    import sys
+
+    script = os.path.join(os.path.dirname(__file__), "peer_splishsplash.py")
+    proc = subprocess.run([sys.executable, script, str(n), str(steps), repr(dt), str(method)], capture_output=True,
+                          text=True, timeout=timeout, env=_peer_env())
+    for line in proc.stdout.splitlines():
+        if line.startswith("JAXPAINT_PEER "):
+            return json.loads(line[len("JAXPAINT_PEER "):])
+    tail = (proc.stdout + proc.stderr)[-800:]
+    raise RuntimeError(f"SPlisHSPlasH run failed (exit {proc.returncode}): {tail}")
+
+
+def compare(args) -> int:
+    """``bench speed --compare``: the db3d block (n = 17, or 29 without --quick) in jaxpaint and
+    in every importable peer, same particle count, spacing, support radius (2 d_p, hence the
+    same neighbour count) and time step; prints the per-step ratio from one run each."""
+    peers = find_peers()
+    if not peers:
+        print("bench speed --compare: skipped, no peer SPH package is installed (tried: "
+              f"{', '.join(PEERS)}). Install one in a separate environment, e.g. `pip install pysplishsplash`, "
+              "to run the side-by-side comparison; jaxpaint never depends on it.")
+        return 0
+    n = 17 if args.quick else 29
+    steps = args.steps
+    scene = make_scene("db3d", dim=3, n=n)
+    rec = time_case(f"db3d_n{n}", scene, steps)
+    rec["machine"] = {"machine": platform.platform(), "processor": platform.processor(), "jax": jax.__version__}
+    rows = [{"code": "jaxpaint (PCISPH, XLA CPU, float32)", **rec}]
+    status = 0
+    for peer in peers:
+        if peer == "pysplishsplash":
+            for method in PEER_METHODS:
+                try:
+                    r = run_splishsplash(n, steps, rec["dt"], method)
+                except (RuntimeError, OSError) as e:
+                    print(f"error: {e}")
+                    status = 1
+                    continue
+                if r["n_particles"] != rec["n_particles"]:
+                    print(f"error: SPlisHSPlasH sampled {r['n_particles']} particles, jaxpaint {rec['n_particles']}")
+                    status = 1
+                rows.append({"code": f"{r['peer']} {r['method']}", **r})
+        else:
+            print(f"bench speed --compare: {peer} is importable but jaxpaint has no runner for it yet; skipped")
+    print(f"db3d block, n = {n}: {rec['n_particles']} fluid particles, d_p = {scene.cfg.spacing * 1e3:.3g} mm, "
+          f"h = {scene.cfg.support * 1e3:.3g} mm, dt = {rec['dt'] * 1e3:.3g} ms, {steps} timed steps each")
+    print(f"{'code':<44}{'N':>7}{'nbrs':>7}{'h (mm)':>8}{'ms/step':>10}{'ratio':>8}")
+    base = rec["ms_per_step"]
+    for r in rows:
+        h = r.get("support_radius", scene.cfg.support) or scene.cfg.support
+        nb = r.get("mean_neighbors", r.get("mean_neighbors_fluid"))
+        r["ratio_to_jaxpaint"] = r["ms_per_step"] / base
+        print(f"{r['code']:<44}{r['n_particles']:>7}{_fmt_nb(nb):>7}{h * 1e3:>8.3g}{r['ms_per_step']:>10.1f}"
+              f"{r['ratio_to_jaxpaint']:>8.2f}")
+    for r in rows[1:]:
+        print(f"jaxpaint / {r['code']}: {base / r['ms_per_step']:.2f}x the peer's time per step")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=2)
+    return status
+
+
+def _fmt_nb(v) -> str:
+    return "-" if v is None else f"{v:.1f}"
+
+
 def main(args) -> int:
+    if getattr(args, "compare", False):
+        return compare(args)
     records = []
     print(f"{'case':<34}{'dim':>4}{'N':>8}{'nbrs':>6}{'dt ms':>8}{'ms/step':>10}{'Mpart-st/s':>11}"
           f"{'wall/sim':>10}{'rebuild ms':>11}{'compile s':>10}{'max rho err':>12}")
