@@ -142,7 +142,13 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     res = run_fit(problem, start, int(ft.get("iterations", 30)), lr=float(ft.get("lr", 0.1)),
                   clip=float(ft.get("clip", 1.0)), out_dir=out_dir, resume=resume, starts=int(ft.get("starts", 1)),
                   progress=progress)
-    wall = time.perf_counter() - t0
+    return write_results(problem, res, start, target, out_dir, time.perf_counter() - t0)
+
+
+def write_results(problem, res, start: dict, target, out_dir: Path, wall: float) -> dict:
+    """``out_dir/params.json``, ``compare.png`` and ``loss.png`` of a finished fit ``res``."""
+    from ..io import write_json
+
     keys = problem.space.keys
     out = {k: {"value": res.values[k], "std": res.std[k], "start": start[k]} for k in keys}
     out["loss"] = res.loss
@@ -150,10 +156,9 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     out["correlation"] = {"params": list(keys), "matrix": np.asarray(res.correlation).tolist()}
     out["wall_time_s"] = wall
     out["target"] = {"source": str(target.source), "kind": target.kind, "extent_m": list(target.extent)}
-    from ..io import write_json
-
-    write_json(out_dir / "params.json", out)
-    _figures(problem, res, out_dir)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    write_json(Path(out_dir) / "params.json", out)
+    _figures(problem, res, Path(out_dir))
     return out
 
 
