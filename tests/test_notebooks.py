@@ -84,7 +84,7 @@ nbformat.write(nb, dst)
 
 
 @pytest.fixture(scope="module")
-def executed(kernel_env, tmp_path_factory):
+def executed(kernel_env, tmp_path_factory, request):
     """Start every notebook at once, ``WORKERS`` at a time (default 2: compilation is mostly
     single-threaded, so two kernels keep two cores busy); each test waits for its own."""
     out = tmp_path_factory.mktemp("executed")
@@ -97,7 +97,11 @@ def executed(kernel_env, tmp_path_factory):
         return proc, dst, err
 
     pool = ThreadPoolExecutor(max_workers=max(1, workers))
-    futures = {p.name: pool.submit(run, p) for p in sorted(NOTEBOOKS.glob("*.ipynb"))}
+    # only the notebooks this session's selected tests ask for (``-k 02`` runs one)
+    wanted = {item.callspec.params["name"] for item in request.session.items
+              if getattr(item, "originalname", "") == "test_notebook_runs"}
+    futures = {name: pool.submit(run, NOTEBOOKS / name) for name in ALL
+               if name in wanted and (NOTEBOOKS / name).is_file()}
     yield futures
     pool.shutdown(wait=True, cancel_futures=True)
 
