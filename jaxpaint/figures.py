@@ -71,9 +71,10 @@ def _unit(span: float) -> tuple[str, float]:
     return ("mm", 1e3) if span < 0.5 else ("m", 1.0)
 
 
-def _imshow_extent(extent):
+def _imshow_extent(extent, rows: int = 2):
     x0, x1, y0, y1 = (float(e) for e in extent)
-    name, k = _unit(max(x1 - x0, y1 - y0 if y1 > y0 else 0.0))
+    # a 2D scene's single row spans a unit depth in y: choose the unit from x alone
+    name, k = _unit(max(x1 - x0, y1 - y0 if (y1 > y0 and rows > 1) else 0.0))
     return [k * x0, k * x1, k * y0, k * y1], name
 
 
@@ -81,11 +82,13 @@ def colour_figure(srgb, extent, path, title: str | None = None, dpi: int = 120) 
     """The colour image with axes in metres (row 0 at the top = largest y)."""
     img = _np(srgb)
     fig, ax = _subplots(figsize=(6, max(6 * max(img.shape[0], 1) / max(img.shape[1], 1) + 0.8, 1.8)), dpi=dpi)
-    ext, unit = _imshow_extent(extent)
+    ext, unit = _imshow_extent(extent, img.shape[0])
     ax.imshow(np.clip(img, 0, 1), extent=ext, origin="upper",
               aspect="auto" if img.shape[0] == 1 else "equal", interpolation="nearest")
     ax.set_xlabel(f"x ({unit})")
     ax.set_ylabel(f"y ({unit})" if img.shape[0] > 1 else "")
+    if img.shape[0] == 1:
+        ax.set_yticks([])
     if title:
         ax.set_title(title)
     fig.tight_layout()
@@ -104,7 +107,7 @@ def density_figure(density, extent, path, names: Sequence[str] | None = None, cm
     if p == 0:
         raise ValueError("the density image has no pigments")
     fig, axes = _subplots(1, p, figsize=(4.2 * p, 3.8), dpi=dpi, squeeze=False)
-    (x0, x1, y0, y1), unit = _imshow_extent(extent)
+    (x0, x1, y0, y1), unit = _imshow_extent(extent, d.shape[0])
     for k, ax in enumerate(axes[0]):
         if d.shape[0] == 1:
             xs = x0 + (np.arange(d.shape[1]) + 0.5) * (x1 - x0) / d.shape[1]
