@@ -139,14 +139,27 @@ def _write_images(out: Path, res, args) -> dict:
 def cmd_fit(args) -> int:
     from .inverse.fitdir import run_fit_dir
 
+    dirs = args.fit_dir
+    if len(dirs) > 1 and args.out:
+        print("error: --out takes one FIT_DIR; with several, each writes its own FIT_DIR/results", file=sys.stderr)
+        return 2
+    if args.shard and args.resume:
+        print("error: --resume continues one fit; a sharded batch fit starts afresh", file=sys.stderr)
+        return 2
     try:
-        out = run_fit_dir(args.fit_dir, out=args.out, resume=args.resume, progress=not args.quiet)
+        if args.shard:
+            from .batch import run_batch_fit_dirs
+
+            outs = run_batch_fit_dirs(dirs, progress=not args.quiet)
+        else:
+            outs = [run_fit_dir(d, out=args.out, resume=args.resume, progress=not args.quiet) for d in dirs]
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    vals = ", ".join(f"{k} = {v['value']:.4g} ± {v['std']:.2g}" for k, v in out.items() if isinstance(v, dict)
-                     and "value" in v)
-    print(f"fitted {vals}; loss {out['loss']:.4g} in {out['wall_time_s']:.1f} s", file=sys.stderr)
+    for d, out in zip(dirs, outs):
+        vals = ", ".join(f"{k} = {v['value']:.4g} ± {v['std']:.2g}" for k, v in out.items()
+                         if isinstance(v, dict) and "value" in v)
+        print(f"{d}: fitted {vals}; loss {out['loss']:.4g} in {out['wall_time_s']:.1f} s", file=sys.stderr)
     return 0
 
 
@@ -186,11 +199,14 @@ def build_parser() -> argparse.ArgumentParser:
     f = sub.add_parser("fit", help="fit paint parameters to a target image (FIT_DIR/fit.toml)",
                        description="Read FIT_DIR/fit.toml, fit by gradients through the simulation, and write "
                                    "params.json, history.jsonl, compare.png and loss.png to FIT_DIR/results "
-                                   "(or --out).")
-    f.add_argument("fit_dir", help="directory holding fit.toml and the target")
+                                   "(or --out). Several FIT_DIRs are fitted one after another, or with --shard all "
+                                   "at once, sharded over the local devices (they must share one scene and grid).")
+    f.add_argument("fit_dir", nargs="+", help="directory holding fit.toml and the target (one or more)")
     f.add_argument("--out", help="results directory (default FIT_DIR/results)")
     f.add_argument("--resume", action="store_true", help="continue from results/checkpoint.npz without repeating work")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.add_argument("--shard", action="store_true",
+                   help="fit all FIT_DIRs as one batch, sharded over jax.devices() (jaxpaint.batch)")
     f.set_defaults(func=cmd_fit)
 
     b = sub.add_parser("bench", help="benchmarks: accuracy (run time vs error), stability (largest stable dt), speed")

@@ -1,0 +1,223 @@
+"""Batches over parameter sets and targets, sharded over devices (jaxpaint.batch, issue 7).
+
+The sharded cases run in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``
+(the flag must be set before JAX starts, so it cannot apply to this pytest process).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+import jaxpaint as jp
+from jaxpaint.batch import batch_images, params_grid, stack_params
+
+FITTED = ["binder.diffusivity_weight", "solvent.capillary_radius"]
+
+SHARDED_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    import jaxpaint as jp
+    from jaxpaint.batch import batch_fit, batch_images, local_mesh, params_grid
+    from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable, run_fit
+
+    out = {"devices": len(jax.devices())}
+    mesh = local_mesh()
+    from jaxpaint.scene import reallocate
+    scene = differentiable(jp.make_scene("watercolor_drop", dim=2, fitted=%(fitted)r), pci_iterations=2)
+    # capacities that hold for the whole run, so the lone run_fit (which does not grow them) is valid
+    scene = reallocate(scene, scene.state, jp.simulate(scene, 20, chunk=20).state)
+    x = np.asarray(scene.state.fluid.x)
+    extent = (float(x[:, 0].min()) - 4e-3, float(x[:, 0].max()) + 4e-3, -0.5, 0.5)
+    # a 3-element sweep on 4 devices: exercises the padding of a batch to the device count
+    P, _ = params_grid(scene.params, {"binder.diffusivity_weight": [1e-7, 1e-6, 1e-5]})
+    serial = np.asarray(batch_images(scene, P, 20, extent, (1, 24)))
+    shard = np.asarray(batch_images(scene, P, 20, extent, (1, 24), mesh=mesh))
+    out["images_serial"] = serial.tolist()
+    out["images_sharded"] = shard.tolist()
+
+    truth, _ = params_grid(scene.params, {"binder.diffusivity_weight": [3e-7, 3e-6], "solvent.capillary_radius": [2e-6]})
+    targets = np.asarray(batch_images(scene, truth, 20, extent, (1, 24))).sum(axis=-1)
+    space = ParamSpace.create(%(fitted)r, bounds={"binder.diffusivity_weight": (1e-9, 1e-4),
+                                                  "solvent.capillary_radius": (1e-8, 1e-4)})
+    problem = FitProblem(scene=scene, space=space, steps=20, target=targets[0], extent=extent)
+    init = {"binder.diffusivity_weight": 1e-6, "solvent.capillary_radius": 5e-6}
+    kw = dict(lr=0.2, uncertainty=False)
+    a = batch_fit(problem, targets, init, 3, mesh=mesh, **kw)
+    b = batch_fit(problem, targets, init, 3, mesh=None, **kw)
+    alone = [run_fit(FitProblem(scene=scene, space=space, steps=20, target=targets[0], extent=extent), init, 3,
+                     lr=0.2, uncertainty=False)]
+    out["fit_sharded"] = {"values": a.values, "loss": a.loss, "hist": [[h["loss"] for h in e] for e in a.history]}
+    out["fit_serial"] = {"values": b.values, "loss": b.loss, "hist": [[h["loss"] for h in e] for e in b.history]}
+    out["fit_alone"] = {"values": [r.values for r in alone], "loss": [r.loss for r in alone],
+                        "hist": [[h["loss"] for h in r.history] for r in alone]}
+    print("RESULT" + json.dumps(out))
+""") % {"fitted": FITTED}
+
+
+@pytest.fixture(scope="module")
+def sharded_run():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True, env=env,
+                          timeout=1500)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")][-1]
+    return json.loads(line[len("RESULT"):])
+
+
+def test_shard_runs_on_four_forced_cpu_devices(sharded_run):
+    assert sharded_run["devices"] == 4
+
+
+def test_shard_batch_images_match_serial_batch(sharded_run):
+    serial = np.asarray(sharded_run["images_serial"])
+    shard = np.asarray(sharded_run["images_sharded"])
+    assert serial.shape == shard.shape == (3, 1, 24, 1)
+    assert serial.sum() > 0
+    np.testing.assert_allclose(shard, serial, rtol=1e-5, atol=1e-6 * serial.max())
+    # the three diffusivities give three different images (the sweep is not one image repeated)
+    assert np.abs(serial[0] - serial[2]).max() > 1e-3 * serial.max()
+
+
+def test_shard_batch_fit_matches_serial_batch_and_lone_fits(sharded_run):
+    a, b, alone = sharded_run["fit_sharded"], sharded_run["fit_serial"], sharded_run["fit_alone"]
+    for i in range(2):
+        np.testing.assert_allclose(a["hist"][i], b["hist"][i], rtol=1e-5)
+        for k in FITTED:
+            np.testing.assert_allclose(a["values"][i][k], b["values"][i][k], rtol=1e-5)
+        # each element fits its own target: the loss went down from the common start
+        assert a["hist"][i][-1] < a["hist"][i][0]
+    # an element follows the path of run_fit on its target alone
+    np.testing.assert_allclose(a["hist"][0], alone["hist"][0], rtol=1e-4)
+    for k in FITTED:
+        np.testing.assert_allclose(a["values"][0][k], alone["values"][0][k], rtol=1e-4)
+    # each element is compared with its own target: same start, different losses
+    assert a["hist"][0][0] != pytest.approx(a["hist"][1][0], rel=1e-3)
+
+
+# ---- in-process (one device): building batches and their errors ------------------------------
+
+@pytest.fixture(scope="module")
+def scene():
+    return jp.make_scene("watercolor_drop", dim=2, fitted=FITTED)
+
+
+def test_params_grid_is_the_cartesian_product_last_key_fastest(scene):
+    P, shape = params_grid(scene.params, {"binder.diffusivity_weight": [1e-7, 2e-7, 3e-7],
+                                          "solvent.capillary_radius": [1e-6, 2e-6]})
+    assert shape == (3, 2)
+    ib, isv = scene.params.index("binder"), scene.params.index("solvent")
+    np.testing.assert_allclose(np.asarray(P.diffusivity_weight)[:, ib], [1e-7, 1e-7, 2e-7, 2e-7, 3e-7, 3e-7],
+                               rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(P.capillary_radius)[:, isv], [1e-6, 2e-6] * 3, rtol=1e-6)
+    # untouched parameters are the base's in every element
+    np.testing.assert_allclose(np.asarray(P.viscosity), np.tile(np.asarray(scene.params.viscosity), (6, 1)))
+
+
+def test_batch_element_equals_a_single_run_and_grows_an_overflowing_capacity(scene):
+    from jaxpaint.render import density_image
+    from jaxpaint.scene import reallocate
+
+    # the preset's boundary capacity overflows within 10 steps of this drop: the batch must grow it
+    raw, _ = jp.rollout(scene.cfg, scene.params, scene.state, 10)
+    assert bool(raw.boundary_nbrs.overflow)
+    P, _ = params_grid(scene.params, {"binder.diffusivity_weight": [1e-7, 1e-5]})
+    x = np.asarray(scene.state.fluid.x)
+    extent = (float(x[:, 0].min()) - 4e-3, float(x[:, 0].max()) + 4e-3, -0.5, 0.5)
+    images = np.asarray(batch_images(scene, P, 10, extent, (1, 16)))
+
+    roomy = reallocate(scene, scene.state, jp.simulate(scene, 10, chunk=10).state)
+    single = scene.params.set("binder.diffusivity_weight", 1e-5)
+    final, _ = jp.rollout(roomy.cfg, single, roomy.state, 10)
+    assert not bool(final.boundary_nbrs.overflow)
+    ref = np.asarray(density_image(final, extent, (1, 16), 2.0 * scene.cfg.spacing))
+    np.testing.assert_allclose(images[1], ref, rtol=1e-5, atol=1e-6 * ref.max())
+
+
+def test_bad_batches_are_clear_errors(scene):
+    with pytest.raises(ValueError, match="nowhere"):
+        params_grid(scene.params, {"nowhere.viscosity": [1.0]})
+    with pytest.raises(ValueError, match="no values"):
+        params_grid(scene.params, {"binder.viscosity": []})
+    with pytest.raises(ValueError, match="at least one"):
+        stack_params([])
+    with pytest.raises(ValueError, match="not a stacked batch"):
+        batch_images(scene, scene.params, 1, (0, 1, 0, 1), (2, 2))
+    from jaxpaint.batch import batch_fit
+    from jaxpaint.inverse.fit import FitProblem, ParamSpace
+
+    problem = FitProblem(scene=scene, space=ParamSpace.create(FITTED, around={k: 1e-6 for k in FITTED}), steps=1,
+                         target=np.zeros((1, 8)), extent=(0.0, 1.0, -0.5, 0.5))
+    with pytest.raises(ValueError, match=r"targets must be \[B, 1, 8\]"):
+        batch_fit(problem, np.zeros((2, 3, 8)), {k: 1e-6 for k in FITTED}, 1)
+    with pytest.raises(ValueError, match="NaN"):
+        batch_fit(problem, np.full((2, 1, 8), np.nan), {k: 1e-6 for k in FITTED}, 1)
+    with pytest.raises(ValueError, match="3 start values for 2 targets"):
+        batch_fit(problem, np.zeros((2, 1, 8)), [{k: 1e-6 for k in FITTED}] * 3, 1)
+    assert jax.devices()  # the in-process cases ran on the default device set
+
+
+# ---- jaxpaint fit DIR1 DIR2 --shard ------------------------------------------------------------
+
+BATCH_TOML = """
+[scene]
+preset = "watercolor_stroke"
+dim = 2
+steps = 8
+[target]
+image = "target.png"
+kind = "photo"
+crop = "none"
+pixels = 24
+[fit]
+params = ["solvent.capillary_radius"]
+iterations = 2
+[fit.init]
+"solvent.capillary_radius" = {start}
+[fit.bounds]
+"solvent.capillary_radius" = [1e-8, 1e-4]
+"""
+
+
+def _case(root, name, band, start="1e-6", toml=BATCH_TOML):
+    from PIL import Image
+
+    d = root / name
+    d.mkdir()
+    img = np.full((40, 80, 3), 240, np.uint8)
+    img[12:28, band[0]:band[1]] = 30
+    Image.fromarray(img).save(d / "target.png", dpi=(400, 400))
+    (d / "fit.toml").write_text(toml.format(start=start))
+    return d
+
+
+def test_fit_cli_shard_fits_each_directory_and_names_incompatible_ones(tmp_path, capsys):
+    import json
+
+    from jaxpaint.cli import main
+
+    a = _case(tmp_path, "a", (10, 70))
+    b = _case(tmp_path, "b", (25, 55), start="3e-6")
+    assert main(["fit", str(a), str(b), "--shard", "--quiet"]) == 0
+    pa = json.loads((a / "results" / "params.json").read_text())
+    pb = json.loads((b / "results" / "params.json").read_text())
+    assert pa["batch"]["size"] == pb["batch"]["size"] == 2
+    assert pa["solvent.capillary_radius"]["start"] == 1e-6 and pb["solvent.capillary_radius"]["start"] == 3e-6
+    for d in (a, b):
+        hist = [json.loads(x) for x in (d / "results" / "history.jsonl").read_text().splitlines()]
+        assert [h["iteration"] for h in hist] == [0, 1] and all(np.isfinite(h["loss"]) for h in hist)
+        assert (d / "results" / "compare.png").stat().st_size > 0
+    # different targets, different losses
+    assert pa["loss"] != pytest.approx(pb["loss"], rel=1e-3)
+
+    c = _case(tmp_path, "c", (10, 70), toml=BATCH_TOML.replace("steps = 8", "steps = 9"))
+    assert main(["fit", str(a), str(c), "--shard", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "steps" in err and str(c) in err
+    assert main(["fit", str(a), str(b), "--out", str(tmp_path / "o")]) == 2
+    assert "--out takes one FIT_DIR" in capsys.readouterr().err
