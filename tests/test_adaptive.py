@@ -136,18 +136,37 @@ def test_adaptive_argument_errors(big_dt_scene):
 
 
 def test_presets_have_a_finite_energy_speed_limit():
+    armed = 0
     for name in ("watercolor_drop", "watercolor_stroke", "pollock_pour", "flower", "logo_drop",
                  "viscoelastic_compare"):
         sc = jp.make_scene(name, dim=2)
+        lim = sc.cfg.speed_limit
+        if sc.cfg.features.absorption:  # not yet: see test_nearly_absorbed_particles_stay_on_the_paper
+            assert lim == math.inf, name
+            continue
+        armed += 1
         x = np.asarray(sc.state.fluid.x)
         v0 = float(np.max(np.linalg.norm(np.asarray(sc.state.fluid.v), axis=1)))
         floor = float(np.asarray(sc.state.boundary.x)[np.asarray(sc.state.boundary.paper), -1].min())
-        lim = sc.cfg.speed_limit
         assert math.isfinite(lim), name
         assert lim == pytest.approx(free_fall_speed_limit(v0, x[:, -1].max() - floor)), name
         assert lim >= 10 * math.sqrt(2 * 9.81 * sc.cfg.spacing)
+    assert armed == 2  # pollock_pour, viscoelastic_compare
     with pytest.raises(ValueError):
         free_fall_speed_limit(-1.0, 1.0)
+
+
+@pytest.mark.xfail(strict=True, reason="known bug: a particle whose absorbed fraction nears 1 gets no PCISPH "
+                   "pressure (its density error is weighted by 1 - a) and falls through the paper in free fall; "
+                   "until it is fixed the absorbing presets cannot arm the speed limit")
+def test_nearly_absorbed_particles_stay_on_the_paper():
+    sc = jp.make_scene("watercolor_drop", dim=2)
+    sc = sc.with_params(sc.params.set("solvent.capillary_radius", 1e-6))  # fast soaking, as test_presets
+    res = simulate(sc, 250, chunk=250)
+    x = np.asarray(res.state.fluid.x)
+    paper_bottom = float(np.asarray(sc.state.boundary.x)[np.asarray(sc.state.boundary.paper), -1].min())
+    assert x[:, -1].min() > paper_bottom - sc.cfg.spacing  # measured: 0.22 m below the paper after 250 steps
+    assert float(res.state.health.max_speed) < free_fall_speed_limit(0.0, 0.02)
 
 
 def test_cli_adaptive_dt_writes_the_record(tmp_path):

@@ -52,7 +52,7 @@ def scene(n: int, dt: float, method: int, model: str) -> dict:
             "timeStepSize": dt, "cflMethod": 0, "boundaryHandlingMethod": 0, "numberOfStepsPerRenderUpdate": 1,
             "enableZSort": True,
             "PCISPH": {"minIterations": 3, "maxIterations": 10, "maxError": 1.0},
-            "DFSPH": {"minIterations": 2, "maxIterations": 100, "maxError": 0.01, "maxIterationsV": 100,
+            "DFSPH": {"minIterations": 2, "maxIterations": 100, "maxError": 1.0, "maxIterationsV": 100,
                       "maxErrorV": 0.1, "enableDivergenceSolver": True},
         },
         "Materials": [{"id": "Fluid", "density0": 1000, "viscosityMethod": 1,

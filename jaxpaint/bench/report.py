@@ -98,7 +98,7 @@ def stability_table(data: dict, source: str = "") -> str:
               f"run below {meta.get('density_limit', 0.05):.0%}; '≥': stable at the top of the walk, '<': unstable at "
               "every step tried. Bounds of MODEL.md §6 (CFL at the largest speed of the stable runs; implicit viscosity "
               "has none).",
-              _footer(meta.get("device", ""), source, meta, "")]
+              "", _footer(meta.get("device", ""), source, meta, "")]
     return "\n".join(lines)
 
 
