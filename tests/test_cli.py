@@ -54,10 +54,23 @@ def test_simulate_rejects_bad_input_with_a_named_error(argv, message, capsys, tm
     assert message in capsys.readouterr().err
 
 
-def test_readme_python_example_runs_when_pasted():
+def test_readme_python_example_runs_when_pasted(tmp_path):
+    import subprocess
+    import sys
+
     text = (ROOT / "README.md").read_text()
     block = re.search(r"```python\n(.*?)```", text, re.S)
     assert block, "README has no python example"
-    namespace: dict = {}
-    exec(compile(block.group(1), "README.md", "exec"), namespace)
-    assert "result" in namespace and namespace["result"].state.fluid.x.shape[1] == 2
+    code = block.group(1)
+    assert len(code.strip().splitlines()) <= 12, "the README example should stay about ten lines"
+    # pasted into a fresh interpreter, in an empty directory
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    png = tmp_path / "drop.png"
+    from PIL import Image
+
+    with Image.open(png) as im:
+        arr = np.asarray(im.convert("RGB"), dtype=float)
+    assert arr.shape[0] > 32 and arr.std() > 1.0  # a picture with paint in it, not blank paper
+    shape, sens = proc.stdout.strip().split(")", 1)
+    assert float(sens) > 0  # a larger capillary radius absorbs more (Eq. 9: l² = r_c γ cos θ t / 2μ)
