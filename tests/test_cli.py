@@ -73,4 +73,4 @@ def test_readme_python_example_runs_when_pasted(tmp_path):
         arr = np.asarray(im.convert("RGB"), dtype=float)
     assert arr.shape[0] > 32 and arr.std() > 1.0  # a picture with paint in it, not blank paper
     shape, sens = proc.stdout.strip().split(")", 1)
-    assert float(sens) > 0  # a larger capillary radius absorbs more (Eq. 9: l² = r_c γ cos θ t / 2μ)
+    assert float(sens) > 0  # a larger capillary radius absorbs more (Eqs. 9-10: K grows with r_c)
