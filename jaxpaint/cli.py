@@ -25,6 +25,7 @@ def _parse_set(items: list[str]) -> dict[str, float]:
 
 
 def cmd_simulate(args) -> int:
+    """`jaxpaint simulate`: run a preset and write DIR/ (summary.json, states, images); returns the exit code (0 ok, 2 bad input, 3 unstable)."""
     import numpy as np
 
     from .driver import SimulationError, simulate
@@ -137,6 +138,7 @@ def _write_images(out: Path, res, args) -> dict:
 
 
 def cmd_fit(args) -> int:
+    """`jaxpaint fit FIT_DIR...`: fit each directory (or all at once with --shard); returns the exit code (0 ok, 2 bad input)."""
     from .inverse.fitdir import run_fit_dir
 
     dirs = args.fit_dir
@@ -164,12 +166,14 @@ def cmd_fit(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    """`jaxpaint bench KIND`: run a benchmark (see jaxpaint.bench); returns its exit code."""
     from .bench import run_bench
 
     return run_bench(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of the `jaxpaint` command (every subcommand with its help)."""
     p = argparse.ArgumentParser(prog="jaxpaint", description="Differentiable SPH paint simulator (JAX).")
     p.add_argument("--version", action="version", version=f"jaxpaint {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
@@ -230,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Entry point of the `jaxpaint` command; ``argv`` defaults to ``sys.argv[1:]``. Returns the exit code."""
     args = build_parser().parse_args(argv)
     return args.func(args)
 

@@ -145,6 +145,7 @@ class Pigments(eqx.Module):
 
     @property
     def n(self) -> int:
+        """Number of pigments P."""
         return self.absorption.shape[0]
 
     def __add__(self, other: "Pigments") -> "Pigments":
@@ -152,6 +153,7 @@ class Pigments(eqx.Module):
                         jnp.concatenate([self.scattering, other.scattering]), self.names + other.names)
 
     def select(self, names: Sequence[str]) -> "Pigments":
+        """The named pigments, in the order given (a sub-library, same bands)."""
         idx = [self.names.index(n) for n in names]
         return Pigments(self.absorption[jnp.asarray(idx)], self.scattering[jnp.asarray(idx)], tuple(names))
 

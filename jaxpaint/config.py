@@ -126,6 +126,7 @@ class SimConfig:
 
     @property
     def search_radius(self) -> float:
+        """Neighbour search radius (m): the support radius h plus the Verlet skin."""
         return self.support + self.skin
 
     @property
@@ -142,6 +143,7 @@ class SimConfig:
         return 1.0 / (beta * denom)
 
     def with_dt(self, dt: float) -> "SimConfig":
+        """This configuration with time step ``dt`` (s)."""
         return replace(self, dt=float(dt))
 
     def stable_dt_bounds(self, max_viscosity: float, max_elasticity: float, rest_density: float,

@@ -71,6 +71,7 @@ def write_json(path: str | os.PathLike, data: dict) -> None:
 
 
 def write_npz(path: str | os.PathLike, **arrays) -> None:
+    """Write arrays to ``path`` (.npz) atomically: to a temporary file, then renamed."""
     path = Path(path)
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez_compressed(tmp, **arrays)

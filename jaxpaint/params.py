@@ -21,6 +21,7 @@ from jaxtyping import Array, Float
 
 @dataclass(frozen=True)
 class ParamInfo:
+    """A physical parameter's unit, default, valid range and meaning (MODEL.md §8)."""
     unit: str
     default: float
     lower: float  # inclusive lower bound of valid values
@@ -95,6 +96,7 @@ class Materials(eqx.Module):
 
     @property
     def n(self) -> int:
+        """Number of materials."""
         return len(self.names)
 
     def index(self, material: str) -> int:

@@ -30,16 +30,20 @@ class Scene:
 
     @property
     def n_fluid(self) -> int:
+        """Number of fluid particles N."""
         return self.state.fluid.n
 
     @property
     def n_boundary(self) -> int:
+        """Number of boundary (wall and paper) particles M."""
         return self.state.boundary.n
 
     def with_params(self, params: Materials) -> "Scene":
+        """This scene with other material parameters (same materials)."""
         return replace(self, params=params)
 
     def with_state(self, state: State) -> "Scene":
+        """This scene starting from another state."""
         return replace(self, state=state)
 
 

@@ -27,6 +27,7 @@ DAM_A = 0.05715  # Martin & Moyce (1952) column width a, m
 
 
 def preset(name: str):
+    """Decorator registering a scene builder under ``name`` in :data:`PRESETS`."""
     def deco(fn):
         PRESETS[name] = fn
         return fn
@@ -34,6 +35,7 @@ def preset(name: str):
 
 
 def get_preset(name: str) -> Callable[..., Scene]:
+    """The builder registered as ``name``; an unknown name is an error listing the known ones."""
     if name not in PRESETS:
         raise ValueError(f"unknown scene {name!r}; presets: {', '.join(sorted(PRESETS))}")
     return PRESETS[name]

@@ -33,10 +33,12 @@ class Fluid(eqx.Module):
 
     @property
     def n(self) -> int:
+        """Number of fluid particles N."""
         return self.x.shape[0]
 
     @property
     def effective_mass(self) -> Float[Array, " n"]:
+        """Mass still liquid, m_i (1 − a_i) (kg): what SPH sums use after absorption."""
         return self.mass * (1.0 - self.absorbed)
 
 
@@ -59,6 +61,7 @@ class Boundary(eqx.Module):
 
     @property
     def n(self) -> int:
+        """Number of boundary particles M."""
         return self.x.shape[0]
 
 
@@ -81,6 +84,7 @@ class Health(eqx.Module):
 
     @classmethod
     def fresh(cls, dtype) -> "Health":
+        """Diagnostics with no failure recorded (bad_step = −1) and zero maxima."""
         z = jnp.zeros((), dtype)
         i = jnp.zeros((), jnp.int32)
         return cls(bad_step=i - 1, bad_code=i, bad_count=i, max_density_error=z, max_speed=z,

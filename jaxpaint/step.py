@@ -27,6 +27,7 @@ FAILURES = {1: "non-finite position or velocity (NaN/Inf)", 2: "density error pa
 
 
 def box_of(cfg: SimConfig) -> Box:
+    """The periodic box (lengths in m, 0 on non-periodic axes) of ``cfg``'s neighbour grid."""
     return Box(length=tuple(float(v) for v in cfg.periodic_length))
 
 

@@ -21,6 +21,8 @@ from .density import density_at
 
 
 class PressureResult(eqx.Module):
+    """PCISPH outcome: pressure (Pa) and pressure acceleration (m/s²) per particle, the final
+    density-error residual (relative) and the iterations used."""
     pressure: Float[Array, " n"]
     accel: Float[Array, "n dim"]
     residual: Float[Array, ""]

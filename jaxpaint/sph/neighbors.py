@@ -79,10 +79,12 @@ class Grid:
 
     @property
     def dim(self) -> int:
+        """Spatial dimension."""
         return len(self.shape)
 
     @property
     def n_cells(self) -> int:
+        """Number of cells."""
         return int(np.prod(self.shape))
 
     @property
@@ -92,6 +94,7 @@ class Grid:
 
     @property
     def row_axis(self) -> int:
+        """The axis along which search rows run: the first non-periodic axis."""
         return self.periodic.index(False)
 
     @property
@@ -101,6 +104,7 @@ class Grid:
 
     @property
     def strides(self) -> np.ndarray:
+        """Linear-index stride of each axis."""
         return _strides(self.shape, self.order)
 
     # -- the search grid: cells split into search_subdivision sub-cells along the row axis ----
@@ -116,20 +120,24 @@ class Grid:
 
     @property
     def search_shape(self) -> tuple[int, ...]:
+        """Cells per axis after sub-dividing the row axis."""
         s = self.search_subdivision
         return tuple(n * s if d == self.row_axis else n for d, n in enumerate(self.shape))
 
     @property
     def search_cell_size(self) -> tuple[float, ...]:
+        """Search cell size per axis (m)."""
         s = self.search_subdivision
         return tuple(c / s if d == self.row_axis else c for d, c in enumerate(self.cell_size))
 
     @property
     def search_strides(self) -> np.ndarray:
+        """Linear-index stride of each axis of the search grid."""
         return _strides(self.search_shape, self.order)
 
     @property
     def n_search_cells(self) -> int:
+        """Number of search cells."""
         return int(np.prod(self.search_shape))
 
 

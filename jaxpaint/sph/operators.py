@@ -21,6 +21,7 @@ class Box(eqx.Module):
     length: tuple[float, ...] = eqx.field(static=True)
 
     def minimum_image(self, rij: Float[Array, "... dim"]) -> Float[Array, "... dim"]:
+        """Displacements ``d`` (m) wrapped to the nearest periodic image on periodic axes."""
         if not any(self.length):
             return rij
         L = jnp.asarray(self.length, rij.dtype)
@@ -28,6 +29,7 @@ class Box(eqx.Module):
         return jnp.where(L > 0, rij - safe * jnp.round(rij / safe), rij)
 
     def wrap(self, x: Float[Array, "n dim"], origin: tuple[float, ...]) -> Float[Array, "n dim"]:
+        """Positions ``x`` (m) wrapped into the box on periodic axes."""
         if not any(self.length):
             return x
         L = jnp.asarray(self.length, x.dtype)
