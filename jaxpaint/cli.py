@@ -61,6 +61,13 @@ def cmd_simulate(args) -> int:
     if args.frames and args.frames < 2:
         print("error: --frames must be at least 2 (the first frame is t = 0)", file=sys.stderr)
         return 2
+    if args.frames and args.animation == "mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401  (checked before the run, not after it)
+        except ImportError:
+            print("error: --animation mp4 needs the optional package imageio-ffmpeg "
+                  "(pip install 'jaxpaint[video]'); or use the default GIF", file=sys.stderr)
+            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_npz(out / "state0.npz", **state_arrays(scene.state))
@@ -117,7 +124,7 @@ def _adaptive_summary(res):
 
 def _write_images(out: Path, res, args) -> dict:
     """final.png (sRGB), density.npy [H, W, P] (kg/m²), height.npy [H, W] (m), and with frames a
-    side-view animation rollout.gif. Returns the summary's ``"image"`` entry."""
+    side-view animation rollout.gif (or .mp4). Returns the summary's ``"image"`` entry."""
     import numpy as np
 
     from .figures import animate, save_image
@@ -131,7 +138,7 @@ def _write_images(out: Path, res, args) -> dict:
     np.save(out / "density.npy", np.asarray(img["density"]))
     np.save(out / "height.npy", np.asarray(img["height"]))
     if args.frames:
-        animate(res.frames_x, out / "rollout.gif", material=np.asarray(st.fluid.material),
+        animate(res.frames_x, out / f"rollout.{args.animation}", material=np.asarray(st.fluid.material),
                 boundary_x=np.asarray(st.boundary.x), times=res.frames_t)
     return {"extent": [float(v) for v in img["extent"]], "shape": [int(v) for v in img["shape"]],
             "units": "m", "png": "final.png"}
@@ -191,6 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--set", action="append", metavar="MATERIAL.PARAM=VALUE", help="set a material parameter (repeatable)")
     s.add_argument("--frames", type=int, default=0, help="record F frames evenly spaced over the run (first at t=0)")
     s.add_argument("--full", action="store_true", help="the preset's full size instead of the small default")
+    s.add_argument("--animation", choices=("gif", "mp4"), default="gif",
+                   help="with --frames: write DIR/rollout.gif (default) or DIR/rollout.mp4 (needs imageio-ffmpeg)")
     s.add_argument("--resolution", type=float, help="image pixels per metre (default 4 per particle spacing)")
     s.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk (progress and checks between)")
     s.add_argument("--adaptive-dt", action="store_true",

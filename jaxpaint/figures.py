@@ -1,4 +1,5 @@
-"""Figures and animations (matplotlib's Agg canvas; GIFs through pillow).
+"""Figures and animations (matplotlib's Agg canvas; GIFs through pillow, MP4 through
+imageio-ffmpeg when installed).
 
 Figures are drawn on ``matplotlib.figure.Figure`` objects with an Agg canvas, never through
 ``pyplot``, so they work headless and do not touch the backend of an interactive session.
@@ -10,12 +11,13 @@ Host-side helpers that take numpy or JAX arrays and write files:
 - :func:`density_figure`: one panel per pigment with its own colour bar (kg/m²);
 - :func:`side_view`: particles seen from the side (x–z), coloured by material or by a value
   such as pigment concentration;
-- :func:`animate`: side views of a rollout's frames written as a GIF;
-  :func:`animate_images`: a GIF of already rendered frames.
+- :func:`animate`: side views of a rollout's frames written as a GIF or MP4;
+  :func:`animate_images`: an animation of already rendered frames.
 """
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Sequence
 
@@ -195,10 +197,7 @@ def _fig_to_array(fig) -> np.ndarray:
     return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
 
 
-def _save_gif(frames: list[np.ndarray], path, fps: float) -> Path:
-    path = _mkdir(path)
-    if path.suffix.lower() != ".gif":
-        raise ValueError(f"animations are written as GIF; got {path.name!r}")
+def _save_gif(frames: list[np.ndarray], path: Path, fps: float) -> Path:
     ims = [Image.fromarray(f) for f in frames]
     # one shared adaptive palette keeps colours stable from frame to frame
     pal = ims[0].quantize(colors=255, method=Image.Quantize.MEDIANCUT)
@@ -208,9 +207,42 @@ def _save_gif(frames: list[np.ndarray], path, fps: float) -> Path:
     return path
 
 
+def _save_mp4(frames: list[np.ndarray], path: Path, fps: float) -> Path:
+    """H.264 in an MP4 container through the ffmpeg that ``imageio-ffmpeg`` ships (optional)."""
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise ValueError(f"writing {path.name!r} needs the optional package imageio-ffmpeg "
+                         "(pip install 'jaxpaint[video]'), or write a .gif") from None
+    h, w = frames[0].shape[:2]
+    H, W = h + h % 2, w + w % 2  # yuv420p needs even sizes: pad with the last row/column
+    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
+    writer = imageio_ffmpeg.write_frames(str(tmp), (W, H), fps=float(fps), codec="libx264", pix_fmt_out="yuv420p",
+                                         macro_block_size=1, quality=8)
+    writer.send(None)
+    for f in frames:
+        writer.send(np.ascontiguousarray(np.pad(f, ((0, H - h), (0, W - w), (0, 0)), mode="edge")))
+    writer.close()
+    tmp.replace(path)
+    return path
+
+
+def _save_animation(frames: list[np.ndarray], path, fps: float) -> Path:
+    """Write ``frames`` (uint8 [H, W, 3], equal sizes) as ``path``'s kind: .gif or .mp4."""
+    path = _mkdir(path)
+    if not (fps > 0 and math.isfinite(fps)):
+        raise ValueError(f"fps must be a positive number, got {fps}")
+    kind = path.suffix.lower()
+    if kind == ".gif":
+        return _save_gif(frames, path, fps)
+    if kind == ".mp4":
+        return _save_mp4(frames, path, fps)
+    raise ValueError(f"animations are written as .gif or .mp4; got {path.name!r}")
+
+
 def animate(frames_x, path, material=None, values=None, boundary_x=None, times=None, fps: float = 10.0,
             cmap: str = "viridis", dpi: int = 80, title: str | None = None) -> Path:
-    """A GIF of a rollout seen from the side: ``frames_x`` [F, N, dim] positions (m), coloured
+    """A GIF or MP4 (by ``path``'s suffix) of a rollout seen from the side: ``frames_x`` [F, N, dim] positions (m), coloured
     by ``material`` [N] or ``values`` ([N] or [F, N]); ``times`` [F] (s) label the frames.
     Axes are fixed over the whole animation."""
     fx = _np(frames_x)
@@ -240,13 +272,13 @@ def animate(frames_x, path, material=None, values=None, boundary_x=None, times=N
             ax.set_title(label)
         fig.tight_layout()
         frames.append(_fig_to_array(fig))
-    return _save_gif(frames, path, fps)
+    return _save_animation(frames, path, fps)
 
 
 def animate_images(images, path, fps: float = 10.0, min_height: int = 1) -> Path:
-    """A GIF of rendered display-sRGB frames ``[F, H, W, 3]`` in [0, 1] (e.g. a rollout's
+    """A GIF or MP4 (by ``path``'s suffix) of rendered display-sRGB frames ``[F, H, W, 3]`` in [0, 1] (e.g. a rollout's
     colour images); short images are stretched to ``min_height`` rows as in :func:`save_image`."""
     frames = [_strip(to_uint8(_np(im)), int(min_height)) for im in images]
     if not frames:
         raise ValueError("no frames to animate")
-    return _save_gif(frames, path, fps)
+    return _save_animation(frames, path, fps)

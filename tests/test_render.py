@@ -352,3 +352,24 @@ def test_figures_write_valid_nontrivial_files(wet3d, wet2d, tmp_path):
     gif2 = figures.animate_images([out["srgb"], out["srgb"] * 0.5], tmp_path / "colour.gif")
     s, im = _spread(gif2, "GIF")
     assert im.n_frames == 2 and s > 10
+
+
+def test_animation_as_mp4_reads_back_frame_by_frame(tmp_path):
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")  # in the test extra, so CI runs this
+    # three flat frames of odd size (exercises the even-size padding): dark, mid, light grey
+    frames = [np.full((15, 21, 3), v, np.float64) for v in (0.1, 0.5, 0.9)]
+    path = figures.animate_images(frames, tmp_path / "grey.mp4", fps=5.0)
+    assert path.read_bytes()[4:8] == b"ftyp"  # an MP4 container
+    reader = imageio_ffmpeg.read_frames(str(path))
+    meta = reader.__next__()
+    assert tuple(meta["size"]) == (22, 16)
+    got = [np.frombuffer(f, np.uint8).reshape(16, 22, 3).astype(float) for f in reader]
+    assert len(got) == 3
+    # each frame's mean grey is its input's (within codec error), in order
+    means = [g.mean() for g in got]
+    want = [float(figures.to_uint8(np.full((1, 1, 3), v))[0, 0, 0]) for v in (0.1, 0.5, 0.9)]
+    np.testing.assert_allclose(means, want, atol=6.0)
+    with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
+        figures.animate_images(frames, tmp_path / "grey.avi")
+    with pytest.raises(ValueError, match="fps"):
+        figures.animate_images(frames, tmp_path / "grey.gif", fps=0.0)
