@@ -49,6 +49,7 @@ class SimulationError(RuntimeError):
 
 @dataclass
 class RunResult:
+    """What :func:`simulate` returns: the scene as run, frames (times in s, positions in m), wall and compile time (s), re-allocations."""
     scene: Scene  # the scene as run (capacities may have grown); .state is the final state
     frames_t: np.ndarray | None
     frames_x: np.ndarray | None
@@ -60,6 +61,7 @@ class RunResult:
 
     @property
     def state(self) -> State:
+        """The final state."""
         return self.scene.state
 
 
@@ -343,8 +345,8 @@ def _simulate_adaptive(scene: Scene, steps, t_end, chunk, frames, progress, max_
             while True:
                 n = max(1, min(chunk, int(math.ceil((stop - t) / dt * (1 - 1e-9)))))
                 if n * dt >= stop - t:  # land exactly on the frame / the end
-                    dt_run, lim = (stop - t) / n, ("landing" if n < chunk or limit == "retry" else limit)
-                    lim = limit if dt_run >= 0.999 * dt else lim
+                    dt_run = (stop - t) / n
+                    lim = limit if dt_run >= 0.999 * dt else "landing"
                 else:
                     dt_run, lim = dt, limit
                 start = _reset_maxima(state)
@@ -368,8 +370,7 @@ def _simulate_adaptive(scene: Scene, steps, t_end, chunk, frames, progress, max_
                 retries += 1
                 if retries > max_retries or dt_run < 1e-12:
                     check_health(scene, new, dt_run)  # raises where a limit broke
-                    raise SimulationError(int(new.step), "particles outran the CFL limit of every step tried", 1,
-                                          dt_run, 0.5 * c / max(vmax, 1e-30))
+                    _give_up(scene, new, dt_run, vmax, rho_err, density_target, retries - 1)
                 dt = 0.5 * dt_run if bad or not math.isfinite(vmax) else min(0.5 * dt_run, safety * c / vmax)
                 limit = "retry"
             run_v = jnp.maximum(run_v, new.health.max_speed)
@@ -396,6 +397,25 @@ def _simulate_adaptive(scene: Scene, steps, t_end, chunk, frames, progress, max_
     return RunResult(scene=scene, frames_t=np.asarray(ft) if frames else None,
                      frames_x=np.stack(fx) if frames else None, wall_s=wall, compile_s=compile_s,
                      reallocations=realloc, steps=n_steps, dt_log=log)
+
+
+def _give_up(scene: Scene, new: State, dt: float, vmax: float, rho_err: float, target: float, tries: int):
+    """Raise the adaptive driver's :class:`SimulationError`: no step tried kept the chunk within
+    the density target or the CFL limit (counts from the chunk's last state)."""
+    f = new.fluid
+    c = 0.4 * scene.cfg.spacing
+    if rho_err > target:
+        rho0 = np.asarray(scene.params.rest_density)[np.asarray(f.material)]
+        comp = np.maximum(np.asarray(f.rho) - rho0, 0.0) / rho0 * (1.0 - np.asarray(f.absorbed))
+        count = int(np.sum(comp > target))
+        what = f"density error {rho_err:.3g} above the adaptive target {target:g}"
+        suggest = 0.5 * dt
+    else:
+        count = int(np.sum(np.linalg.norm(np.asarray(f.v), axis=-1) * dt > c))
+        what = f"speed {vmax:.3g} m/s past the CFL limit 0.4 d_p / dt"
+        suggest = 0.5 * c / max(vmax, 1e-30)
+    raise SimulationError(int(new.step), f"{what} at every step tried ({tries} smaller steps)", max(count, 1), dt,
+                          suggest)
 
 
 def dt_summary(log: list[dict], safety: float = DT_SAFETY) -> dict:

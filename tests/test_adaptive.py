@@ -186,3 +186,15 @@ def test_cli_adaptive_dt_writes_the_record(tmp_path):
     fixed = tmp_path / "fixed"
     assert main(["simulate", "dam_break", "--dim", "2", "--steps", "2", "--quiet", "--out", str(fixed)]) == 0
     assert json.loads((fixed / "summary.json").read_text())["adaptive_dt"] is None
+
+
+def test_adaptive_run_gives_up_loudly_when_no_step_helps(big_dt_scene):
+    """A start already past the adaptive density target fails whatever the step: after the
+    allowed retries the error names the quantity and the step count."""
+    from jaxpaint.bench.stability import _with_positions, perturb
+
+    x = perturb(np.asarray(big_dt_scene.state.fluid.x), big_dt_scene.cfg.spacing, "cluster")
+    sc = _with_positions(big_dt_scene, x)
+    with pytest.raises(jp.SimulationError, match="density error .* above the adaptive target") as e:
+        simulate(sc, t_end=0.01, adaptive_dt=True, chunk=5, max_retries=2, density_target=0.01)
+    assert e.value.count >= 1 and "2 smaller steps" in str(e.value)
