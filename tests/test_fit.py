@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 
 import jaxpaint as jp
-from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable, run_fit
+from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable, run_fit, sized_for
+from jaxpaint.inverse.synthetic import TRUTH as RECOVERY_TRUTH
+from jaxpaint.inverse.synthetic import recovery_problem, recovery_scene
 from jaxpaint.inverse.losses import image_loss, multiscale_l2, sinkhorn
-from jaxpaint.render import density_image, density_layers, image_extent
 
-TRUE_RC = 2.5e-6
-W = 32
 
 
 @pytest.fixture(scope="module")
@@ -26,65 +25,140 @@ def x64():
     jax.config.update("jax_enable_x64", False)
 
 
-def _stroke_problem(steps, keys, noise=0.0, blur=False, seed=0, layer="total"):
-    scene = differentiable(jp.make_scene("watercolor_stroke", dim=2))
-    # a wide absorbed-fraction window (w = d_p): the contact layer is partly absorbed over the
-    # whole range of capillary radii the fit explores, so the image varies smoothly with r_c
-    scene = replace(scene, cfg=replace(scene.cfg, absorb_width=scene.cfg.spacing))
-    scene = scene.with_params(scene.params.set("solvent.capillary_radius", TRUE_RC))
-    ext = image_extent(scene.state, margin=0.01)
-    s, _ = jp.rollout(scene.cfg, scene.params, scene.state, steps)
-    if layer == "deposited":
-        target = np.asarray(jnp.sum(density_layers(s, ext, (1, W), 2 * scene.cfg.spacing)[0], -1))
-    else:
-        target = np.asarray(jnp.sum(density_image(s, ext, (1, W), 2 * scene.cfg.spacing), -1))
-    if blur:
-        k = np.array([0.25, 0.5, 0.25])
-        target = np.apply_along_axis(lambda r: np.convolve(r, k, mode="same"), 1, target)
-    if noise:
-        rng = np.random.default_rng(seed)
-        target = target + noise * target.max() * rng.standard_normal(target.shape)
-    truth = {k: float(scene.params.get(k)) for k in keys}
-    space = ParamSpace.create(keys, around=truth)
-    return FitProblem(scene=scene, space=space, steps=steps, target=target, extent=ext, layer=layer), truth
+KEYS = ("paint.diffusivity_weight", "paint.viscosity", "paint.capillary_radius")  # ω_D, ν, r_c
 
 
-@pytest.mark.parametrize("key", ["solvent.diffusivity_weight", "solvent.viscosity", "solvent.capillary_radius"])
-def test_loss_gradient_matches_finite_differences_over_100_steps(x64, key):
-    problem, truth = _stroke_problem(100, [key])
-    # evaluate away from the optimum (loss 0, gradient 0): start 1.5x off
-    u = jnp.asarray(problem.space.coords([1.5 * truth[key]]))
-    g = float(jax.grad(problem.loss)(u)[0])
-    # the loss is rough at the 1e-3 scale of u over 100 steps (FD with e = 1e-3 is off by 25x for
-    # the viscosity); central differences converge to the AD gradient as e → 0 (measured 8e-5 at 1e-4)
-    e = 1e-5
-    fd = float((problem.loss(u + e) - problem.loss(u - e)) / (2 * e))
-    assert np.isfinite(g)
-    assert g == pytest.approx(fd, rel=1e-3, abs=1e-12)
+START = {"paint.diffusivity_weight": 2.0, "paint.viscosity": 0.5, "paint.capillary_radius": 2.0}  # × truth
+INIT = {k: START[k] * RECOVERY_TRUTH[k] for k in KEYS}
 
 
-def test_interrupted_and_resumed_fit_equals_a_straight_run(x64, tmp_path):
-    problem, _ = _stroke_problem(20, ["solvent.capillary_radius"])
-    init = {"solvent.capillary_radius": 2 * TRUE_RC}
-    straight = run_fit(problem, init, 6, lr=0.1, out_dir=tmp_path / "a", uncertainty=False)
-    run_fit(problem, init, 6, lr=0.1, out_dir=tmp_path / "b", uncertainty=False, stop_after=3)
+@pytest.fixture(scope="module")
+def recovery(x64):
+    """The recovery scene (jaxpaint.inverse.synthetic) at 100 steps, lists sized once."""
+    return sized_for(differentiable(recovery_scene()), 100)
+
+
+@pytest.fixture(scope="module")
+def clean(recovery):
+    """One clean-target problem shared by the tests below (each compiled function once)."""
+    return recovery_problem(KEYS, scene=recovery, start=INIT)
+
+
+def test_recovery_scene_loss_is_smooth_and_unimodal_in_each_parameter(clean):
+    """The diagnosis of the rugged loss, kept as a test: along each parameter (others at the
+    truth) the 100-step loss rises monotonically away from the truth on both sides over 0.5×–2×
+    (15 samples). (Before the lists were sized, the paper list overflowed from step 5 and the loss along r_c
+    went up and down 9 times in 40 samples over 0.8×–1×.)"""
+    problem, truth = clean
+    f = problem.jitted("loss")
+    u_true = problem.space.coords([truth[k] for k in KEYS])
+    facs = np.exp(np.linspace(np.log(0.5), np.log(2.0), 15))
+    for i, k in enumerate(KEYS):
+        losses = []
+        for fac in facs:
+            v = np.array([truth[kk] for kk in KEYS])
+            v[i] *= fac
+            losses.append(float(f(jnp.asarray(problem.space.coords(v)))))
+        losses = np.array(losses)
+        below, above = losses[facs < 1], losses[facs > 1]
+        assert np.all(np.diff(below) < 0), (k, losses)  # falls towards the truth
+        assert np.all(np.diff(above) > 0), (k, losses)  # rises away from it
+        assert float(f(jnp.asarray(u_true))) < 1e-20
+
+
+def test_loss_gradient_matches_finite_differences_over_100_steps(clean):
+    """d loss/d u for each of ω_D, ν, r_c (float64, 100 steps, away from the optimum: every
+    parameter 1.5× off) against central differences with e = 1e-4 in u (a factor 1.0002 in the
+    value)."""
+    problem, truth = clean
+    u = jnp.asarray(problem.space.coords([1.5 * truth[k] for k in KEYS]))
+    g = np.asarray(problem.jitted("value_and_grad")(u)[1])
+    f = problem.jitted("loss")
+    e = 1e-4
+    for i, k in enumerate(KEYS):
+        du = jnp.zeros(3).at[i].set(e)
+        fd = float((f(u + du) - f(u - du)) / (2 * e))
+        assert np.isfinite(g[i]) and abs(g[i]) > 0, k
+        assert g[i] == pytest.approx(fd, rel=1e-3), k
+
+
+def test_recovery_of_three_parameters_from_a_clean_target(clean):
+    """ω_D, ν, r_c fitted back (Levenberg–Marquardt) from a start 2× off in each (ν low, the
+    others high) to within 5 %, from a target the simulation made at the truth."""
+    problem, truth = clean
+    res = run_fit(problem, INIT, 10, method="lm", uncertainty=False)
+    for k in KEYS:
+        assert res.values[k] == pytest.approx(truth[k], rel=0.05), (k, res.values[k] / truth[k])
+    assert res.loss < 1e-3 * res.history[0]["loss"]
+
+
+def test_recovery_with_noise_and_blur_is_within_15_percent_and_covered_by_the_std(recovery):
+    """Target blurred by [¼, ½, ¼] and 5 % Gaussian noise (σ = 0.05 × max, per pixel of a
+    band photographed over 4 rows, averaged over the rows as a 2D fit does): every parameter
+    within 15 % and within 2 Gauss–Newton standard deviations of the truth."""
+    problem, truth = recovery_problem(KEYS, scene=recovery, pixels=128, rows=4, noise=0.05, blur=True, seed=0,
+                                      start=INIT)
+    res = run_fit(problem, INIT, 10, method="lm")
+    for k in KEYS:
+        err = res.values[k] - truth[k]
+        assert abs(err) < 0.15 * truth[k], (k, res.values[k] / truth[k])
+        assert 0 < res.std[k] < truth[k], (k, res.std[k])
+        assert abs(err) <= 2.0 * res.std[k], (k, err / res.std[k])
+
+
+def test_levenberg_marquardt_fit_interrupted_and_resumed_equals_a_straight_run(clean, tmp_path):
+    problem, _ = clean
+    init = INIT
+    straight = run_fit(problem, init, 4, method="lm", out_dir=tmp_path / "a", uncertainty=False)
+    part = run_fit(problem, init, 4, method="lm", out_dir=tmp_path / "b", uncertainty=False, stop_after=2)
+    assert part.iterations == 2 and len((tmp_path / "b" / "history.jsonl").read_text().splitlines()) == 2
+    resumed = run_fit(problem, init, 4, method="lm", out_dir=tmp_path / "b", resume=True, uncertainty=False)
+    np.testing.assert_array_equal(resumed.u, straight.u)
+    assert [h["loss"] for h in resumed.history] == [h["loss"] for h in straight.history]
+    assert straight.history[-1]["loss"] < straight.history[0]["loss"]
+
+
+def test_rollout_with_overflowing_lists_gives_nan_loss_not_a_wrong_image(x64):
+    """A fit's rollout cannot re-run with larger lists; if a list overflows the loss is NaN
+    (rejected by run_fit) instead of an image with pairs silently missing."""
+    scene = differentiable(recovery_scene())
+    assert scene.cfg.boundary_neighbors.capacity < 40
+    small = replace(scene, cfg=replace(scene.cfg, boundary_neighbors=replace(scene.cfg.boundary_neighbors,
+                                                                               capacity=2)))
+    small = small.with_state(jp.scene.fresh_state(small.cfg, scene.state.fluid, scene.state.boundary, 1,
+                                                  scene.state.fluid.x.dtype))
+    space = ParamSpace.create(["paint.viscosity"], around={"paint.viscosity": 0.1})
+    p = FitProblem(scene=small, space=space, steps=5, target=np.ones((1, 16)), extent=(-0.02, 0.02, -0.5, 0.5),
+                   size_lists=False)
+    assert np.isnan(float(p.loss(jnp.zeros(1))))
+    sized = FitProblem(scene=small, space=space, steps=5, target=np.ones((1, 16)), extent=(-0.02, 0.02, -0.5, 0.5))
+    assert sized.scene.cfg.boundary_neighbors.capacity > 2
+    assert np.isfinite(float(sized.loss(jnp.zeros(1))))
+
+
+def test_interrupted_and_resumed_fit_equals_a_straight_run(clean, tmp_path):
+    """Adam: 3 iterations, stop, resume to 6 = 6 straight (optimiser state restored)."""
+    problem, _ = clean
+    straight = run_fit(problem, INIT, 6, lr=0.1, out_dir=tmp_path / "a", uncertainty=False)
+    run_fit(problem, INIT, 6, lr=0.1, out_dir=tmp_path / "b", uncertainty=False, stop_after=3)
     lines = (tmp_path / "b" / "history.jsonl").read_text().splitlines()
     assert len(lines) == 3  # what was done is on disk
-    resumed = run_fit(problem, init, 6, lr=0.1, out_dir=tmp_path / "b", resume=True, uncertainty=False)
+    resumed = run_fit(problem, INIT, 6, lr=0.1, out_dir=tmp_path / "b", resume=True, uncertainty=False)
     np.testing.assert_allclose(resumed.u, straight.u, rtol=1e-12)
     assert len((tmp_path / "b" / "history.jsonl").read_text().splitlines()) == 6
     assert json.loads(lines[0])["loss"] == pytest.approx(straight.history[0]["loss"], rel=1e-12)
+    assert not np.allclose(straight.u, problem.space.coords([INIT[k] for k in KEYS]))  # it moved
 
 
-def test_nan_loss_is_rejected_and_learning_rate_halved(x64):
-    problem, _ = _stroke_problem(5, ["solvent.capillary_radius"])
-    bad = FitProblem(scene=problem.scene, space=problem.space, steps=5, target=problem.target,
-                     extent=problem.extent)
+def test_nan_loss_is_rejected_and_learning_rate_halved(recovery):
+    space = ParamSpace.create(["paint.capillary_radius"], around={"paint.capillary_radius": 6e-5})
+    bad = FitProblem(scene=recovery, space=space, steps=5, target=np.ones((2, 16)), extent=(-0.02, 0.02, -0.5, 0.5),
+                     layer="layers", size_lists=False)
     bad.loss = lambda u: jnp.nan * jnp.sum(u)  # a loss that is always NaN
-    res = run_fit(bad, {"solvent.capillary_radius": 2 * TRUE_RC}, 3, lr=0.1, uncertainty=False)
+    res = run_fit(bad, {"paint.capillary_radius": 6e-5}, 3, lr=0.1, uncertainty=False)
     assert all(h["rejected"] for h in res.history)
     assert [h["lr"] for h in res.history] == pytest.approx([0.1, 0.05, 0.025])
-    np.testing.assert_allclose(res.u, problem.space.coords([2 * TRUE_RC]))  # never moved
+    np.testing.assert_allclose(res.u, space.coords([6e-5]))  # never moved
 
 
 def test_losses_see_shifted_shapes_that_do_not_overlap():

@@ -34,7 +34,7 @@ from ..params import PARAMS, split_key
 from ..render import density_image, density_layers
 from ..scene import Scene
 from ..step import rollout
-from .losses import image_loss
+from .losses import image_loss, residuals
 
 
 @dataclass(frozen=True)
@@ -99,8 +99,16 @@ class FitProblem:
     loss_weights: dict[str, float] = field(default_factory=lambda: {"l2": 1.0})
     radius: float | None = None
     levels: int = 3
-    layer: str = "total"  # "total" (deposited + wet, what a photo sees) or "deposited" (paper only)
+    # "total" (deposited + wet, what a photo sees), "deposited" (paper only) or "layers" (deposited
+    # and wet stacked as two channels, [2H, W]: sees how much liquid the paper drank)
+    layer: str = "total"
     normalise: bool = False  # compare shapes only: scale the simulation to the target's total
+    # the simulated image's [H, W] when it differs from the target's (statistics losses only:
+    # the target, at the same pixel size, is then cut into tiles of this shape)
+    image_shape: tuple[int, int] | None = None
+    # grow the neighbour capacities to what a rollout at the start needs, with headroom
+    # (:func:`sized_for`); a rollout that still overflows gives a NaN loss, never a wrong image
+    size_lists: bool = True
 
     def __post_init__(self):
         t = np.asarray(self.target)
@@ -110,14 +118,24 @@ class FitProblem:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         for k in self.space.keys:
             self.scene.params.get(k)  # unknown material or parameter → ValueError
-        if self.layer not in ("total", "deposited"):
-            raise ValueError(f"layer must be 'total' or 'deposited', got {self.layer!r}")
+        if self.layer not in LAYERS:
+            raise ValueError(f"layer must be one of {LAYERS}, got {self.layer!r}")
         if self.radius is None:
             self.radius = 2.0 * self.scene.cfg.spacing  # splat radius r_g = h (MODEL.md §8)
+        if self.size_lists:
+            self.scene = sized_for(self.scene, self.steps)
 
     @property
     def shape(self) -> tuple[int, int]:
-        return tuple(np.asarray(self.target).shape)
+        """The rendered image's [H, W] (half the target's rows for ``layer="layers"``)."""
+        if self.image_shape is not None:
+            return tuple(int(v) for v in self.image_shape)
+        h, w = np.asarray(self.target).shape
+        if self.layer == "layers":
+            if h % 2:
+                raise ValueError(f"layer='layers' needs a target of two stacked [H, W] images, got {h} rows")
+            h //= 2
+        return h, w
 
     @property
     def pixel_size(self) -> float:
@@ -130,22 +148,91 @@ class FitProblem:
             p = p.set(k, v)
         return p
 
+    def _observe(self, u):
+        state, _ = rollout(self.scene.cfg, self.params_at(u), self.scene.state, self.steps, checkpoint="step")
+        overflow = state.fluid_nbrs.overflow | state.boundary_nbrs.overflow
+        return observe_state(state, self.extent, self.shape, self.radius, self.layer), overflow
+
     def observe(self, u):
         """Simulated density image [H, W] (summed over pigments) at coordinates ``u``."""
-        state, _ = rollout(self.scene.cfg, self.params_at(u), self.scene.state, self.steps, checkpoint="step")
-        if self.layer == "deposited":
-            return jnp.sum(density_layers(state, self.extent, self.shape, self.radius)[0], axis=-1)
-        return jnp.sum(density_image(state, self.extent, self.shape, self.radius), axis=-1)
+        return self._observe(u)[0]
 
     def loss(self, u):
-        return image_loss(self.compared(u), jnp.asarray(self.target), self.pixel_size, self.loss_weights, self.levels)
+        """The image loss; NaN when a neighbour list overflowed in the rollout (pairs were
+        dropped: the image is wrong and jumps with u), which :func:`run_fit` rejects."""
+        sim, overflow = self._compared(u)
+        loss = image_loss(sim, np.asarray(self.target), self.pixel_size, self.loss_weights, self.levels)
+        return jnp.where(overflow, jnp.nan, loss)
+
+    def residuals(self, u):
+        """Residual vector r(u), |r|² = :meth:`loss` (sum-of-squares terms; :func:`.losses.residuals`)."""
+        sim, overflow = self._compared(u)
+        r = residuals(sim, np.asarray(self.target), self.pixel_size, self.loss_weights, self.levels)
+        return jnp.where(overflow, jnp.nan, r)
+
+    def jitted(self, name: str):
+        """The compiled ``"loss"``, ``"value_and_grad"``, ``"residuals"`` or ``"observe"`` of this
+        problem, compiled once and kept (keyed by target, steps, space, layer and loss)."""
+        fns = {"loss": lambda: self.loss, "value_and_grad": lambda: jax.value_and_grad(self.loss),
+               "residuals": lambda: self.residuals, "observe": lambda: self.observe}
+        if name not in fns:
+            raise ValueError(f"no compiled {name!r}; choose from {sorted(fns)}")
+        return _cached(self, name, lambda: jax.jit(fns[name]()))
 
     def compared(self, u):
         """The simulated image as compared with the target (scaled when ``normalise``)."""
-        sim = self.observe(u)
+        return self._compared(u)[0]
+
+    def _compared(self, u):
+        sim, overflow = self._observe(u)
         if self.normalise:  # a photo's optical density is proportional to pigment, not equal
-            sim = sim * (float(np.sum(self.target)) / (jnp.sum(sim) + 1e-30))
-        return sim
+            t = np.asarray(self.target)
+            total = float(np.sum(t)) if t.shape == sim.shape else float(np.mean(t)) * sim.size
+            sim = sim * (total / (jnp.sum(sim) + 1e-30))
+        return sim, overflow
+
+
+LAYERS = ("total", "deposited", "layers")
+
+
+def observe_state(state, extent, shape, radius, layer: str = "total"):
+    """The density image [H, W] (kg/m², summed over pigments) that ``layer`` names; for
+    ``"layers"`` the deposited image on top of the wet one, [2H, W]."""
+    if layer == "total":
+        return jnp.sum(density_image(state, extent, shape, radius), axis=-1)
+    dep, wet = density_layers(state, extent, shape, radius)
+    if layer == "deposited":
+        return jnp.sum(dep, axis=-1)
+    return jnp.concatenate([jnp.sum(dep, axis=-1), jnp.sum(wet, axis=-1)], axis=0)
+
+
+def sized_for(scene: Scene, steps: int, slack: float = 1.5, params=None) -> Scene:
+    """``scene`` with neighbour capacities that a ``steps``-step rollout (at ``params``, default
+    the scene's) needs, times ``slack`` for the other parameter values a fit visits.
+
+    :func:`jaxpaint.step.rollout` carries list overflow as data (the driver grows the lists and
+    re-runs); a fit's rollout cannot re-run, and a list that overflows silently drops pairs, so
+    that the image jumps with the parameters (measured on the recovery scene: the paper list
+    overflowed from step 5 and the 100-step loss jumped 10× within Δr_c/r_c = 6e-7).
+    """
+    from ..scene import reallocate
+
+    params = scene.params if params is None else params
+    run = jax.jit(lambda p, s0, cfg=scene.cfg: rollout(cfg, p, s0, steps)[0])
+    for _ in range(8):
+        final = run(params, scene.state)
+        ff, fb = final.fluid_nbrs, final.boundary_nbrs
+        cfg = scene.cfg
+        need_ff = int(math.ceil(int(ff.max_count) * slack))
+        need_fb = int(math.ceil(int(fb.max_count) * slack))
+        if (not bool(ff.overflow) and not bool(fb.overflow) and need_ff <= cfg.fluid_neighbors.capacity
+                and need_fb <= cfg.boundary_neighbors.capacity):
+            return scene
+        grown = replace(cfg, fluid_neighbors=cfg.fluid_neighbors.grown(need_ff, int(ff.max_row) + 1, factor=1.0),
+                        boundary_neighbors=cfg.boundary_neighbors.grown(need_fb, int(fb.max_row) + 1, factor=1.0))
+        scene = reallocate(replace(scene, cfg=grown), scene.state)
+        run = jax.jit(lambda p, s0, cfg=scene.cfg: rollout(cfg, p, s0, steps)[0])
+    raise RuntimeError("neighbour lists keep overflowing after re-allocation")
 
 
 def differentiable(scene: Scene, pci_iterations: int = 4) -> Scene:
@@ -185,18 +272,32 @@ def _load_checkpoint(path: Path, opt_state):
 def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr: float = 0.1, clip: float = 1.0,
             out_dir: str | Path | None = None, resume: bool = False, starts: int = 1, probe_iterations: int = 3,
             start_spread: float = 2.0, progress: bool = False, uncertainty: bool = True,
-            stop_after: int | None = None) -> FitResult:
+            stop_after: int | None = None, method: str = "adam", damping: float = 1e-2,
+            max_step: float = 0.25) -> FitResult:
     """Fit ``problem.space.keys`` starting from ``init`` (values); see the module docstring.
 
     ``starts > 1`` also tries the start scaled by ``start_spread^±1`` (alternating over the
     parameters) for ``probe_iterations`` each and continues the best. ``stop_after`` ends the
     run after that many iterations of this call (to test resuming).
+
+    ``method="lm"`` is Levenberg–Marquardt on the residual vector of :meth:`FitProblem.residuals`
+    (sum-of-squares losses only) instead of Adam: each iteration takes J = ∂r/∂u by forward mode
+    (one pass for all parameters, r with it) and tries steps δ = −(JᵀJ + λ diag JᵀJ)⁻¹ Jᵀr,
+    accepting the first that lowers the loss (λ /= 3) and raising λ ×4 on each refusal or
+    non-finite trial (never applied). ``damping`` is the first λ. With correlated parameters of
+    very different sensitivity (here K ∝ r_c/μ_v ties r_c to μ_v, and ω_D moves the image 100×
+    less) Adam's per-coordinate steps wander; Gauss–Newton steps follow the valley.
     """
     space = problem.space
     missing = [k for k in space.keys if k not in init]
     if missing:
         raise ValueError(f"no start value for {missing}")
-    value_and_grad = jax.jit(jax.value_and_grad(problem.loss))
+    if method not in ("adam", "lm"):
+        raise ValueError(f"method must be 'adam' or 'lm', got {method!r}")
+    if method == "lm":
+        return _run_lm(problem, init, iterations, damping=damping, max_step=max_step, out_dir=out_dir, resume=resume,
+                       progress=progress, uncertainty=uncertainty, stop_after=stop_after)
+    value_and_grad = problem.jitted("value_and_grad")
     out = Path(out_dir) if out_dir else None
     hist_path = out / "history.jsonl" if out else None
     ckpt = out / "checkpoint.npz" if out else None
@@ -258,7 +359,7 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
             bar.set_postfix(loss=f"{loss_f:.4g}", refresh=False)
     if bar is not None:
         bar.close()
-    final_loss = float(problem.loss(u))
+    final_loss = float(problem.jitted("loss")(u))
     values = dict(zip(space.keys, map(float, np.asarray(space.values(u)))))
     std = {k: float("nan") for k in space.keys}
     corr = np.full((len(space.keys),) * 2, np.nan)
@@ -266,6 +367,103 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
         std, corr = gauss_newton_std(problem, u)
     return FitResult(values=values, std=std, correlation=corr, loss=final_loss, iterations=it, history=history,
                      u=np.asarray(u))
+
+
+def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir, resume, progress, uncertainty,
+            stop_after) -> FitResult:
+    space = problem.space
+    rfun = problem.jitted("residuals")
+    jfun = _cached(problem, "jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (problem.residuals(uu),) * 2,
+                                                                  has_aux=True)))
+    out = Path(out_dir) if out_dir else None
+    hist_path = out / "history.jsonl" if out else None
+    ckpt = out / "checkpoint.npz" if out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+    u = jnp.asarray(space.coords([init[k] for k in space.keys]))
+    lam = float(damping)
+    history: list[dict] = []
+    it = 0
+    if resume and ckpt is not None and ckpt.exists():
+        it, u_np, lam, _ = _load_checkpoint(ckpt, ())
+        u = jnp.asarray(u_np)
+        history = [json.loads(line) for line in hist_path.read_text().splitlines() if line.strip()][:it]
+    elif hist_path is not None:
+        hist_path.write_text("")
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=iterations, initial=it, unit="it", desc="fit (LM)", dynamic_ncols=True)
+    done_here = 0
+    while it < iterations:
+        if stop_after is not None and done_here >= stop_after:
+            break
+        t = time.perf_counter()
+        J, r = jfun(u)
+        J, r = np.asarray(J, np.float64), np.asarray(r, np.float64)
+        loss = float(r @ r)
+        ok = math.isfinite(loss) and bool(np.all(np.isfinite(J)))
+        lam_used = lam
+        if ok:
+            JtJ, g = J.T @ J, J.T @ r
+            diag = np.maximum(np.diag(JtJ), 1e-12 * max(float(np.max(np.diag(JtJ))), 1e-300))
+            for _ in range(6):
+                delta = np.linalg.solve(JtJ + lam * np.diag(diag), -g)
+                # trust region: at most max_step in u per step (u = 0.25 is a factor ≈ 1.8 in value
+                # for the default bounds); a long Gauss–Newton step can leave the basin
+                delta *= min(1.0, max_step / max(float(np.max(np.abs(delta))), 1e-300))
+                rt = np.asarray(rfun(u + jnp.asarray(delta, u.dtype)), np.float64)
+                lt = float(rt @ rt)
+                if math.isfinite(lt) and lt < loss:
+                    u_next = u + jnp.asarray(delta, u.dtype)
+                    lam = max(lam / 3.0, 1e-9)
+                    break
+                lam *= 4.0
+            else:
+                u_next = u  # no improving step: stay (converged or stuck), λ keeps growing
+        else:
+            lam *= 4.0
+            u_next = u
+        vals = np.asarray(space.values(u))
+        rec = {"iteration": it, "loss": loss if ok else None, "params": dict(zip(space.keys, map(float, vals))),
+               "grad_norm": float(np.linalg.norm(2 * J.T @ r)) if ok else None, "lr": lam_used,
+               "rejected": not ok, "wall_s": time.perf_counter() - t}
+        history.append(rec)
+        u = u_next
+        it += 1
+        done_here += 1
+        if hist_path is not None:
+            with hist_path.open("a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+            _save_checkpoint(ckpt, it, u, (), lam)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4g}", refresh=False)
+    if bar is not None:
+        bar.close()
+    r = np.asarray(rfun(u), np.float64)
+    final_loss = float(r @ r)
+    values = dict(zip(space.keys, map(float, np.asarray(space.values(u)))))
+    std = {k: float("nan") for k in space.keys}
+    corr = np.full((len(space.keys),) * 2, np.nan)
+    if uncertainty and it >= iterations:
+        std, corr = gauss_newton_std(problem, u)
+    return FitResult(values=values, std=std, correlation=corr, loss=final_loss, iterations=it, history=history,
+                     u=np.asarray(u))
+
+
+def _cached(problem: FitProblem, name: str, make):
+    """A compiled function of ``problem`` kept on it (keyed by its target and steps), so that
+    repeated fits of one problem (resume, multi-start, uncertainty) compile once."""
+    cache = problem.__dict__.setdefault("_compiled", {})
+    t = np.asarray(problem.target)
+    key = (name, problem.steps, t.shape, hash(t.tobytes()), problem.space, problem.layer,
+           tuple(sorted(problem.loss_weights.items())))
+    if key not in cache:
+        cache[key] = make()
+    return cache[key]
 
 
 def _multi_start(value_and_grad, opt, space, u0, starts, probe_iterations, spread):
@@ -297,16 +495,19 @@ def _multi_start(value_and_grad, opt, space, u0, starts, probe_iterations, sprea
 def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarray]:
     """Laplace / Gauss–Newton standard deviations of the fitted values and their correlation.
 
-    Residuals r = S(u) − T per pixel; J = ∂r/∂u (forward mode, one pass per parameter);
+    Residuals r = S(u) − T per pixel (for the statistics losses, :meth:`FitProblem.residuals`); J = ∂r/∂u (forward mode, one pass per parameter);
     s² = |r|²/(n − p); Cov_u = s² (JᵀJ)⁻¹; std(v_k) = v_k · (dlog v/du)_k · √Cov_u[kk].
     """
     target = jnp.asarray(problem.target)
+    stats = any(problem.loss_weights.get(k, 0.0) for k in ("spectrum", "edge"))
 
     def residual(uu):
+        if stats or tuple(target.shape) != tuple(problem.shape) and problem.layer != "layers":
+            return problem.residuals(uu)  # statistics: the loss's own residual vector
         return (problem.compared(uu) - target).ravel()
 
-    r = residual(u)
-    J = jax.jacfwd(residual)(u)
+    J, r = _cached(problem, "gn_jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (residual(uu),) * 2,
+                                                                     has_aux=True)))(u)
     n, p = J.shape
     s2 = float(jnp.sum(r * r)) / max(n - p, 1)
     JtJ = np.asarray(J.T @ J, np.float64)

@@ -9,8 +9,23 @@
   kernel of a squared-Euclidean cost on a grid is separable, so one kernel application is two
   small matrix products (H×H and W×W), never an (HW)² matrix.
 - :func:`mass_mismatch`: relative difference of total pigment.
+- Statistics, for targets that only share texture with the simulation (the scanned washes were
+  edited to tile, so no pixel of them corresponds to a simulated pixel):
 
-All are smooth, jittable and differentiable; :func:`image_loss` combines them by weights.
+  - :func:`spectrum_loss` compares the radially averaged power spectra of the relative density
+    fluctuation d/mean(d) − 1 (Hann-windowed, so a non-periodic simulated patch does not leak
+    its borders into every frequency), binned in physical frequency (cycles/m), in log space;
+  - :func:`edge_loss` compares edge-darkening profiles: the mean relative density d/mean(d) as
+    a function of the signed distance (m) to the contour where d crosses its own median (dark
+    side positive), so a tide line is a peak just on the dark side of the contour.
+
+  A target larger than the simulated image is cut into tiles of the simulated image's size and
+  its statistics averaged over the tiles (Welch's method), so both sides are measured on
+  patches of the same physical size and pixel.
+
+All are smooth, jittable and differentiable in the simulated image (the contour mask and the
+distances of :func:`edge_profile` are held constant, the densities carry the gradient);
+:func:`image_loss` combines them by weights (``fit.toml``: ``loss = { spectrum = 1.0, edge = 1.0 }``).
 """
 
 from __future__ import annotations
@@ -19,7 +34,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-LOSSES = ("l2", "sinkhorn", "mass")
+import numpy as np
+
+LOSSES = ("l2", "sinkhorn", "mass", "spectrum", "edge")
+PIXEL_LOSSES = ("l2", "sinkhorn")  # need the target on the simulated image's grid
 
 
 def _pool(img: Float[Array, "h w"]) -> Float[Array, "h2 w2"]:
@@ -89,16 +107,140 @@ def mass_mismatch(sim: Float[Array, "h w"], target: Float[Array, "h w"]) -> Floa
     return ((jnp.sum(sim) - st) / (st + 1e-30)) ** 2
 
 
+def _hann(n: int, dtype) -> Float[Array, " n"]:
+    return (0.5 - 0.5 * jnp.cos(2 * jnp.pi * (jnp.arange(n, dtype=dtype) + 0.5) / n)).astype(dtype)
+
+
+def spectrum_bins(shape: tuple[int, int], pixel_size: float, n_bins: int | None = None) -> np.ndarray:
+    """Edges (cycles/m) of the radial frequency bins of an [H, W] image with square pixels
+    (``pixel_size`` m): from the lowest non-zero frequency to Nyquist, log-spaced."""
+    h, w = shape
+    f_lo = 1.0 / (max(h, w) * pixel_size)
+    f_hi = 0.5 / pixel_size
+    n_bins = n_bins or max(3, int(np.log2(min(h, w))) * 2)
+    return np.geomspace(f_lo, f_hi * (1 + 1e-9), n_bins + 1)
+
+
+def radial_spectrum(img: Float[Array, "h w"], pixel_size: float, edges) -> Float[Array, " b"]:
+    """Radially averaged power spectrum of the relative fluctuation d/mean(d) − 1 of ``img``,
+    Hann-windowed, averaged over the frequencies in each bin of ``edges`` (cycles/m). The
+    spectrum is dimensionless and independent of the density's unit (kg/m² or optical density).
+    """
+    img = jnp.asarray(img)
+    h, w = img.shape
+    rel = img / (jnp.mean(img) + 1e-30) - 1.0
+    win = _hann(h, img.dtype)[:, None] * _hann(w, img.dtype)[None, :]
+    F = jnp.fft.fft2(rel * win)
+    power = (jnp.real(F) ** 2 + jnp.imag(F) ** 2) / jnp.sum(win * win)
+    fy = np.fft.fftfreq(h, d=pixel_size)
+    fx = np.fft.fftfreq(w, d=pixel_size)
+    fr = np.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)
+    edges = np.asarray(edges)
+    idx = np.digitize(fr, edges) - 1  # bin of each frequency (−1 or len−1: outside)
+    onehot = np.stack([(idx == b) for b in range(len(edges) - 1)]).astype(np.float64)  # [b, h, w]
+    counts = np.maximum(onehot.sum(axis=(1, 2)), 1.0)
+    return jnp.einsum("bhw,hw->b", jnp.asarray(onehot / counts[:, None, None], img.dtype), power)
+
+
+def _tiles(img: np.ndarray, shape: tuple[int, int]) -> list[np.ndarray]:
+    """Non-overlapping tiles of ``shape`` cut from ``img`` (at least the top-left one)."""
+    h, w = shape
+    H, W = img.shape
+    if H < h or W < w:
+        raise ValueError(f"target {img.shape} is smaller than the simulated image {shape}")
+    return [img[i:i + h, j:j + w] for i in range(0, H - h + 1, h) for j in range(0, W - w + 1, w)]
+
+
+_STAT_CACHE: dict = {}
+
+
+def target_statistic(kind: str, target, shape: tuple[int, int], pixel_size: float) -> Array:
+    """The ``kind`` ("spectrum" | "edge") statistic of ``target`` averaged over its tiles of the
+    simulated image's ``shape``; computed once per target (cached), as a constant."""
+    t = np.asarray(target, np.float64)
+    key = (kind, tuple(shape), float(pixel_size), t.shape, hash(t.tobytes()))
+    if key not in _STAT_CACHE:
+        if kind == "spectrum":
+            edges = spectrum_bins(shape, pixel_size)
+            fn = jax.jit(lambda x: radial_spectrum(x, pixel_size, edges))
+        else:
+            edges = edge_bins(pixel_size)
+            fn = jax.jit(lambda x: edge_profile(x, pixel_size, edges))
+        with jax.ensure_compile_time_eval():
+            tiles = [t] if t.shape == tuple(shape) else _tiles(t, shape)
+            _STAT_CACHE[key] = np.mean([np.asarray(fn(jnp.asarray(x))) for x in tiles], axis=0)
+    return _STAT_CACHE[key]
+
+
+def spectrum_loss(sim: Float[Array, "h w"], target, pixel_size: float, floor: float = 1e-8) -> Float[Array, ""]:
+    """mean over frequency bins of (log(P_sim + floor) − log(P_target + floor))², P the
+    :func:`radial_spectrum` of each image (the target's averaged over tiles, see module)."""
+    edges = spectrum_bins(sim.shape, pixel_size)
+    ps = radial_spectrum(sim, pixel_size, edges)
+    pt = jnp.asarray(target_statistic("spectrum", target, sim.shape, pixel_size), ps.dtype)
+    return jnp.mean((jnp.log(ps + floor) - jnp.log(pt + floor)) ** 2)
+
+
+def _signed_distance(mask: np.ndarray | Array, pixel_size: float) -> Array:
+    """Signed distance (m) of each pixel centre to the nearest pixel of the other class,
+    positive inside ``mask`` (brute force over pixel pairs: images here are ≤ ~64²)."""
+    mask = jnp.asarray(mask)
+    h, w = mask.shape
+    yy, xx = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    pts = jnp.stack([yy.ravel(), xx.ravel()], -1).astype(jnp.float32)
+    m = mask.ravel()
+    d2 = jnp.sum((pts[:, None, :] - pts[None, :, :]) ** 2, -1)
+    other = m[:, None] != m[None, :]
+    dmin = jnp.sqrt(jnp.min(jnp.where(other, d2, jnp.inf), axis=1))
+    dmin = jnp.where(jnp.isfinite(dmin), dmin, 0.0)
+    return (jnp.where(m, dmin - 0.5, -(dmin - 0.5)) * pixel_size).reshape(h, w)
+
+
+def edge_profile(img: Float[Array, "h w"], pixel_size: float, edges) -> Float[Array, " b"]:
+    """Edge-darkening profile: mean of d/mean(d) over the pixels in each bin of ``edges`` of
+    signed distance (m) to the median contour (positive on the dark side). The contour mask
+    and the distances are constants (no gradient); the densities carry the gradient."""
+    img = jnp.asarray(img)
+    rel = img / (jnp.mean(img) + 1e-30)
+    ref = jax.lax.stop_gradient(rel)
+    sd = jax.lax.stop_gradient(_signed_distance(ref > jnp.median(ref), pixel_size))
+    e = jnp.asarray(edges, img.dtype)
+    inbin = ((sd[None] >= e[:-1, None, None]) & (sd[None] < e[1:, None, None])).astype(img.dtype)  # [b,h,w]
+    return jnp.sum(inbin * rel[None], axis=(1, 2)) / jnp.maximum(jnp.sum(inbin, axis=(1, 2)), 1.0)
+
+
+def edge_bins(pixel_size: float, reach: int = 6) -> np.ndarray:
+    """Signed-distance bin edges (m): one pixel wide, ``reach`` pixels to each side."""
+    return (np.arange(-reach, reach + 1) * pixel_size).astype(np.float64)
+
+
+def edge_loss(sim: Float[Array, "h w"], target, pixel_size: float) -> Float[Array, ""]:
+    """mean over bins of (profile_sim − profile_target)², :func:`edge_profile` of each (the
+    target's averaged over tiles)."""
+    edges = edge_bins(pixel_size)
+    ps = edge_profile(sim, pixel_size, edges)
+    pt = jnp.asarray(target_statistic("edge", target, sim.shape, pixel_size), ps.dtype)
+    return jnp.mean((ps - pt) ** 2)
+
+
 def image_loss(sim: Float[Array, "h w"], target: Float[Array, "h w"], pixel_size: float,
                weights: dict[str, float] | None = None, levels: int = 3) -> Float[Array, ""]:
     """Weighted sum of the losses above; ``weights`` keys from ``LOSSES`` (default l2 only).
 
     The Sinkhorn term is divided by the image area so that it is dimensionless like the others.
+    ``spectrum`` and ``edge`` accept a target larger than ``sim`` (same pixel size; statistics
+    averaged over tiles); the pixel terms (``l2``, ``sinkhorn``) and ``mass`` need equal shapes.
     """
     weights = {"l2": 1.0} if weights is None else dict(weights)
     unknown = set(weights) - set(LOSSES)
     if unknown:
         raise ValueError(f"unknown loss term(s) {sorted(unknown)}; choose from {LOSSES}")
+    if tuple(np.shape(target)) != tuple(sim.shape):
+        pixel = [k for k in ("l2", "sinkhorn", "mass") if weights.get(k, 0.0)]
+        if pixel:
+            raise ValueError(f"loss term(s) {pixel} compare pixels and need the target on the simulated "
+                             f"image's grid {tuple(sim.shape)}, got {tuple(np.shape(target))}; "
+                             "use the statistics 'spectrum' and 'edge'")
     total = 0.0
     if weights.get("l2", 0.0):
         total = total + weights["l2"] * multiscale_l2(sim, target, levels)
@@ -107,4 +249,40 @@ def image_loss(sim: Float[Array, "h w"], target: Float[Array, "h w"], pixel_size
         total = total + weights["sinkhorn"] * sinkhorn(sim, target, pixel_size) / area
     if weights.get("mass", 0.0):
         total = total + weights["mass"] * mass_mismatch(sim, target)
+    if weights.get("spectrum", 0.0):
+        total = total + weights["spectrum"] * spectrum_loss(sim, target, pixel_size)
+    if weights.get("edge", 0.0):
+        total = total + weights["edge"] * edge_loss(sim, target, pixel_size)
     return total
+
+
+def residuals(sim: Float[Array, "h w"], target, pixel_size: float, weights: dict[str, float] | None = None,
+              levels: int = 3) -> Float[Array, " r"]:
+    """A residual vector r with |r|² = :func:`image_loss` for the sum-of-squares terms (``l2``,
+    ``mass``, ``spectrum``, ``edge``), for Gauss–Newton / Levenberg–Marquardt steps and the
+    Laplace uncertainty. ``sinkhorn`` is not a sum of squares: a ``ValueError``."""
+    weights = {"l2": 1.0} if weights is None else dict(weights)
+    if weights.get("sinkhorn", 0.0):
+        raise ValueError("the 'sinkhorn' loss is not a sum of squares: no residual vector (use Adam)")
+    image_loss(sim, target, pixel_size, {k: 0.0 for k in weights}, levels)  # validates names and shapes
+    parts = []
+    if weights.get("l2", 0.0):
+        s, t = sim, jnp.asarray(target)
+        for _ in range(levels):
+            scale = jnp.sqrt(weights["l2"] / (levels * s.size * (jnp.mean(t * t) + 1e-30)))
+            parts.append(((s - t) * scale).ravel())
+            s, t = _pool(s), _pool(t)
+    if weights.get("mass", 0.0):
+        st = jnp.sum(jnp.asarray(target))
+        parts.append(jnp.sqrt(weights["mass"]) * ((jnp.sum(sim) - st) / (st + 1e-30))[None])
+    if weights.get("spectrum", 0.0):
+        edges = spectrum_bins(sim.shape, pixel_size)
+        ps = radial_spectrum(sim, pixel_size, edges)
+        pt = jnp.asarray(target_statistic("spectrum", target, sim.shape, pixel_size), ps.dtype)
+        parts.append(jnp.sqrt(weights["spectrum"] / ps.size) * (jnp.log(ps + 1e-8) - jnp.log(pt + 1e-8)))
+    if weights.get("edge", 0.0):
+        edges = edge_bins(pixel_size)
+        ps = edge_profile(sim, pixel_size, edges)
+        pt = jnp.asarray(target_statistic("edge", target, sim.shape, pixel_size), ps.dtype)
+        parts.append(jnp.sqrt(weights["edge"] / ps.size) * (ps - pt))
+    return jnp.concatenate(parts)
