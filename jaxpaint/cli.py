@@ -174,6 +174,10 @@ def cmd_fit(args) -> int:
 
 def cmd_bench(args) -> int:
     """`jaxpaint bench KIND`: run a benchmark (see jaxpaint.bench); returns its exit code."""
+    if args.kind == "fit":  # gradient vs forward time and memory vs steps (issue 5)
+        from .bench.gradient import main as bench_fit
+
+        return bench_fit(args)
     from .bench import run_bench
 
     return run_bench(args)
@@ -223,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=cmd_fit)
 
     b = sub.add_parser("bench", help="benchmarks: accuracy (run time vs error), stability (largest stable dt), speed")
-    b.add_argument("kind", choices=("accuracy", "stability", "speed", "report"),
+    b.add_argument("kind", choices=("accuracy", "stability", "speed", "report", "fit"),
                    help="accuracy: error vs run time per validation case; stability: dt x viscosity x elasticity x "
                         "resolution grid for the paint presets; speed: ms per step; report: write the README tables from "
                         "their JSON")

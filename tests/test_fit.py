@@ -187,3 +187,52 @@ def test_bad_fit_inputs_are_named_errors():
     space = ParamSpace.create(["solvent.viscosity"], around={"solvent.viscosity": 1.0})
     with pytest.raises(ValueError, match="target"):
         FitProblem(scene=scene, space=space, steps=5, target=np.full((1, 8), np.nan), extent=(0, 1, -0.5, 0.5))
+
+
+def _texture(n, corr, seed):
+    """A positive random texture with correlation length ``corr`` pixels (Gaussian-filtered noise)."""
+    rng = np.random.default_rng(seed)
+    f = np.fft.fft2(rng.standard_normal((n, n)))
+    k = np.fft.fftfreq(n)
+    g = np.exp(-0.5 * (2 * np.pi * corr) ** 2 * (k[:, None] ** 2 + k[None, :] ** 2))
+    x = np.real(np.fft.ifft2(f * g))
+    return 1.0 + 0.3 * x / x.std()
+
+
+def test_spectrum_and_edge_losses_compare_statistics_not_pixels():
+    from jaxpaint.inverse.losses import radial_spectrum, residuals, spectrum_bins, spectrum_loss
+
+    px = 1e-3
+    a, b = _texture(32, 2.0, 0), _texture(32, 2.0, 1)  # same statistics, different pixels
+    c = _texture(32, 5.0, 2)  # coarser texture
+    big = _texture(128, 2.0, 3)  # a larger target with a's statistics: compared tile by tile
+    s_ab, s_ac = float(spectrum_loss(jnp.asarray(a), b, px)), float(spectrum_loss(jnp.asarray(a), c, px))
+    assert s_ac > 5 * s_ab
+    assert float(spectrum_loss(jnp.asarray(a), big, px)) < 0.5 * s_ac
+    assert float(spectrum_loss(jnp.asarray(a), a, px)) == pytest.approx(0.0, abs=1e-9)  # float32 round-off
+    # a coarser texture has relatively more power at low frequency
+    e = spectrum_bins((32, 32), px)
+    pa, pc = np.asarray(radial_spectrum(a, px, e)), np.asarray(radial_spectrum(c, px, e))
+    assert pc[0] / pc[-1] > pa[0] / pa[-1]
+    # edge profile: a tide line (the dark side's first pixel row along the median contour made
+    # 1.5× darker) raises the profile's first dark-side bin and nothing on the light side
+    from jaxpaint.inverse.losses import _signed_distance, edge_bins, edge_profile
+
+    w = {"spectrum": 1.0, "edge": 1.0}
+    sd = np.asarray(_signed_distance(a > np.median(a), px))
+    rim = a.copy()
+    rim[(sd >= 0) & (sd < px)] *= 1.5
+    eb = edge_bins(px)
+    pa, pr = np.asarray(edge_profile(a, px, eb)), np.asarray(edge_profile(rim, px, eb))
+    first_dark = int(np.searchsorted(eb, 0.0, side="right")) - 1
+    assert pr[first_dark] > pa[first_dark] * 1.2
+    assert float(image_loss(jnp.asarray(rim), a, px, {"edge": 1.0})) > 0
+    assert float(image_loss(jnp.asarray(a), a, px, {"edge": 1.0})) == pytest.approx(0.0, abs=1e-9)
+    # residual vector: |r|² is the loss; gradients are finite
+    r = residuals(jnp.asarray(a), big, px, w)
+    assert float(jnp.sum(r * r)) == pytest.approx(float(image_loss(jnp.asarray(a), big, px, w)), rel=1e-6)
+    g = jax.grad(lambda s: image_loss(s, big, px, w))(jnp.asarray(a))
+    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.max(jnp.abs(g))) > 0
+    # pixel terms refuse a target of another shape
+    with pytest.raises(ValueError, match="grid"):
+        image_loss(jnp.asarray(a), big, px, {"l2": 1.0, "spectrum": 1.0})

@@ -60,6 +60,10 @@ def _fit_dir(tmp_path: Path, toml: str, image: str | None = "png") -> Path:
     (GOOD.replace("iterations = 2", "iterations = 0"), "png", "iterations"),
     (GOOD.replace('[fit]', '[fitting]'), "png", "fitting"),
     ("this is = not [toml", "png", "TOML"),
+    (GOOD.replace("iterations = 2", "iterations = 2\nloss = { ssim = 1.0 }"), "png", "ssim"),
+    (GOOD.replace("iterations = 2", "iterations = 2\nloss = { spectrum = -1.0 }"), "png", "spectrum"),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nmethod = "newton"'), "png", "newton"),
+    (GOOD.replace("iterations = 2", "iterations = 2\nloss = { spectrum = 1.0 }"), "png", "3D"),
 ])
 def test_bad_fit_directory_is_a_named_error(tmp_path, capsys, toml, image, fragment):
     d = _fit_dir(tmp_path, toml, image)
@@ -83,7 +87,8 @@ def test_good_fit_toml_parses():
 def test_shipped_fit_cases_are_valid():
     root = Path(__file__).resolve().parents[1] / "fits"
     cases = sorted(p.parent for p in root.glob("*/fit.toml"))
-    assert len(cases) >= 3
+    assert len(cases) >= 4
+    assert any("spectrum" in read_fit_toml(c)["fit"].get("loss", {}) for c in cases)  # a wash fitted on statistics
     for c in cases:
         cfg = read_fit_toml(c)
         assert (c / cfg["target"]["image"]).exists()

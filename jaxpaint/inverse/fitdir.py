@@ -22,11 +22,20 @@
     lr = 0.1                # optional
     starts = 1              # optional: multi-start
     layer = "total"         # optional: "total" | "deposited"
-    loss = { l2 = 1.0 }     # optional: l2, sinkhorn, mass weights
+    loss = { l2 = 1.0 }     # optional: l2, sinkhorn, mass, spectrum, edge weights (see below)
+    method = "adam"         # optional: "adam" | "lm" (Levenberg–Marquardt; sum-of-squares losses)
     [fit.init]              # optional start values (default: the preset's)
     "solvent.capillary_radius" = 5e-6
     [fit.bounds]            # optional [lower, upper] (default: start / 100 .. start * 100)
     "solvent.capillary_radius" = [1e-8, 1e-3]
+
+A loss of statistics only (``loss = { spectrum = 1.0, edge = 1.0 }``, for targets such as the
+tiling washes that share texture, not shape, with the simulation) needs a 3D scene: the simulated
+image covers the scene's square (``scene.info["extent"]``) at ``pixels`` columns, the whole
+target (``crop = "none"``, with its ``pixel_size``) is resampled to the same pixel size and its
+statistics are averaged over tiles of the simulated image's size. ``preset`` may also name a
+fitting scene of :data:`jaxpaint.inverse.synthetic.FIT_SCENES` (``watercolor_wash``,
+``recovery_band``).
 
 Results: ``params.json`` (value and std per parameter, correlation, final loss, wall time),
 ``history.jsonl`` and ``checkpoint.npz`` (resumable), ``compare.png`` and ``loss.png``.
@@ -43,7 +52,8 @@ import numpy as np
 
 SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options"}
 TARGET_EXTRA = {"pixels"}
-FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip"}
+FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method"}
+STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
 
@@ -77,6 +87,18 @@ def read_fit_toml(fit_dir: Path) -> dict:
     it = fit.get("iterations", 30)
     if not isinstance(it, int) or it < 1:
         raise ValueError(f"fit.toml [fit]: iterations must be a positive integer, got {it!r}")
+    from .losses import LOSSES
+
+    loss = fit.get("loss", {"l2": 1.0})
+    if not isinstance(loss, dict) or not loss:
+        raise ValueError(f"fit.toml [fit]: loss must be a table of weights, e.g. {{ l2 = 1.0 }}, got {loss!r}")
+    for name, wgt in loss.items():
+        if name not in LOSSES:
+            raise ValueError(f"fit.toml [fit] loss: unknown term {name!r}; known: {', '.join(LOSSES)}")
+        if not (isinstance(wgt, (int, float)) and wgt >= 0 and math.isfinite(wgt)):
+            raise ValueError(f"fit.toml [fit] loss: weight of {name!r} must be a number >= 0, got {wgt!r}")
+    if fit.get("method", "adam") not in ("adam", "lm"):
+        raise ValueError(f"fit.toml [fit]: method must be 'adam' or 'lm', got {fit.get('method')!r}")
     for name, (lo, hi) in fit.get("bounds", {}).items():
         if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and 0 < lo < hi):
             raise ValueError(f"fit.toml [fit.bounds] {name}: need 0 < lower < upper, got [{lo}, {hi}]")
@@ -94,19 +116,23 @@ def build_problem(fit_dir: Path, cfg: dict):
     from .fit import FitProblem, ParamSpace, differentiable
     from .targets import load_target
 
+    from .synthetic import FIT_SCENES
+
     sc, tg, ft = cfg["scene"], dict(cfg["target"]), cfg["fit"]
     pixels = int(tg.pop("pixels", 48))
     target = load_target(tg, base_dir=fit_dir).centred()
     kw = dict(sc.get("options", {}))
     dim = int(sc.get("dim", 3))
+    weights = {k: float(v) for k, v in ft.get("loss", {"l2": 1.0}).items()}
+    if {k for k, v in weights.items() if v} <= STAT_LOSSES:
+        return _statistics_problem(sc, ft, target, pixels, kw, dim, weights)
     if sc.get("from_target"):
         _, angle, length, width = target.moments()
         kw.setdefault("length", float(length))
         kw.setdefault("width", float(width))
         if dim == 3:
             kw.setdefault("angle", float(angle))
-    scene = make_scene(sc["preset"], dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
-    scene = differentiable(scene)
+    scene = _make(sc, dim, ft, kw)
     # the fitting grid: the target's extent at ``pixels`` columns (square pixels)
     x0, x1, y0, y1 = target.extent
     w = min(pixels, target.density.shape[1])
@@ -116,16 +142,61 @@ def build_problem(fit_dir: Path, cfg: dict):
         image, extent = row, (x0, x1, -0.5, 0.5)
     else:
         image, extent = target.resampled(target.extent, (h, w)).density, target.extent
+    start, space = _start_and_space(scene, ft)
+    problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 60)), target=np.asarray(image),
+                         extent=tuple(extent), loss_weights=dict(ft.get("loss", {"l2": 1.0})),
+                         layer=ft.get("layer", "total"), normalise=target.kind != "density")
+    return problem, start, target
+
+
+def _make(sc: dict, dim: int, ft: dict, kw: dict):
+    from ..scenes import make_scene
+    from .fit import differentiable
+    from .synthetic import FIT_SCENES
+
+    name = sc["preset"]
+    if name in FIT_SCENES:
+        scene = FIT_SCENES[name](dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
+    else:
+        scene = make_scene(name, dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
+    return differentiable(scene)
+
+
+def _start_and_space(scene, ft: dict):
+    from .fit import ParamSpace
+
     start = {k: float(ft.get("init", {}).get(k, float(scene.params.get(k)))) for k in ft["params"]}
     for k, v in start.items():
         if not v > 0:
             raise ValueError(f"{k}: the preset's value is {v}; give a positive start in [fit.init] "
                              "(parameters are fitted in log space)")
     bounds = {k: tuple(v) for k, v in ft.get("bounds", {}).items()}
-    space = ParamSpace.create(ft["params"], bounds=bounds, around=start)
-    problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 60)), target=np.asarray(image),
-                         extent=tuple(extent), loss_weights=dict(ft.get("loss", {"l2": 1.0})),
-                         layer=ft.get("layer", "total"), normalise=target.kind != "density")
+    return start, ParamSpace.create(ft["params"], bounds=bounds, around=start)
+
+
+def _statistics_problem(sc: dict, ft: dict, target, pixels: int, kw: dict, dim: int, weights: dict):
+    """A fit on statistics (``loss`` terms ``spectrum``/``edge`` only): the simulated image covers
+    the scene's painted square (``scene.info["extent"]``, else the fluid's extent) at ``pixels``
+    columns; the whole target is resampled to the same pixel size and compared through its
+    tile-averaged statistics (:mod:`jaxpaint.inverse.losses`), not pixel by pixel."""
+    from ..render import image_extent
+    from .fit import FitProblem
+
+    if dim != 3:
+        raise ValueError("fit.toml: a fit on statistics (spectrum/edge) needs a 3D scene (an image)")
+    scene = _make(sc, dim, ft, kw)
+    ext = scene.info.get("extent") or image_extent(scene.state, margin=0.0)
+    x0, x1, y0, y1 = map(float, ext)
+    w = int(pixels)
+    px = (x1 - x0) / w
+    h = max(2, int(round((y1 - y0) / px)))
+    tx0, tx1, ty0, ty1 = target.extent
+    shape_t = (max(1, int(round((ty1 - ty0) / px))), max(1, int(round((tx1 - tx0) / px))))
+    big = target.resampled(target.extent, shape_t).density
+    start, space = _start_and_space(scene, ft)
+    problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 40)), target=np.asarray(big),
+                         extent=(x0, x0 + w * px, y0, y0 + h * px), loss_weights=weights,
+                         layer=ft.get("layer", "total"), image_shape=(h, w))
     return problem, start, target
 
 
@@ -141,7 +212,7 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     ft = cfg["fit"]
     res = run_fit(problem, start, int(ft.get("iterations", 30)), lr=float(ft.get("lr", 0.1)),
                   clip=float(ft.get("clip", 1.0)), out_dir=out_dir, resume=resume, starts=int(ft.get("starts", 1)),
-                  progress=progress)
+                  progress=progress, method=ft.get("method", "adam"))
     return write_results(problem, res, start, target, out_dir, time.perf_counter() - t0)
 
 
@@ -171,6 +242,8 @@ def _figures(problem, res, out_dir: Path):
 
     sim = np.asarray(problem.compared(jnp.asarray(res.u)))
     tgt = np.asarray(problem.target)
+    if tgt.shape != sim.shape:
+        return _figures_statistics(problem, res, out_dir, sim, tgt)
     ext = [v * 1e3 for v in problem.extent]
     two_d = sim.shape[0] == 1
     fig, axs = plt.subplots(1, 3, figsize=(12, 3.6))
@@ -190,6 +263,55 @@ def _figures(problem, res, out_dir: Path):
         ax.set_title(title)
     fig.tight_layout()
     fig.savefig(out_dir / "compare.png", dpi=110)
+    plt.close(fig)
+    hist = [h for h in res.history if h.get("loss") is not None]
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    ax.semilogy([h["iteration"] for h in hist], [h["loss"] for h in hist], "o-", ms=3)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("loss")
+    fig.tight_layout()
+    fig.savefig(out_dir / "loss.png", dpi=110)
+    plt.close(fig)
+
+
+def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.ndarray):
+    """compare.png for a fit on statistics: a target tile, the fit, and the two statistics."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .losses import _tiles, edge_bins, radial_spectrum, spectrum_bins, target_statistic, edge_profile
+
+    px = problem.pixel_size
+    edges = spectrum_bins(sim.shape, px)
+    fc = np.sqrt(edges[:-1] * edges[1:])
+    ps = np.asarray(radial_spectrum(sim, px, edges))
+    pt = np.asarray(target_statistic("spectrum", tgt, sim.shape, px))
+    e_edges = edge_bins(px)
+    ec = 0.5 * (e_edges[:-1] + e_edges[1:]) * 1e3
+    es = np.asarray(edge_profile(sim, px, e_edges))
+    et = np.asarray(target_statistic("edge", tgt, sim.shape, px))
+    fig, axs = plt.subplots(1, 4, figsize=(16, 3.8))
+    ext = [v * 1e3 for v in problem.extent]
+    tile = _tiles(tgt, sim.shape)[0]
+    for ax, img, title in zip(axs[:2], [tile, sim], ["target (one tile)", "fit"]):
+        im = ax.imshow(img / img.mean(), extent=ext, cmap="magma_r", origin="lower")
+        fig.colorbar(im, ax=ax, shrink=0.8, label="density / mean")
+        ax.set_title(title)
+        ax.set_xlabel("x (mm)")
+    axs[2].loglog(fc, pt, "o-", label="target (tile mean)")
+    axs[2].loglog(fc, ps, "s-", label="fit")
+    axs[2].set_xlabel("frequency (cycles/m)")
+    axs[2].set_title("radial power spectrum of d/mean − 1")
+    axs[2].legend()
+    axs[3].plot(ec, et, "o-", label="target")
+    axs[3].plot(ec, es, "s-", label="fit")
+    axs[3].set_xlabel("signed distance to the median contour (mm, dark side +)")
+    axs[3].set_title("edge profile (d/mean)")
+    axs[3].legend()
+    fig.tight_layout()
+    fig.savefig(out_dir / "compare.png", dpi=100)
     plt.close(fig)
     hist = [h for h in res.history if h.get("loss") is not None]
     fig, ax = plt.subplots(figsize=(5, 3.4))

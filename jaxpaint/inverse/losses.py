@@ -19,9 +19,10 @@
     a function of the signed distance (m) to the contour where d crosses its own median (dark
     side positive), so a tide line is a peak just on the dark side of the contour.
 
-  A target larger than the simulated image is cut into tiles of the simulated image's size and
-  its statistics averaged over the tiles (Welch's method), so both sides are measured on
-  patches of the same physical size and pixel.
+  A target of another shape than the simulated image (at the same pixel size) is cut into
+  tiles of the simulated image's size (half-tile strides, wrapping around: the target is taken
+  as periodic) and its statistics averaged over the tiles (Welch's method), so both sides are
+  measured on patches of the same physical size and pixel.
 
 All are smooth, jittable and differentiable in the simulated image (the contour mask and the
 distances of :func:`edge_profile` are held constant, the densities carry the gradient);
@@ -143,12 +144,19 @@ def radial_spectrum(img: Float[Array, "h w"], pixel_size: float, edges) -> Float
 
 
 def _tiles(img: np.ndarray, shape: tuple[int, int]) -> list[np.ndarray]:
-    """Non-overlapping tiles of ``shape`` cut from ``img`` (at least the top-left one)."""
+    """Tiles of ``shape`` cut from ``img`` at half-tile strides, wrapping periodically around
+    its edges (statistics targets are taken as periodic: the scanned washes tile seamlessly),
+    so that a target smaller than one tile still gives one."""
     h, w = shape
     H, W = img.shape
-    if H < h or W < w:
-        raise ValueError(f"target {img.shape} is smaller than the simulated image {shape}")
-    return [img[i:i + h, j:j + w] for i in range(0, H - h + 1, h) for j in range(0, W - w + 1, w)]
+    sy, sx = max(1, h // 2), max(1, w // 2)
+    out = []
+    for i in range(max(1, H // sy)):
+        rows = np.arange(i * sy, i * sy + h) % H
+        for j in range(max(1, W // sx)):
+            cols = np.arange(j * sx, j * sx + w) % W
+            out.append(img[np.ix_(rows, cols)])
+    return out
 
 
 _STAT_CACHE: dict = {}
@@ -198,7 +206,8 @@ def _signed_distance(mask: np.ndarray | Array, pixel_size: float) -> Array:
 
 def edge_profile(img: Float[Array, "h w"], pixel_size: float, edges) -> Float[Array, " b"]:
     """Edge-darkening profile: mean of d/mean(d) over the pixels in each bin of ``edges`` of
-    signed distance (m) to the median contour (positive on the dark side). The contour mask
+    signed distance (m) to the median contour (positive on the dark side), with one
+    pseudo-pixel of value 1 per bin. The contour mask
     and the distances are constants (no gradient); the densities carry the gradient."""
     img = jnp.asarray(img)
     rel = img / (jnp.mean(img) + 1e-30)
@@ -206,7 +215,9 @@ def edge_profile(img: Float[Array, "h w"], pixel_size: float, edges) -> Float[Ar
     sd = jax.lax.stop_gradient(_signed_distance(ref > jnp.median(ref), pixel_size))
     e = jnp.asarray(edges, img.dtype)
     inbin = ((sd[None] >= e[:-1, None, None]) & (sd[None] < e[1:, None, None])).astype(img.dtype)  # [b,h,w]
-    return jnp.sum(inbin * rel[None], axis=(1, 2)) / jnp.maximum(jnp.sum(inbin, axis=(1, 2)), 1.0)
+    # one pseudo-pixel at the mean (d/mean = 1) per bin: a bin that few or no pixels reach (far
+    # from any contour in a small image) reads ≈ 1 instead of jumping with one pixel
+    return (jnp.sum(inbin * rel[None], axis=(1, 2)) + 1.0) / (jnp.sum(inbin, axis=(1, 2)) + 1.0)
 
 
 def edge_bins(pixel_size: float, reach: int = 6) -> np.ndarray:

@@ -113,4 +113,48 @@ def recovery_problem(keys=tuple(TRUTH), steps: int = 100, pixels: int = 64, nois
     return problem, truth
 
 
-__all__ = ["TRUTH", "recovery_scene", "recovery_problem", "blur_and_noise"]
+def wash_scene(dim: int = 3, spacing: float | None = None, dt: float | None = None, full: bool = False,
+               fitted=(), half: int = 12, blobs: int = 7, seed: int = 0, **kw) -> Scene:
+    """A wet-in-wet watercolour wash for fitting on statistics (``fits/wash_*``): a square of
+    paper (2·``half`` spacings a side) under a clear film of one liquid, ``paint`` (one layer),
+    with ``blobs`` discs of pigmented paint (C = 0.3, two layers, radii 2.5–5 d_p, seeded)
+    dropped in. Flow, diffusion and absorption turn the discs into a mottled wash whose
+    density spectrum and edge profiles the fit compares with a scan. 3D only (an image needs
+    two dimensions); d_p = 2 mm by default. ``kw``: material values ``viscosity``,
+    ``diffusivity_weight``, ``capillary_radius`` of ``paint``."""
+    if dim != 3:
+        raise ValueError("the wash scene is 3D (its statistics need an image)")
+    dp = spacing or 2e-3
+    dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
+    mat = {"viscosity": 0.1, "diffusivity_weight": 3e-5, "capillary_radius": 3e-5, "surface_tension": 0.07275}
+    for k in list(kw):
+        if k in mat:
+            mat[k] = float(kw.pop(k))
+    if kw:
+        raise ValueError(f"wash scene: unknown option(s) {sorted(kw)}")
+    H = half * dp
+    rng = np.random.default_rng(seed)
+    film = _layer(3, -H, H, 0.0, dp, dp, -H, H)
+    pts = []
+    for _ in range(blobs):
+        c = rng.uniform(-0.7 * H, 0.7 * H, 2)
+        r = rng.uniform(2.5, 5.0) * dp
+        layer = _layer(3, -H, H, dp, 3 * dp, dp, -H, H)
+        pts.append(layer[np.hypot(layer[:, 0] - c[0], layer[:, 1] - c[1]) <= r])
+    paint = np.unique(np.round(np.concatenate(pts) / (0.5 * dp)).astype(np.int64), axis=0) * (0.5 * dp)
+    paper = _paper(3, -H - 4 * dp, H + 4 * dp, dp, -H - 4 * dp, H + 4 * dp)
+    scene = paint_scene("watercolor_wash", 3, dp, dt, {"paint": mat},
+                        [(film, "paint", 0.0, 0.0), (paint, "paint", PAINT_C0, 0.0)], paper, steps=40,
+                        viscosity="explicit", fitted=tuple(fitted) or tuple(TRUTH), absorb_width=dp,
+                        info={"extent": [-H, H, -H, H]})
+    sub = _diffusion_substeps(dt, 2 * dp, {"paint": {"diffusivity_weight": 4 * mat["diffusivity_weight"]}})
+    return replace(scene, cfg=replace(scene.cfg, diffusion_substeps=max(sub, scene.cfg.diffusion_substeps)))
+
+
+# scenes that ``fit.toml`` may name besides the presets of jaxpaint.scenes
+FIT_SCENES = {"watercolor_wash": wash_scene,
+              "recovery_band": lambda dim=2, spacing=None, dt=None, full=False, fitted=(), **kw:
+              recovery_scene(dim=dim, spacing=spacing or 1e-3, dt=dt, fitted=tuple(fitted) or tuple(TRUTH), **kw)}
+
+
+__all__ = ["TRUTH", "recovery_scene", "recovery_problem", "blur_and_noise", "wash_scene", "FIT_SCENES"]
