@@ -93,9 +93,9 @@ def main(args) -> int:
     if steps == 20:  # the bench parser's default is for the speed bench
         steps = 100
     cases = [("recovery_band_2d", lambda: differentiable(recovery_scene()), (1, 64), "layers",
-              (25, 50, 100, 200, 400))]
+              (25, 100, 400))]
     if not quick:
-        cases.append(("wash_3d", lambda: differentiable(wash_scene()), (32, 32), "total", (10, 20, 40, 80)))
+        cases.append(("wash_3d", lambda: differentiable(wash_scene()), (32, 32), "total", (10, 40, 160)))
     with jax.enable_x64(False):
         records = []
         for name, make, shape, layer, mem in cases:
