@@ -236,3 +236,21 @@ def test_spectrum_and_edge_losses_compare_statistics_not_pixels():
     # pixel terms refuse a target of another shape
     with pytest.raises(ValueError, match="grid"):
         image_loss(jnp.asarray(a), big, px, {"l2": 1.0, "spectrum": 1.0})
+
+
+def test_a_parameter_the_image_does_not_see_gets_infinite_std(recovery):
+    """A parameter with exactly no effect on the image (the recovery scene compiles no
+    elasticity stage, so paint.elasticity changes nothing — as a capillary radius too small for
+    any particle to reach the absorbed-fraction window within the rollout, the stroke fits'
+    r_c = 1e-7 m over 40 steps) is undetermined: Gauss–Newton reports std = inf and NaN
+    correlations, not the 0 that the pseudo-inverse of a zero column gives."""
+    from jaxpaint.inverse.fit import gauss_newton_std
+
+    keys = ("paint.viscosity", "paint.elasticity")
+    problem, truth = recovery_problem(keys, scene=recovery, steps=100, pixels=32, noise=0.02, seed=1,
+                                      start={"paint.viscosity": 0.1, "paint.elasticity": 1.0})
+    u = jnp.asarray(problem.space.coords([0.12, 1.0]))
+    std, corr = gauss_newton_std(problem, u)
+    assert std["paint.elasticity"] == np.inf
+    assert np.isfinite(std["paint.viscosity"]) and std["paint.viscosity"] > 0
+    assert np.isnan(corr[0, 1]) and np.isnan(corr[1, 0])

@@ -496,7 +496,8 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
     """Laplace / Gauss–Newton standard deviations of the fitted values and their correlation.
 
     Residuals r = S(u) − T per pixel (for the statistics losses, :meth:`FitProblem.residuals`); J = ∂r/∂u (forward mode, one pass per parameter);
-    s² = |r|²/(n − p); Cov_u = s² (JᵀJ)⁻¹; std(v_k) = v_k · (dlog v/du)_k · √Cov_u[kk].
+    s² = |r|²/(n − p); Cov_u = s² (JᵀJ)⁻¹; std(v_k) = v_k · (dlog v/du)_k · √Cov_u[kk]. A parameter
+    whose column of J is zero gets std = inf (undetermined) and NaN correlations.
     """
     target = jnp.asarray(problem.target)
     stats = any(problem.loss_weights.get(k, 0.0) for k in ("spectrum", "edge"))
@@ -518,6 +519,14 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
     std = np.sqrt(np.maximum(np.diag(cov_v), 0.0))
     d = np.where(std > 0, std, 1.0)
     corr = cov_v / np.outer(d, d)
+    # a parameter the image does not depend on at all (its Jacobian column is exactly zero, e.g.
+    # a capillary radius too small for any particle to reach the absorbed-fraction window
+    # within the rollout) is undetermined: std = inf, not the 0 that the pseudo-inverse gives
+    col = np.linalg.norm(np.asarray(J, np.float64), axis=0)
+    flat = ~(col > 1e-12 * max(float(col.max(initial=0.0)), 1e-300))
+    std = np.where(flat, np.inf, std)
+    corr[flat, :] = np.nan
+    corr[:, flat] = np.nan
     return dict(zip(problem.space.keys, map(float, std))), corr
 
 
