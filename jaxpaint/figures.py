@@ -31,11 +31,17 @@ from .colour import to_uint8
 MATERIAL_COLOURS = ("#1f5fa8", "#7fb7e6", "#c8553d", "#588b3a", "#8e6bb3", "#d4a017")
 
 
-def _subplots(nrows=1, ncols=1, figsize=(6, 4), dpi=100, squeeze=True):
+def subplots(nrows=1, ncols=1, figsize=(6, 4), dpi=100, squeeze=True, **kw):
+    """``(fig, axes)`` like ``pyplot.subplots`` but on a standalone Agg canvas: nothing is
+    registered with pyplot and the backend of an interactive session (Jupyter inline) is left
+    alone. ``kw`` goes to ``Figure.subplots`` (e.g. ``gridspec_kw``, ``sharex``)."""
     fig = Figure(figsize=figsize, dpi=dpi)
     FigureCanvasAgg(fig)
-    axes = fig.subplots(nrows, ncols, squeeze=squeeze)
+    axes = fig.subplots(nrows, ncols, squeeze=squeeze, **kw)
     return fig, axes
+
+
+_subplots = subplots
 
 
 def _np(a) -> np.ndarray:

@@ -486,7 +486,7 @@ def _poiseuille(solver: str, n: int, dt_factor: float, kernel: str, x64: bool):
         return _record(f"poiseuille_{solver}", solver, dp, cfg.dt, dt_factor, kernel, _dtype_name(x64), r.wall_s,
                        r.compile_s, err, "max |v - v_exact| / max v_exact", len(x), steps, float(st.time),
                        dt_over_viscous_limit=dt_factor, max_transverse=float(np.max(np.abs(v[:, 1])) / exact.max()),
-                       cg_iterations_max=int(st.health.cg_iterations))
+                       cg_residual_max=float(st.health.cg_residual))
 
 
 def case_poiseuille(quick: bool) -> list[dict]:
@@ -654,17 +654,14 @@ REFERENCES = {
 
 def plot_pareto(records: list[dict], out_dir: str) -> list[str]:
     """One log–log plot of wall time against error per case: ``OUT/pareto_<case>.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..figures import subplots
     import matplotlib.ticker  # noqa: F401
 
     os.makedirs(out_dir, exist_ok=True)
     paths = []
     for case in dict.fromkeys(r["case"] for r in records):
         rs = [r for r in records if r["case"] == case]
-        fig, ax = plt.subplots(figsize=(6.4, 4.6))
+        fig, ax = subplots(figsize=(6.4, 4.6))
         groups: dict[tuple, list[dict]] = {}
         for r in rs:
             groups.setdefault(_group_key(r)[1:], []).append(r)
@@ -698,7 +695,6 @@ def plot_pareto(records: list[dict], out_dir: str) -> list[str]:
         fig.tight_layout()
         path = os.path.join(out_dir, f"pareto_{case}.png")
         fig.savefig(path, dpi=120)
-        plt.close(fig)
         paths.append(path)
     return paths
 

@@ -234,15 +234,12 @@ def plot(records: list[dict], out_dir: str) -> str:
     """Bar chart of ms per step per case (log scale) to OUT/speed.png."""
     import os
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..figures import subplots
 
     os.makedirs(out_dir, exist_ok=True)
     names = [r["case"] for r in records]
     ms = [r["ms_per_step"] for r in records]
-    fig, ax = plt.subplots(figsize=(8, 0.35 * len(names) + 1.2))
+    fig, ax = subplots(figsize=(8, 0.35 * len(names) + 1.2))
     ax.barh(names, ms, color="tab:blue")
     ax.set_xscale("log")
     ax.set_xlabel("ms per step (2-core CPU, float32)")
@@ -252,5 +249,4 @@ def plot(records: list[dict], out_dir: str) -> str:
     fig.tight_layout()
     path = os.path.join(out_dir, "speed.png")
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path

@@ -460,10 +460,7 @@ def markdown(summary: list[dict]) -> str:
 def heatmap(cells: list[dict], out_dir: str) -> str:
     """Status of every cell: one panel per preset, rows = solver × parameters × perturbation,
     columns = time step. ``OUT/stability.png``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..figures import subplots
     from matplotlib.colors import ListedColormap
 
     os.makedirs(out_dir, exist_ok=True)
@@ -472,7 +469,7 @@ def heatmap(cells: list[dict], out_dir: str) -> str:
     cmap = ListedColormap(colours)
     n_rows = [len({(c["solver"], c["viscosity_factor"], c["elasticity_factor"], c["perturbation"]) for c in cells
                    if (c["preset"], c["spacing"]) == key}) for key in presets]
-    fig, axes = plt.subplots(len(presets), 1, figsize=(8, 0.8 + sum(0.18 * r + 0.8 for r in n_rows)), squeeze=False,
+    fig, axes = subplots(len(presets), 1, figsize=(8, 0.8 + sum(0.18 * r + 0.8 for r in n_rows)), squeeze=False,
                              gridspec_kw={"height_ratios": [r + 3 for r in n_rows]})
     for ax, (preset, dp) in zip(axes[:, 0], presets):
         cs = [c for c in cells if c["preset"] == preset and c["spacing"] == dp]
@@ -497,7 +494,6 @@ def heatmap(cells: list[dict], out_dir: str) -> str:
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     path = os.path.join(out_dir, "stability.png")
     fig.savefig(path, dpi=120)
-    plt.close(fig)
     return path
 
 
