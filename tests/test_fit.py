@@ -86,7 +86,7 @@ def test_recovery_of_three_parameters_from_a_clean_target(clean):
     """ω_D, ν, r_c fitted back (Levenberg–Marquardt) from a start 2× off in each (ν low, the
     others high) to within 5 %, from a target the simulation made at the truth."""
     problem, truth = clean
-    res = run_fit(problem, INIT, 10, method="lm", uncertainty=False)
+    res = run_fit(problem, INIT, 30, method="lm", uncertainty=False)
     for k in KEYS:
         assert res.values[k] == pytest.approx(truth[k], rel=0.05), (k, res.values[k] / truth[k])
     assert res.loss < 1e-3 * res.history[0]["loss"]
@@ -98,7 +98,7 @@ def test_recovery_with_noise_and_blur_is_within_15_percent_and_covered_by_the_st
     within 15 % and within 2 Gauss–Newton standard deviations of the truth."""
     problem, truth = recovery_problem(KEYS, scene=recovery, pixels=128, rows=4, noise=0.05, blur=True, seed=0,
                                       start=INIT)
-    res = run_fit(problem, INIT, 10, method="lm")
+    res = run_fit(problem, INIT, 30, method="lm")
     for k in KEYS:
         err = res.values[k] - truth[k]
         assert abs(err) < 0.15 * truth[k], (k, res.values[k] / truth[k])

@@ -122,8 +122,8 @@ class FitProblem:
             raise ValueError(f"layer must be one of {LAYERS}, got {self.layer!r}")
         if self.radius is None:
             self.radius = 2.0 * self.scene.cfg.spacing  # splat radius r_g = h (MODEL.md §8)
-        if self.size_lists:
-            self.scene = sized_for(self.scene, self.steps)
+        if self.size_lists and self.scene.info.get("sized_for_steps", -1) < self.steps:
+            self.scene = sized_for(self.scene, self.steps)  # (skipped for a scene already sized: replace())
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -227,7 +227,7 @@ def sized_for(scene: Scene, steps: int, slack: float = 1.5, params=None) -> Scen
         need_fb = int(math.ceil(int(fb.max_count) * slack))
         if (not bool(ff.overflow) and not bool(fb.overflow) and need_ff <= cfg.fluid_neighbors.capacity
                 and need_fb <= cfg.boundary_neighbors.capacity):
-            return scene
+            return replace(scene, info={**scene.info, "sized_for_steps": int(steps)})
         grown = replace(cfg, fluid_neighbors=cfg.fluid_neighbors.grown(need_ff, int(ff.max_row) + 1, factor=1.0),
                         boundary_neighbors=cfg.boundary_neighbors.grown(need_fb, int(fb.max_row) + 1, factor=1.0))
         scene = reallocate(replace(scene, cfg=grown), scene.state)
