@@ -122,11 +122,8 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: dict, bloc
     has_paper = paper_x is not None and len(paper_x) > 0
     feats = features_for(materials, 1, has_paper, viscosity, fitted)
     substeps = _diffusion_substeps(dt, 2 * dp, materials) if feats.diffusion else 1
-    # loud failure on a blow-up: speed limit 10 x (initial + free-fall speed from the top). Not yet for
-    # absorbing scenes: there, particles whose absorbed fraction nears 1 lose their PCISPH pressure
-    # (weight 1 - a) and fall through the paper (tests/test_adaptive.py, the strict xfail), which the
-    # limit reports as a failure of the whole run.
-    if "speed_limit" not in cfg_kw and not feats.absorption:
+    # loud failure on a blow-up: speed limit 10 x (initial + free-fall speed from the top)
+    if "speed_limit" not in cfg_kw:
         floor = float(np.min(np.asarray(paper_x)[:, -1])) if has_paper else float(x[:, -1].min())
         cfg_kw["speed_limit"] = free_fall_speed_limit(float(np.max(np.linalg.norm(v, axis=1), initial=0.0)),
                                                       max(float(x[:, -1].max()) - floor, dp))

@@ -79,7 +79,7 @@ class Health(eqx.Module):
     max_speed: Float[Array, ""]
     pci_residual: Float[Array, ""]
     pci_iterations: Int[Array, ""]
-    cg_iterations: Int[Array, ""]
+    cg_residual: Float[Array, ""]
     rebuilds: Int[Array, ""]
 
     @classmethod
@@ -88,7 +88,7 @@ class Health(eqx.Module):
         z = jnp.zeros((), dtype)
         i = jnp.zeros((), jnp.int32)
         return cls(bad_step=i - 1, bad_code=i, bad_count=i, max_density_error=z, max_speed=z,
-                   pci_residual=z, pci_iterations=i, cg_iterations=i, rebuilds=i)
+                   pci_residual=z, pci_iterations=i, cg_residual=z, rebuilds=i)
 
 
 class State(eqx.Module):

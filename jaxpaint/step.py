@@ -89,13 +89,17 @@ def step(cfg: SimConfig, params: Materials, state: State, dt=None) -> State:
     rho0 = params.rest_density[mat]
     mu = params.viscosity[mat]
     m_eff = f.effective_mass
+    # a particle soaking in keeps its full mass in its own density term, so that its density
+    # (and so its pressure against the paper) stays meaningful as its effective mass m(1 − a) → 0;
+    # with the own term at m(1 − a) it saw no pressure and fell through the paper
+    own_mass = f.mass if cfg.features.absorption else None
     weight = 1.0 - f.absorbed
 
     ff = make_pairs(kern, box, f.x, f.x, state.fluid_nbrs.idx)
     fb = make_pairs(kern, box, f.x, b.x, state.boundary_nbrs.idx)
 
     # 2. densities
-    rho = density(kern, ff, fb, m_eff, rho0, b.volume)
+    rho = density(kern, ff, fb, m_eff, rho0, b.volume, own_mass)
 
     # 3. viscoelastic strain (binder only), then 4. non-pressure accelerations
     g = jnp.asarray(cfg.gravity, f.x.dtype)
@@ -107,20 +111,20 @@ def step(cfg: SimConfig, params: Materials, state: State, dt=None) -> State:
         strain = elasticity.update_strain(f.strain, grad_v, dt, params.plastic_decay[mat], params.yield_point[mat],
                                           mu_e > 0, cfg.plastic_smooth)
         a_np = a_np + elasticity.elastic_accel(ff, strain, mu_e, m_eff, rho)
-    cg_its = jnp.zeros((), jnp.int32)
+    cg_res = jnp.zeros((), f.x.dtype)
     visc = cfg.features.viscosity
     if visc == "explicit":
         a_np = a_np + viscous_accel(kern, ff, fb, f.v, b.velocity, m_eff, rho, mu, b.volume, cfg.boundary_friction)
     elif visc == "implicit":
         v_star = f.v + dt * a_np
-        v_visc = implicit_viscosity(kern, dt, ff, fb, v_star, b.velocity, m_eff, rho, mu, b.volume,
+        v_visc, cg_res = implicit_viscosity(kern, dt, ff, fb, v_star, b.velocity, m_eff, rho, mu, b.volume,
                                     cfg.boundary_friction, cfg.cg_tol, cfg.cg_max_iterations)
         a_np = (v_visc - f.v) / dt
 
     # 5. pressure
     pres = pcisph(kern, box, pci_delta, dt, ff, fb, f.x, f.v, a_np, m_eff, rho0, weight, b.x, b.volume,
                   iterations=cfg.pci_iterations, min_iterations=cfg.pci_min_iterations, tol=cfg.pci_tol,
-                  fixed=cfg.pci_fixed, relaxation=cfg.pci_relaxation)
+                  fixed=cfg.pci_fixed, relaxation=cfg.pci_relaxation, self_mass=own_mass)
 
     # 6. pigment diffusion (Eq. 7 with the diffusivity of Eq. 8 at step n)
     pigment = f.pigment
@@ -155,12 +159,12 @@ def step(cfg: SimConfig, params: Materials, state: State, dt=None) -> State:
     fluid = _replace(f, x=x_new, v=v_new, rho=rho, pressure=pres.pressure, pigment=pigment, absorbed=absorbed,
                      penetration=penetration, strain=strain)
     boundary = _replace(b, pigment=b_pigment, absorbed_mass=b_mass)
-    health = _check_health(cfg, state.health, state.step, fluid, rho, rho0, weight, pres, cg_its)
+    health = _check_health(cfg, state.health, state.step, fluid, rho, rho0, weight, pres, cg_res)
     return _replace(state, fluid=fluid, boundary=boundary, pigment_internal=p_int, time=state.time + dt,
                     step=state.step + 1, health=health)
 
 
-def _check_health(cfg: SimConfig, h: Health, step_index, fluid: Fluid, rho, rho0, weight, pres, cg_its) -> Health:
+def _check_health(cfg: SimConfig, h: Health, step_index, fluid: Fluid, rho, rho0, weight, pres, cg_res) -> Health:
     """Record the first broken limit as data (MODEL.md decision 6: failure is loud)."""
     speed2 = jnp.sum(fluid.v * fluid.v, -1)
     finite = jnp.isfinite(fluid.x).all(-1) & jnp.isfinite(fluid.v).all(-1)
@@ -183,7 +187,7 @@ def _check_health(cfg: SimConfig, h: Health, step_index, fluid: Fluid, rho, rho0
         max_speed=jnp.maximum(h.max_speed, max_speed),
         pci_residual=pres.residual,
         pci_iterations=jnp.maximum(h.pci_iterations, pres.iterations),
-        cg_iterations=jnp.maximum(h.cg_iterations, cg_its),
+        cg_residual=jnp.maximum(h.cg_residual, cg_res),
     )
 
 

@@ -156,16 +156,14 @@ def test_presets_have_a_finite_energy_speed_limit():
         free_fall_speed_limit(-1.0, 1.0)
 
 
-@pytest.mark.xfail(strict=True, reason="known bug: a particle whose absorbed fraction nears 1 gets no PCISPH "
-                   "pressure (its density error is weighted by 1 - a) and falls through the paper in free fall; "
-                   "until it is fixed the absorbing presets cannot arm the speed limit")
 def test_nearly_absorbed_particles_stay_on_the_paper():
     sc = jp.make_scene("watercolor_drop", dim=2)
     sc = sc.with_params(sc.params.set("solvent.capillary_radius", 1e-6))  # fast soaking, as test_presets
     res = simulate(sc, 250, chunk=250)
     x = np.asarray(res.state.fluid.x)
     paper_bottom = float(np.asarray(sc.state.boundary.x)[np.asarray(sc.state.boundary.paper), -1].min())
-    assert x[:, -1].min() > paper_bottom - sc.cfg.spacing  # measured: 0.22 m below the paper after 250 steps
+    # (before the own-mass density term, soaking particles lost their pressure and fell 0.22 m in 250 steps)
+    assert x[:, -1].min() > paper_bottom - sc.cfg.spacing
     assert float(res.state.health.max_speed) < free_fall_speed_limit(0.0, 0.02)
 
 

@@ -105,13 +105,14 @@ def _channel(solver: str, dt_factor: float, top_velocity: float, body_force: flo
     out = jp.simulate(scene, steps, chunk=max(1, steps // 3)).state
     # no-slip sits on the first boundary layer, half a spacing outside the fluid
     z = np.asarray(out.fluid.x)[:, 1]
-    return z, np.asarray(out.fluid.v), -dp / 2, H + dp / 2, mu / rho, cfg, dt_visc
+    return z, np.asarray(out.fluid.v), -dp / 2, H + dp / 2, mu / rho, cfg, dt_visc, float(out.health.cg_residual)
 
 
 def test_implicit_viscosity_couette_profile_at_20x_explicit_limit():
     U = 1e-3
-    z, v, zb, zt, _, cfg, dt_visc = _channel("implicit", 20.0, U, 0.0)
+    z, v, zb, zt, _, cfg, dt_visc, cg_residual = _channel("implicit", 20.0, U, 0.0)
     assert cfg.dt >= 20 * dt_visc
+    assert 0.0 < cg_residual < 10 * cfg.cg_tol  # the CG solve converged, and the diagnostic is live
     exact = U * (z - zb) / (zt - zb)
     assert np.max(np.abs(v[:, 0] - exact)) < 0.02 * U
     assert np.max(np.abs(v[:, 1])) < 1e-2 * U  # no transverse flow beyond solver noise
@@ -119,14 +120,14 @@ def test_implicit_viscosity_couette_profile_at_20x_explicit_limit():
 
 def test_implicit_viscosity_poiseuille_profile_at_20x_explicit_limit():
     g = 0.1
-    z, v, zb, zt, nu, _, _ = _channel("implicit", 20.0, 0.0, g)
+    z, v, zb, zt, nu, _, _, _ = _channel("implicit", 20.0, 0.0, g)
     exact = g / (2 * nu) * (z - zb) * (zt - z)
     assert np.max(np.abs(v[:, 0] - exact)) < 0.02 * exact.max()
 
 
 def test_explicit_viscosity_poiseuille_profile_below_its_limit():
     g = 0.1
-    z, v, zb, zt, nu, _, _ = _channel("explicit", 0.5, 0.0, g)
+    z, v, zb, zt, nu, _, _, _ = _channel("explicit", 0.5, 0.0, g)
     exact = g / (2 * nu) * (z - zb) * (zt - z)
     assert np.max(np.abs(v[:, 0] - exact)) < 0.02 * exact.max()
 

@@ -10,21 +10,29 @@ from ..sph.operators import Box, Pairs, gather
 
 
 def density(kernel: Kernel, ff: Pairs, fb: Pairs, mass_eff: Float[Array, " n"], rest_density: Float[Array, " n"],
-            boundary_volume: Float[Array, " m"]) -> Float[Array, " n"]:
-    """ρ_i = m_i W(0) + Σ_j m_j W_ij + ρ0_i Σ_b V_b W_ib (kg/m³), with effective masses."""
-    fluid = mass_eff * kernel.w0() + jnp.sum(gather(mass_eff, ff.j) * ff.w, axis=1)
+            boundary_volume: Float[Array, " m"], self_mass: Float[Array, " n"] | None = None) -> Float[Array, " n"]:
+    """ρ_i = m_i W(0) + Σ_j m_j W_ij + ρ0_i Σ_b V_b W_ib (kg/m³), with effective masses.
+
+    ``self_mass`` (default ``mass_eff``) is the mass in a particle's own term m_i W(0): the full
+    mass keeps a particle that is soaking into the paper (effective mass m_i(1 − a_i) → 0)
+    seeing its own density, so that its pressure still holds it on the paper (MODEL.md §5).
+    """
+    own = mass_eff if self_mass is None else self_mass
+    fluid = own * kernel.w0() + jnp.sum(gather(mass_eff, ff.j) * ff.w, axis=1)
     wall = rest_density * jnp.sum(gather(boundary_volume, fb.j) * fb.w, axis=1)
     return fluid + wall
 
 
 def density_at(kernel: Kernel, box: Box, x: Float[Array, "n dim"], idx_ff: Int[Array, "n k"],
                x_b: Float[Array, "m dim"], idx_fb: Int[Array, "n kb"], mass_eff: Float[Array, " n"],
-               rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"]) -> Float[Array, " n"]:
+               rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"],
+               self_mass: Float[Array, " n"] | None = None) -> Float[Array, " n"]:
     """The same sum evaluated at (predicted) positions ``x`` over fixed neighbour lists."""
+    own = mass_eff if self_mass is None else self_mass
     rij = box.minimum_image(x[:, None, :] - gather(x, idx_ff))
     w_ff = kernel.w(jnp.sum(rij * rij, -1)) * (idx_ff < x.shape[0])
     rib = box.minimum_image(x[:, None, :] - gather(x_b, idx_fb))
     w_fb = kernel.w(jnp.sum(rib * rib, -1)) * (idx_fb < x_b.shape[0])
-    fluid = mass_eff * kernel.w0() + jnp.sum(gather(mass_eff, idx_ff) * w_ff, axis=1)
+    fluid = own * kernel.w0() + jnp.sum(gather(mass_eff, idx_ff) * w_ff, axis=1)
     wall = rest_density * jnp.sum(gather(boundary_volume, idx_fb) * w_fb, axis=1)
     return fluid + wall

@@ -41,8 +41,11 @@ def pcisph(kernel: Kernel, box: Box, delta: float, dt: float, ff: Pairs, fb: Pai
            x: Float[Array, "n dim"], v: Float[Array, "n dim"], a_np: Float[Array, "n dim"],
            mass_eff: Float[Array, " n"], rest_density: Float[Array, " n"], weight: Float[Array, " n"],
            x_b: Float[Array, "m dim"], boundary_volume: Float[Array, " m"], *, iterations: int,
-           min_iterations: int, tol: float, fixed: bool, relaxation: float = 0.5) -> PressureResult:
-    """Predictive–corrective pressure loop. ``weight`` (0..1) masks absorbed targets.
+           min_iterations: int, tol: float, fixed: bool, relaxation: float = 0.5,
+           self_mass: Float[Array, " n"] | None = None) -> PressureResult:
+    """Predictive–corrective pressure loop. ``weight`` (0..1) masks targets that cannot move
+    (fully absorbed particles); ``self_mass`` is the own-term mass of the density (see
+    :func:`jaxpaint.physics.density.density`).
 
     The update is ``p ← max(p + ω δ e, 0)`` with the signed error e = ρ* − ρ0 and a relaxation
     ω (default 0.5): clamping the pressure rather than the error lets an over-corrected region
@@ -62,7 +65,8 @@ def pcisph(kernel: Kernel, box: Box, delta: float, dt: float, ff: Pairs, fb: Pai
         p, a_p, _, it = carry
         v_star = v + dt * (a_np + a_p)
         x_star = x + dt * v_star
-        rho_star = density_at(kernel, box, x_star, ff.j, x_b, fb.j, mass_eff, rest_density, boundary_volume)
+        rho_star = density_at(kernel, box, x_star, ff.j, x_b, fb.j, mass_eff, rest_density, boundary_volume,
+                              self_mass)
         err = (rho_star - rest_density) * weight
         p = jnp.maximum(p + relaxation * delta * err, 0.0)
         a_p = pressure_accel(ff, self_sum, p * inv_rho0_sq, mass_eff)

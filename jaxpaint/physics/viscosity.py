@@ -52,8 +52,9 @@ def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: 
                        tol: float = 1e-5, max_iterations: int = 100):
     """Backward-Euler viscous velocity v' with (I - Δt A) v' = v* + Δt a_wall(v_b).
 
-    Returns ``(v', iterations_bound)``; the system is solved by Jacobi-preconditioned CG in the
-    mass-weighted (symmetric) form. Massless (absorbed) particles keep v'.
+    Returns ``(v', residual)``: the system is solved by Jacobi-preconditioned CG in the
+    mass-weighted (symmetric) form, and ``residual`` = ‖A v' − b‖ / ‖b‖ is the relative residual
+    it reached (a diagnostic, not differentiated). Massless (absorbed) particles keep v'.
     """
     c_ff, c_fb = _pair_coefficients(kernel, ff, fb, mass_eff, rho, mu, boundary_volume, friction)
     m = jnp.maximum(mass_eff, 1e-30 * jnp.max(mass_eff))
@@ -68,4 +69,7 @@ def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: 
     inv_diag = 1.0 / diag
     v_new, _ = jax.scipy.sparse.linalg.cg(matvec, rhs, x0=v_star, tol=tol, maxiter=max_iterations,
                                           M=lambda r: inv_diag[:, None] * r)
-    return v_new
+    fixed = jax.lax.stop_gradient(v_new)
+    residual = jnp.linalg.norm(matvec(fixed) - jax.lax.stop_gradient(rhs)) / \
+        (jnp.linalg.norm(jax.lax.stop_gradient(rhs)) + 1e-30)
+    return v_new, residual
