@@ -167,8 +167,12 @@ def test_losses_see_shifted_shapes_that_do_not_overlap():
     b = np.exp(-((x - 0.7) / 0.03) ** 2)[None, :].repeat(8, 0)
     c = np.exp(-((x - 0.6) / 0.03) ** 2)[None, :].repeat(8, 0)
     px = 1.0 / 64
+    a, b, c = (v.astype(np.float32) for v in (a, b, c))  # float32, as fits run: no underflow far apart
     # the OT cost grows with the distance (≈ d² for equal shapes) even without overlap
     assert float(sinkhorn(a, b, px)) > float(sinkhorn(c, b, px)) > 0
+    assert float(sinkhorn(a, b, px)) == pytest.approx(0.4 ** 2, rel=0.05)
+    assert float(sinkhorn(c, b, px)) == pytest.approx(0.1 ** 2, rel=0.1)
+    assert bool(jnp.all(jnp.isfinite(jax.grad(lambda s: sinkhorn(s, jnp.asarray(b), px))(jnp.asarray(a)))))
     assert float(sinkhorn(b, b, px)) < 0.1 * float(sinkhorn(c, b, px))
     assert float(multiscale_l2(b, b)) == 0.0
     with pytest.raises(ValueError, match="unknown loss"):

@@ -235,10 +235,7 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float)
 
 def _figures(problem, res, out_dir: Path):
     import jax.numpy as jnp
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..figures import subplots
 
     sim = np.asarray(problem.compared(jnp.asarray(res.u)))
     tgt = np.asarray(problem.target)
@@ -246,7 +243,7 @@ def _figures(problem, res, out_dir: Path):
         return _figures_statistics(problem, res, out_dir, sim, tgt)
     ext = [v * 1e3 for v in problem.extent]
     two_d = sim.shape[0] == 1
-    fig, axs = plt.subplots(1, 3, figsize=(12, 3.6))
+    fig, axs = subplots(1, 3, figsize=(12, 3.6))
     vmax = max(float(tgt.max()), float(sim.max()), 1e-30)
     for ax, img, title in zip(axs, [tgt, sim, sim - tgt], ["target", "fit", "fit − target"]):
         if two_d:
@@ -263,23 +260,18 @@ def _figures(problem, res, out_dir: Path):
         ax.set_title(title)
     fig.tight_layout()
     fig.savefig(out_dir / "compare.png", dpi=110)
-    plt.close(fig)
     hist = [h for h in res.history if h.get("loss") is not None]
-    fig, ax = plt.subplots(figsize=(5, 3.4))
+    fig, ax = subplots(figsize=(5, 3.4))
     ax.semilogy([h["iteration"] for h in hist], [h["loss"] for h in hist], "o-", ms=3)
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     fig.tight_layout()
     fig.savefig(out_dir / "loss.png", dpi=110)
-    plt.close(fig)
 
 
 def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.ndarray):
     """compare.png for a fit on statistics: a target tile, the fit, and the two statistics."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ..figures import subplots
 
     from .losses import _tiles, edge_bins, radial_spectrum, spectrum_bins, target_statistic, edge_profile
 
@@ -292,7 +284,7 @@ def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.nd
     ec = 0.5 * (e_edges[:-1] + e_edges[1:]) * 1e3
     es = np.asarray(edge_profile(sim, px, e_edges))
     et = np.asarray(target_statistic("edge", tgt, sim.shape, px))
-    fig, axs = plt.subplots(1, 4, figsize=(16, 3.8))
+    fig, axs = subplots(1, 4, figsize=(16, 3.8))
     ext = [v * 1e3 for v in problem.extent]
     tile = _tiles(tgt, sim.shape)[0]
     for ax, img, title in zip(axs[:2], [tile, sim], ["target (one tile)", "fit"]):
@@ -312,12 +304,10 @@ def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.nd
     axs[3].legend()
     fig.tight_layout()
     fig.savefig(out_dir / "compare.png", dpi=100)
-    plt.close(fig)
     hist = [h for h in res.history if h.get("loss") is not None]
-    fig, ax = plt.subplots(figsize=(5, 3.4))
+    fig, ax = subplots(figsize=(5, 3.4))
     ax.semilogy([h["iteration"] for h in hist], [h["loss"] for h in hist], "o-", ms=3)
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     fig.tight_layout()
     fig.savefig(out_dir / "loss.png", dpi=110)
-    plt.close(fig)

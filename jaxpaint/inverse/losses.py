@@ -59,17 +59,27 @@ def multiscale_l2(sim: Float[Array, "h w"], target: Float[Array, "h w"], levels:
     return total / levels
 
 
-def _gibbs(n: int, pixel: float, eps: float, dtype) -> Float[Array, "n n"]:
+def _sq_dist(n: int, pixel: float, dtype) -> Float[Array, "n n"]:
     c = jnp.arange(n, dtype=dtype) * pixel
-    return jnp.exp(-((c[:, None] - c[None, :]) ** 2) / eps)
+    return (c[:, None] - c[None, :]) ** 2
+
+
+def _lse_sep(phi: Float[Array, "h w"], ly: Float[Array, "h h"], lx: Float[Array, "w w"]) -> Float[Array, "h w"]:
+    """log Σ_{y', x'} exp(φ(y', x') + ly(y, y') + lx(x, x')), one axis at a time."""
+    inner = jax.scipy.special.logsumexp(phi[:, None, :] + lx[None, :, :], axis=2)  # [y', x]
+    return jax.scipy.special.logsumexp(inner[None, :, :] + ly[:, :, None], axis=1)  # [y, x]
 
 
 def sinkhorn(sim: Float[Array, "h w"], target: Float[Array, "h w"], pixel_size: float, blur: float | None = None,
              iterations: int = 60) -> Float[Array, ""]:
-    """Entropic OT cost ⟨P, C⟩ (m²) between the normalised images (log-domain-free, scaled).
+    """Entropic optimal-transport cost ⟨P, C⟩ (m²) between the normalised images.
 
-    ``blur`` (m) is the entropic length √ε (default 2 pixels). Masses are normalised to one,
-    so the cost compares shapes and positions; :func:`mass_mismatch` compares amounts.
+    C = |x − x'|² between pixel centres, ε = ``blur``² (``blur`` in m, default 2 pixels), and P
+    the entropic plan found by ``iterations`` Sinkhorn sweeps in the log domain, each applied
+    separably along y and x (O(h w (h + w)) per sweep). The log domain matters: the Gibbs kernel
+    exp(−C/ε) underflows float32 for shapes more than ~9 blur lengths apart, exactly the case
+    this loss exists for. Masses are normalised to one, so the cost compares shapes and
+    positions; :func:`mass_mismatch` compares amounts.
     """
     dtype = sim.dtype
     h, w = sim.shape
@@ -77,28 +87,23 @@ def sinkhorn(sim: Float[Array, "h w"], target: Float[Array, "h w"], pixel_size: 
     eps = blur * blur
     a = jnp.maximum(sim, 0.0)
     b = jnp.maximum(target, 0.0)
-    a = a / (jnp.sum(a) + 1e-30) + 1e-12
-    b = b / (jnp.sum(b) + 1e-30) + 1e-12
-    Ky = _gibbs(h, pixel_size, eps, dtype)
-    Kx = _gibbs(w, pixel_size, eps, dtype)
+    log_a = jnp.log(a / (jnp.sum(a) + 1e-30) + 1e-12)
+    log_b = jnp.log(b / (jnp.sum(b) + 1e-30) + 1e-12)
+    Cy, Cx = _sq_dist(h, pixel_size, dtype), _sq_dist(w, pixel_size, dtype)
+    ly, lx = -Cy / eps, -Cx / eps
 
-    def K(f):
-        return Ky @ f @ Kx.T
+    def body(_, fg):
+        f, g = fg
+        f = log_a - _lse_sep(g, ly, lx)
+        g = log_b - _lse_sep(f, ly, lx)  # C is symmetric
+        return f, g
 
-    def body(_, uv):
-        u, v = uv
-        u = a / (K(v) + 1e-30)
-        v = b / (K(u) + 1e-30)
-        return u, v
-
-    u, v = jax.lax.fori_loop(0, iterations, body, (jnp.ones_like(a), jnp.ones_like(b)))
-    cy = (jnp.arange(h, dtype=dtype) * pixel_size)
-    cx = (jnp.arange(w, dtype=dtype) * pixel_size)
-    Cy = (cy[:, None] - cy[None, :]) ** 2
-    Cx = (cx[:, None] - cx[None, :]) ** 2
-    # ⟨P, C⟩ with P = diag(u) K diag(v) and C = Cy ⊕ Cx (separable sum)
-    cost_y = jnp.sum(u * ((Ky * Cy) @ v @ Kx.T))
-    cost_x = jnp.sum(u * (Ky @ v @ (Kx * Cx).T))
+    f, g = jax.lax.fori_loop(0, iterations, body, (jnp.zeros_like(log_a), jnp.zeros_like(log_b)))
+    # ⟨P, C⟩ with log P = f ⊕ g − C/ε and C = Cy ⊕ Cx: weight one axis' kernel by its cost
+    # (log C = −inf on the diagonal, which logsumexp handles)
+    log_cy, log_cx = jnp.log(Cy + 0.0), jnp.log(Cx + 0.0)
+    cost_y = jnp.sum(jnp.exp(f + _lse_sep(g, ly + log_cy, lx)))
+    cost_x = jnp.sum(jnp.exp(f + _lse_sep(g, ly, lx + log_cx)))
     return cost_y + cost_x
 
 
