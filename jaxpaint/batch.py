@@ -215,14 +215,11 @@ def batch_images(scene: Scene, params: Materials, steps: int, extent: Sequence[f
 def _observe(problem, u, target):
     """(compared image [H, W], final state) at coordinates ``u``: FitProblem.compared with a
     traced target, keeping the final state so that its neighbour counts can be checked."""
-    from .render import density_layers
+    from .inverse.fit import observe_state
 
     state, _ = rollout(problem.scene.cfg, problem.params_at(u), problem.scene.state, problem.steps,
                        checkpoint="step")
-    if problem.layer == "deposited":
-        sim = jnp.sum(density_layers(state, problem.extent, problem.shape, problem.radius)[0], axis=-1)
-    else:
-        sim = jnp.sum(density_image(state, problem.extent, problem.shape, problem.radius), axis=-1)
+    sim = observe_state(state, problem.extent, problem.shape, problem.radius, problem.layer)
     if problem.normalise:  # compare shapes: scale to the target's total
         sim = sim * (jnp.sum(target) / (jnp.sum(sim) + 1e-30))
     return sim, state
@@ -291,6 +288,11 @@ def batch_fit(problem, targets: Float[Array, "b h w"], init: Mapping[str, float]
     """
     from .inverse.fit import _optimizer, gauss_newton_std
 
+    if problem.layer not in ("total", "deposited"):
+        raise ValueError(f"batch fits support layer 'total' or 'deposited', not {problem.layer!r}")
+    other = sorted(k for k, v in problem.loss_weights.items() if v and k not in ("l2", "sinkhorn", "mass"))
+    if other:
+        raise ValueError(f"batch fits support the image losses l2, sinkhorn and mass, not {other}")
     targets = np.asarray(targets)
     if targets.ndim != 3 or targets.shape[1:] != problem.shape:
         raise ValueError(f"targets must be [B, {problem.shape[0]}, {problem.shape[1]}] like the problem's "
@@ -397,7 +399,8 @@ def _check_compatible(dirs, problems, cfgs):
             ("target extent", _same(p.extent, ref.extent)),
             ("loss", (p.loss_weights, p.levels, p.layer, p.normalise) ==
              (ref.loss_weights, ref.levels, ref.layer, ref.normalise)),
-            ("[fit] iterations, lr, clip", all(c["fit"].get(k) == rcfg["fit"].get(k) for k in ("iterations", "lr", "clip"))),
+            ("[fit] iterations, lr, clip, method",
+             all(c["fit"].get(k) == rcfg["fit"].get(k) for k in ("iterations", "lr", "clip", "method"))),
         ]
         for what, ok in checks:
             if not ok:
@@ -429,6 +432,9 @@ def run_batch_fit_dirs(fit_dirs: Sequence, *, mesh: Mesh | None = None, progress
     problems = [b[0] for b in built]
     _check_compatible(dirs, problems, cfgs)
     ft = cfgs[0]["fit"]
+    if ft.get("method", "adam") != "adam":
+        raise ValueError(f"{dirs[0]}: a sharded batch fit runs Adam; method = {ft['method']!r} fits one directory "
+                         "at a time (without --shard)")
     targets = np.stack([np.asarray(p.target) for p in problems])
     res = batch_fit(problems[0], targets, [b[1] for b in built], int(ft.get("iterations", 30)),
                     lr=float(ft.get("lr", 0.1)), clip=float(ft.get("clip", 1.0)),

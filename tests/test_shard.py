@@ -87,13 +87,16 @@ def test_shard_batch_images_match_serial_batch(sharded_run):
 def test_shard_batch_fit_matches_serial_batch_and_lone_fits(sharded_run):
     a, b, alone = sharded_run["fit_sharded"], sharded_run["fit_serial"], sharded_run["fit_alone"]
     for i in range(2):
-        np.testing.assert_allclose(a["hist"][i], b["hist"][i], rtol=1e-5)
+        # round-off is relative to the loss scale: near the optimum the loss is a small sum of
+        # nearly cancelled residuals (it falls ~300x in 3 steps), so compare against the start
+        scale = a["hist"][i][0]
+        np.testing.assert_allclose(a["hist"][i], b["hist"][i], rtol=1e-5, atol=1e-6 * scale)
         for k in FITTED:
             np.testing.assert_allclose(a["values"][i][k], b["values"][i][k], rtol=1e-5)
         # each element fits its own target: the loss went down from the common start
         assert a["hist"][i][-1] < a["hist"][i][0]
     # an element follows the path of run_fit on its target alone
-    np.testing.assert_allclose(a["hist"][0], alone["hist"][0], rtol=1e-4)
+    np.testing.assert_allclose(a["hist"][0], alone["hist"][0], rtol=1e-4, atol=1e-6 * a["hist"][0][0])
     for k in FITTED:
         np.testing.assert_allclose(a["values"][0][k], alone["values"][0][k], rtol=1e-4)
     # each element is compared with its own target: same start, different losses
