@@ -141,9 +141,6 @@ def test_presets_have_a_finite_energy_speed_limit():
                  "viscoelastic_compare"):
         sc = jp.make_scene(name, dim=2)
         lim = sc.cfg.speed_limit
-        if sc.cfg.features.absorption:  # not yet: see test_nearly_absorbed_particles_stay_on_the_paper
-            assert lim == math.inf, name
-            continue
         armed += 1
         x = np.asarray(sc.state.fluid.x)
         v0 = float(np.max(np.linalg.norm(np.asarray(sc.state.fluid.v), axis=1)))
@@ -151,7 +148,7 @@ def test_presets_have_a_finite_energy_speed_limit():
         assert math.isfinite(lim), name
         assert lim == pytest.approx(free_fall_speed_limit(v0, x[:, -1].max() - floor)), name
         assert lim >= 10 * math.sqrt(2 * 9.81 * sc.cfg.spacing)
-    assert armed == 2  # pollock_pour, viscoelastic_compare
+    assert armed == 6  # absorbing presets too, since soaking particles stay on the paper
     with pytest.raises(ValueError):
         free_fall_speed_limit(-1.0, 1.0)
 
