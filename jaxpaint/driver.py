@@ -177,6 +177,16 @@ def check_health(scene: Scene, state: State, dt: float | None = None) -> None:
                               suggested_dt(scene, state, dt))
 
 
+def _grow(scene: Scene, state: State, overflowed: State, realloc: int, max_reallocations: int):
+    """The scene re-allocated to ``overflowed``'s neighbour counts, and the re-allocation count;
+    an error once it passes ``max_reallocations``."""
+    realloc += 1
+    if realloc > max_reallocations:
+        raise RuntimeError("neighbour lists keep overflowing after re-allocation; the scene is "
+                           "probably collapsing (particles clustering)")
+    return reallocate(scene, state, overflowed), realloc
+
+
 def simulate(scene: Scene, steps: int | None = None, *, chunk: int = 50, frames: int = 0, progress: bool = False,
              max_reallocations: int = 8, adaptive_dt: bool = False, t_end: float | None = None,
              dt_safety: float = DT_SAFETY, dt_max: float | None = None, max_retries: int = 8,
@@ -246,11 +256,7 @@ def simulate(scene: Scene, steps: int | None = None, *, chunk: int = 50, frames:
             compile_s += dc
             new = fn(scene.params, state, n)
             if bool(new.fluid_nbrs.overflow) or bool(new.boundary_nbrs.overflow):
-                realloc += 1
-                if realloc > max_reallocations:
-                    raise RuntimeError("neighbour lists keep overflowing after re-allocation; the scene is "
-                                       "probably collapsing (particles clustering)")
-                scene = reallocate(scene, state, new)
+                scene, realloc = _grow(scene, state, new, realloc, max_reallocations)
                 state = scene.state
                 continue
             break
@@ -355,11 +361,7 @@ def _simulate_adaptive(scene: Scene, steps, t_end, chunk, frames, progress, max_
                 new = fn(scene.params, start, n, np.asarray(dt_run, dtype))
                 if bool(new.fluid_nbrs.overflow) or bool(new.boundary_nbrs.overflow):
                     if int(new.health.bad_step) < 0:  # a healthy chunk that outgrew its lists: grow, re-run
-                        realloc += 1
-                        if realloc > max_reallocations:
-                            raise RuntimeError("neighbour lists keep overflowing after re-allocation; the scene is "
-                                               "probably collapsing (particles clustering)")
-                        scene = reallocate(scene, state, new)
+                        scene, realloc = _grow(scene, state, new, realloc, max_reallocations)
                         state = scene.state
                         continue
                 vmax = float(new.health.max_speed)

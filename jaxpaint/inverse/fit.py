@@ -269,6 +269,21 @@ def _load_checkpoint(path: Path, opt_state):
     return int(data["iteration"]), np.asarray(data["u"]), float(data["lr"]), jax.tree.unflatten(treedef, restored)
 
 
+def _log_iteration(rec: dict, history: list, hist_path: Path | None, bar, save_checkpoint) -> None:
+    """Append ``rec`` to the history and, when writing, flush it as a line of history.jsonl and
+    save the checkpoint (after the line, so a resume never repeats a logged iteration)."""
+    history.append(rec)
+    if hist_path is not None:
+        with hist_path.open("a") as fh:
+            fh.write(json.dumps(rec) + "\n")
+            fh.flush()
+        save_checkpoint()
+    if bar is not None:
+        bar.update(1)
+        if rec["loss"] is not None:
+            bar.set_postfix(loss=f"{rec['loss']:.4g}", refresh=False)
+
+
 def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr: float = 0.1, clip: float = 1.0,
             out_dir: str | Path | None = None, resume: bool = False, starts: int = 1, probe_iterations: int = 3,
             start_spread: float = 2.0, progress: bool = False, uncertainty: bool = True,
@@ -324,7 +339,6 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=iterations, initial=start_it, unit="it", desc="fit", dynamic_ncols=True)
-    t0 = time.perf_counter()
     it = start_it
     done_here = 0
     while it < iterations:
@@ -345,18 +359,11 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
         rec = {"iteration": it, "loss": loss_f if ok else None, "params": dict(zip(space.keys, map(float, vals))),
                "grad_norm": float(jnp.linalg.norm(g)) if ok else None, "lr": cur_lr, "rejected": not ok,
                "wall_s": time.perf_counter() - t}
-        history.append(rec)
         u = u_next
         it += 1
         done_here += 1
-        if hist_path is not None:
-            with hist_path.open("a") as fh:
-                fh.write(json.dumps(rec) + "\n")
-                fh.flush()
-            _save_checkpoint(ckpt, it, u, state, cur_lr)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss_f:.4g}", refresh=False)
+        _log_iteration(rec, history, hist_path, bar,
+                       lambda: _save_checkpoint(ckpt, it, u, state, cur_lr))
     if bar is not None:
         bar.close()
     final_loss = float(problem.jitted("loss")(u))
@@ -429,18 +436,10 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
         rec = {"iteration": it, "loss": loss if ok else None, "params": dict(zip(space.keys, map(float, vals))),
                "grad_norm": float(np.linalg.norm(2 * J.T @ r)) if ok else None, "lr": lam_used,
                "rejected": not ok, "wall_s": time.perf_counter() - t}
-        history.append(rec)
         u = u_next
         it += 1
         done_here += 1
-        if hist_path is not None:
-            with hist_path.open("a") as fh:
-                fh.write(json.dumps(rec) + "\n")
-                fh.flush()
-            _save_checkpoint(ckpt, it, u, (), lam)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(loss=f"{loss:.4g}", refresh=False)
+        _log_iteration(rec, history, hist_path, bar, lambda: _save_checkpoint(ckpt, it, u, (), lam))
     if bar is not None:
         bar.close()
     r = np.asarray(rfun(u), np.float64)

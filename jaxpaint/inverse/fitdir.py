@@ -112,11 +112,8 @@ def read_fit_toml(fit_dir: Path) -> dict:
 
 def build_problem(fit_dir: Path, cfg: dict):
     """The :class:`FitProblem` and start values that ``fit.toml`` describes."""
-    from ..scenes import make_scene
-    from .fit import FitProblem, ParamSpace, differentiable
+    from .fit import FitProblem
     from .targets import load_target
-
-    from .synthetic import FIT_SCENES
 
     sc, tg, ft = cfg["scene"], dict(cfg["target"]), cfg["fit"]
     pixels = int(tg.pop("pixels", 48))
@@ -260,6 +257,13 @@ def _figures(problem, res, out_dir: Path):
         ax.set_title(title)
     fig.tight_layout()
     fig.savefig(out_dir / "compare.png", dpi=110)
+    _loss_figure(res, out_dir)
+
+
+def _loss_figure(res, out_dir: Path):
+    """loss.png: the accepted iterations' loss on a log axis."""
+    from ..figures import subplots
+
     hist = [h for h in res.history if h.get("loss") is not None]
     fig, ax = subplots(figsize=(5, 3.4))
     ax.semilogy([h["iteration"] for h in hist], [h["loss"] for h in hist], "o-", ms=3)
@@ -304,10 +308,4 @@ def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.nd
     axs[3].legend()
     fig.tight_layout()
     fig.savefig(out_dir / "compare.png", dpi=100)
-    hist = [h for h in res.history if h.get("loss") is not None]
-    fig, ax = subplots(figsize=(5, 3.4))
-    ax.semilogy([h["iteration"] for h in hist], [h["loss"] for h in hist], "o-", ms=3)
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("loss")
-    fig.tight_layout()
-    fig.savefig(out_dir / "loss.png", dpi=110)
+    _loss_figure(res, out_dir)
