@@ -185,14 +185,18 @@ def watercolor_stroke(dim: int = 2, spacing: float | None = None, dt: float | No
         stroke = _layer(2, -L / 2, L / 2, dp, 3 * dp, dp)
     else:
         raw = _layer(3, -L / 2, L / 2, dp, 3 * dp, dp, -w / 2, w / 2)
-        s = raw[:, 0] / L  # gentle bend: y offset along the stroke
-        raw[:, 1] += bend * w * np.sin(np.pi * s)
+        along = raw[:, 0].copy()
+        # gentle bend: an arc of sagitta bend × w, symmetric about the stroke's middle (even in
+        # x, so the principal axis stays along x and ``angle`` is the principal-axis angle; an
+        # odd offset would shear the stroke and turn its axis), less its mean (centroid kept)
+        raw[:, 1] += bend * w * (np.cos(np.pi * along / L) - 2.0 / np.pi)
         c, sn = math.cos(angle), math.sin(angle)
         raw[:, :2] = raw[:, :2] @ np.array([[c, sn], [-sn, c]])
         stroke = raw
     keep = np.ones(len(stroke), bool)
     if load < 1.0:  # dry brush: drop paint where the load has run out along the stroke
-        keep = (stroke[:, 0] - stroke[:, 0].min()) / L <= load
+        s = stroke[:, 0] if dim == 2 else along  # arc length along the stroke, before the turn
+        keep = (s - s.min()) / L <= load
     materials = {"binder": {"viscosity": 0.05, "diffusivity_weight": 2e-7, "capillary_radius": 0.0,
                             "surface_tension": 0.028},
                  "solvent": _water()}

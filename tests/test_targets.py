@@ -422,3 +422,64 @@ def test_real_scan_stroke_one():
     assert 0.02 < length < 0.06 and 0.005 < width < 0.025  # a few cm long
     assert 15 < math.degrees(a) < 45  # rises to the right
     assert 1.5 < np.percentile(t.density, 90) < 2.6  # dense black body, optical density ≈ 2
+
+
+# --- a stroke fit's initial condition from the target's moments --------------------------------
+
+STROKE_FIT = """
+[scene]
+preset = "watercolor_stroke"
+dim = 3
+steps = 5
+spacing = 2e-3
+from_target = true
+[target]
+image = "target.png"
+kind = "photo"
+crop = "auto"
+margin = 12
+pixels = 48
+[fit]
+params = ["binder.viscosity"]
+iterations = 1
+"""
+
+
+@pytest.mark.parametrize("angle", [30.0, -60.0])
+def test_stroke_fit_initial_condition_follows_target_axis(tmp_path, angle):
+    """A fit directory with ``from_target`` lays the stroke along the target's principal axis,
+    in the physical y-up frame: the rendered initial condition has the target's angle (within
+    2°) and overlaps it. (The preset's bend used to be odd along the stroke, an S that sheared
+    it and turned its axis ~10–15° counter-clockwise from the ``angle`` it was given.)"""
+    from jaxpaint.inverse.fitdir import build_problem, read_fit_toml
+    from jaxpaint.render import density_image
+
+    # a 32 × 8 mm stroke at 254 dpi (0.1 mm pixels), drawn with y up, on white paper
+    lin = 0.85 - 0.75 * _rect((400, 400), (200.0, 200.0), 320.0, 80.0, angle)
+    _save(tmp_path, "target.png", _srgb8(np.repeat(lin[..., None], 3, -1)), dpi=(254, 254))
+    (tmp_path / "fit.toml").write_text(STROKE_FIT)
+    problem, _, target = build_problem(tmp_path, read_fit_toml(tmp_path))
+    _, a_t, length, width = target.moments()
+    assert math.degrees(a_t) == pytest.approx(angle, abs=1.0)
+    assert length == pytest.approx(0.032, rel=0.03) and width == pytest.approx(0.008, rel=0.05)
+    sim = np.asarray(density_image(problem.scene.state, problem.extent, problem.target.shape)).sum(-1)
+    (cx, cy), a_s, L_s, _ = T.centroid_and_axis(sim, extent=problem.extent)
+    assert math.degrees(a_s) == pytest.approx(angle, abs=2.0)
+    assert math.hypot(cx, cy) < 1e-3 and L_s == pytest.approx(length, rel=0.05)
+    tgt = problem.target
+    assert float((sim * tgt).sum() / (np.linalg.norm(sim) * np.linalg.norm(tgt))) > 0.9
+
+
+@pytest.mark.parametrize("angle", [30.0, -60.0])
+def test_dry_brush_load_runs_out_along_the_turned_stroke(angle):
+    """``load`` < 1 keeps the first part of the stroke measured along its own axis, not along
+    x after the turn: with ``load = 0.5`` the paint left runs from the stroke's start to its
+    middle, centred on the axis."""
+    import jaxpaint as jp
+
+    L, w, t, dp = 0.04, 0.01, math.radians(angle), 2e-3
+    s = jp.make_scene("watercolor_stroke", dim=3, spacing=dp, length=L, width=w, angle=t, bend=0.0, load=0.5)
+    x = np.asarray(s.state.fluid.x)[np.asarray(s.state.fluid.pigment).sum(-1) > 0, :2]
+    along, across = x @ [math.cos(t), math.sin(t)], x @ [-math.sin(t), math.cos(t)]
+    assert along.min() == pytest.approx(-L / 2, abs=dp) and along.max() == pytest.approx(0.0, abs=dp)
+    assert abs(across.mean()) < 0.5 * dp and np.abs(across).max() < w / 2 + 0.5 * dp
