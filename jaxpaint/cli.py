@@ -42,6 +42,11 @@ def cmd_simulate(args) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    try:
+        drying = _drying(scene, args)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     dt = scene.cfg.dt
     if args.steps is not None and args.time is not None:
         print("error: give --steps or --time, not both", file=sys.stderr)
@@ -123,9 +128,38 @@ def _adaptive_summary(res):
     return dt_summary(res.dt_log)
 
 
+def _drying(scene, args):
+    """``(Drying, volatile)`` for --drying/--dry-set, or None (validated before the run)."""
+    from .render import drying_for
+
+    overrides = {}
+    for item in args.dry_set or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--dry-set expects NAME=VALUE, got {item!r}")
+        try:
+            overrides[key.strip()] = float(value) if key.strip() not in ("steps", "solver_iterations") else int(value)
+        except ValueError:
+            raise ValueError(f"--dry-set {key.strip()}: {value!r} is not a number") from None
+    if args.drying == "off":
+        if overrides:
+            raise ValueError("--dry-set has no effect with --drying off")
+        return None
+    info = dict(scene.info)
+    if args.drying == "on" and not info.get("drying"):
+        info["drying"] = {}
+    if args.drying == "auto" and not info.get("drying"):
+        if overrides:
+            raise ValueError(f"--dry-set: the {scene.name} preset does not dry; add --drying on")
+        return None
+    return drying_for(info, **overrides)
+
+
 def _write_images(out: Path, res, args) -> dict:
     """final.png (sRGB), density.npy [H, W, P] (kg/m²), height.npy [H, W] (m), and with frames a
-    side-view animation rollout.gif (or .mp4). Returns the summary's ``"image"`` entry."""
+    side-view animation rollout.gif (or .mp4). With drying, final.png and the arrays show the
+    dried paper and wet.png the paper at the end of the run. Returns the summary's ``"image"``
+    entry (with the drying diagnostics)."""
     import numpy as np
 
     from .figures import animate, save_image
@@ -133,16 +167,27 @@ def _write_images(out: Path, res, args) -> dict:
 
     st = res.state
     no_pigment = st.fluid.pigment.shape[-1] == 0 or float(np.asarray(st.fluid.pigment).max(initial=0.0)) == 0.0
+    drying = _drying(res.scene, args)
     img = render_state(st, resolution=args.resolution, rest_density=res.scene.params.rest_density,
-                       relief=1.0 if no_pigment else 0.0)
+                       relief=1.0 if no_pigment else 0.0, drying=None if drying is None else drying[0],
+                       volatile=None if drying is None else drying[1])
     save_image(img["srgb"], out / "final.png", min_height=32)
+    extra = {}
+    if "before_drying" in img:
+        save_image(img["before_drying"]["srgb"], out / "wet.png", min_height=32)
+        extra = {"wet_png": "wet.png", "drying": {**img["drying"], "settings": _drying_settings(drying)}}
     np.save(out / "density.npy", np.asarray(img["density"]))
     np.save(out / "height.npy", np.asarray(img["height"]))
     if args.frames:
         animate(res.frames_x, out / f"rollout.{args.animation}", material=np.asarray(st.fluid.material),
                 boundary_x=np.asarray(st.boundary.x), times=res.frames_t)
     return {"extent": [float(v) for v in img["extent"]], "shape": [int(v) for v in img["shape"]],
-            "units": "m", "png": "final.png"}
+            "units": "m", "png": "final.png", **extra}
+
+
+def _drying_settings(drying) -> dict:
+    d, volatile = drying
+    return {**{k: float(getattr(d, k)) for k in d.__dataclass_fields__}, "volatile": list(volatile)}
 
 
 def cmd_fit(args) -> int:
@@ -206,6 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--animation", choices=("gif", "mp4"), default="gif",
                    help="with --frames: write DIR/rollout.gif (default) or DIR/rollout.mp4 (needs imageio-ffmpeg)")
     s.add_argument("--resolution", type=float, help="image pixels per metre (default 4 per particle spacing)")
+    s.add_argument("--drying", choices=("auto", "on", "off"), default="auto",
+                   help="dry the liquid left on the paper after the run (edge darkening; "
+                        "jaxpaint.physics.drying): auto = as the preset says (the watercolour presets do), "
+                        "on = every material evaporates unless the preset names its volatile ones")
+    s.add_argument("--dry-set", action="append", metavar="NAME=VALUE",
+                   help="a drying setting, e.g. settling_velocity=1e-7 or edge_exponent=0 (repeatable)")
     s.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk (progress and checks between)")
     s.add_argument("--adaptive-dt", action="store_true",
                    help="pick dt per chunk from the CFL, viscous, elastic and diffusion bounds (MODEL.md §6) for "

@@ -35,6 +35,9 @@ TABLE1 = {
                      "capillary_radius": 2.5e-4, "surface_tension": 0.07275},
 }
 PAINT_C0 = 0.3  # pigment mass fraction of paint (MODEL.md §8 proposed default)
+# watercolour dries after the SPH phase (jaxpaint.physics.drying): gum-arabic binder and water
+# both evaporate; Stokes settling of ~0.3 µm pigment grains (jaxpaint.render.drying_for)
+WATERCOLOUR_DRYING = {"volatile": ["binder", "solvent"], "settling_velocity": 2e-7}
 
 
 def features_for(materials: Mapping[str, Mapping[str, float]], n_pigments: int, has_paper: bool,
@@ -163,7 +166,8 @@ def watercolor_drop(dim: int = 2, spacing: float | None = None, dt: float | None
     return paint_scene("watercolor_drop", dim, dp, dt, materials,
                        [(film, "solvent", 0.0, 0.0), (drop, "binder", PAINT_C0, 0.0)], paper,
                        steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
-                       info={"extent": [-half - 4 * dp, half + 4 * dp] * (1 if dim == 2 else 2)}, **kw)
+                       info={"extent": [-half - 4 * dp, half + 4 * dp] * (1 if dim == 2 else 2),
+                             "drying": WATERCOLOUR_DRYING}, **kw)
 
 
 @preset("watercolor_stroke")
@@ -203,7 +207,39 @@ def watercolor_stroke(dim: int = 2, spacing: float | None = None, dt: float | No
     paper = _paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
     return paint_scene("watercolor_stroke", dim, dp, dt, materials,
                        [(film, "solvent", 0.0, 0.0), (stroke[keep], "binder", PAINT_C0, 0.0)], paper,
-                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted, **kw)
+                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
+                       info={"drying": WATERCOLOUR_DRYING}, **kw)
+
+
+@preset("watercolor_wash")
+def watercolor_wash(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                    fitted: Iterable[str] = (), **kw) -> Scene:
+    """A wash of watercolour paint (binder + pigment, C0 = 0.3, two layers thick) laid on *dry*
+    absorbent paper in an irregular patch, the union of three overlapping discs (in 2D a band),
+    so that its edge is a contact line the paper pins. After the SPH phase the film dries
+    (:mod:`jaxpaint.physics.drying`): pigment carried to the pinned edge darkens it.
+    d_p = 1 mm (0.5 mm full)."""
+    dp = spacing or (0.5e-3 if full else 1e-3)
+    dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
+    if dim == 2:
+        half = 24 * dp
+        wash = _layer(2, -14 * dp, 14 * dp, 0.0, 2 * dp, dp)
+    else:
+        half = 20 * dp
+        slab = _layer(3, -half, half, 0.0, 2 * dp, dp, -half, half)
+        lobes = [((-5 * dp, -3 * dp), 9 * dp), ((6 * dp, 2 * dp), 8 * dp), ((-1 * dp, 8 * dp), 6 * dp)]
+        inside = np.zeros(len(slab), bool)
+        for (cx, cy), rad in lobes:
+            inside |= np.hypot(slab[:, 0] - cx, slab[:, 1] - cy) <= rad
+        wash = slab[inside]
+    materials = {"binder": {"viscosity": 0.05, "diffusivity_weight": 2e-7, "capillary_radius": 0.0,
+                            "surface_tension": 0.028},
+                 "solvent": _water()}
+    y = (-half - 4 * dp, half + 4 * dp) if dim == 3 else (None, None)
+    paper = _paper(dim, -half - 4 * dp, half + 4 * dp, dp, *y)
+    return paint_scene("watercolor_wash", dim, dp, dt, materials, [(wash, "binder", PAINT_C0, 0.0)], paper,
+                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
+                       info={"drying": WATERCOLOUR_DRYING}, **kw)
 
 
 @preset("pollock_pour")

@@ -59,6 +59,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import colour as km
+from .physics.drying import Drying, dry
 from .state import State
 
 Extent = tuple[float, float, float, float]
@@ -290,6 +291,70 @@ def height_map(state: State, extent: Extent, shape: tuple[int, int], radius: flo
 
 
 # ---------------------------------------------------------------------------------------------
+# Drying (jaxpaint.physics.drying): the picture once the volatile liquid has evaporated
+# ---------------------------------------------------------------------------------------------
+
+def drying_for(scene_info: dict | None, materials: Sequence[str] | None = None, **overrides
+               ) -> tuple[Drying, tuple[float, ...]] | None:
+    """The drying settings a scene asks for (``scene.info["drying"]``: ``volatile`` material names
+    plus :class:`~jaxpaint.physics.drying.Drying` fields), as ``(Drying, volatile per material)``;
+    ``None`` if the scene does not dry. ``overrides`` replace fields (a bad name is an error)."""
+    if (scene_info or {}).get("drying") is None and not overrides:
+        return None
+    spec = dict((scene_info or {}).get("drying") or {})
+    names = list(materials if materials is not None else (scene_info or {}).get("materials", []))
+    volatile_names = spec.pop("volatile", names)
+    unknown = [v for v in volatile_names if v not in names]
+    if unknown:
+        raise ValueError(f"drying: volatile material(s) {unknown} are not in the scene's materials {names}")
+    spec.update(overrides)
+    fields = set(Drying.__dataclass_fields__)
+    bad = sorted(set(spec) - fields)
+    if bad:
+        raise ValueError(f"drying: unknown setting(s) {bad}; known: {sorted(fields)}")
+    return Drying(**spec), tuple(1.0 if n in volatile_names else 0.0 for n in names)
+
+
+def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: Drying, volatile=None,
+                 radius: float | None = None, rest_density=None) -> dict:
+    """The paper once the volatile liquid has dried (:func:`jaxpaint.physics.drying.dry`).
+
+    ``volatile`` is the evaporating fraction per material (``[n_materials]``, default all 1):
+    the liquid thickness and suspended pigment of that part dry on the pixel grid, the rest stays
+    wet. Returns ``deposited`` (kg/m², SPH deposit plus the dried deposit), ``wet`` (pigment in
+    the liquid that stays), ``height`` (m, that liquid's thickness) and ``result`` (the
+    :class:`~jaxpaint.physics.drying.DryingResult`). Pigment is conserved: Σ (deposited + wet)
+    equals :func:`density_image`'s sum to round-off."""
+    r = _radius(state, radius)
+    f = state.fluid
+    n_mat = int(np.max(np.asarray(f.material), initial=0)) + 1 if volatile is None else len(volatile)
+    vol_frac = jnp.ones((n_mat,), f.mass.dtype) if volatile is None else jnp.asarray(volatile, f.mass.dtype)
+    share = vol_frac[f.material][:, None]
+    u = _plane(f.x)
+    pig = fluid_pigment_mass(state)
+    vol = liquid_volume(state, rest_density)[:, None]
+    dep = splat(_plane(state.boundary.x), state.boundary.pigment, extent, shape, r)
+    film = splat(u, vol * share, extent, shape, r)[..., 0]
+    suspended = splat(u, pig * share, extent, shape, r)
+    staying = splat(u, pig * (1 - share), extent, shape, r)
+    height = splat(u, vol * (1 - share), extent, shape, r)[..., 0]
+    res = _dry(film, suspended, tuple(map(float, extent)), drying)
+    return {"deposited": dep + res.deposited, "wet": staying, "height": height, "result": res}
+
+
+@functools.partial(jax.jit, static_argnums=(2,))
+def _dry(film, suspended, extent, drying):
+    return dry(film, suspended, extent, drying)
+
+
+def drying_summary(result) -> dict:
+    """summary.json's ``"drying"`` diagnostics of a :class:`~jaxpaint.physics.drying.DryingResult`."""
+    return {"regions": int(result.regions), "drying_time_s": float(result.drying_time),
+            "max_courant": float(result.courant), "shape_residual": float(result.shape_residual),
+            "flow_residual": float(result.flow_residual), "wet_pixels": int(np.asarray(result.wet).sum())}
+
+
+# ---------------------------------------------------------------------------------------------
 # Shading and a one-call render
 # ---------------------------------------------------------------------------------------------
 
@@ -333,7 +398,8 @@ def _shade(rgb, height, extent, light, relief, ambient, gloss):
 
 def render_state(state: State, pigments: km.Pigments | None = None, extent: Extent | None = None,
                  shape: tuple[int, int] | None = None, radius: float | None = None, resolution: float | None = None,
-                 paper_reflectance=km.DEFAULT_PAPER_REFLECTANCE, rest_density=None, relief: float = 0.0) -> dict:
+                 paper_reflectance=km.DEFAULT_PAPER_REFLECTANCE, rest_density=None, relief: float = 0.0,
+                 drying: Drying | None = None, volatile=None) -> dict:
     """Everything the CLI writes for one state (host side): ``density`` [H, W, P] (kg/m²),
     ``deposited``, ``wet``, ``height`` [H, W] (m), ``linear`` and ``srgb`` [H, W, 3], the
     ``extent`` (m) and ``shape``. Colour: paper, deposited layer, wet layer (MODEL.md §9.1).
@@ -342,6 +408,12 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
     metre; default 4 pixels per particle spacing, at most 1024 a side); ``pigments`` the
     library's :func:`~jaxpaint.colour.default_pigments` at a reference density suggested by
     the image. ``relief`` > 0 adds :func:`shade` (impasto view) of the liquid height map.
+
+    With ``drying`` (a :class:`~jaxpaint.physics.drying.Drying`; ``volatile`` per material as in
+    :func:`dried_layers`) the picture is the paper after the volatile liquid has evaporated:
+    ``density``/``deposited``/``wet``/``height``/colour describe the dried paper, the state at
+    the end of the SPH phase is kept under ``"before_drying"`` (``density``, ``linear``,
+    ``srgb``) and the solver's diagnostics under ``"drying"`` (:func:`drying_summary`).
     """
     dim = state.fluid.x.shape[-1]
     r = _radius(state, radius)
@@ -355,12 +427,24 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
     dens = dep + wet
     npig = dens.shape[-1]
     height = height_map(state, extent, shape, r, rest_density)
-    if npig == 0:
-        lin = jnp.broadcast_to(jnp.broadcast_to(jnp.asarray(paper_reflectance, dens.dtype), (3,)), dens.shape[:2] + (3,))
-    else:
-        if pigments is None:
-            pigments = km.default_pigments(npig, km.suggest_reference_density(dens))
-        lin = km.render_layers(dep, wet, pigments, paper_reflectance)
+    if npig and pigments is None:
+        pigments = km.default_pigments(npig, km.suggest_reference_density(dens))
+
+    def colour(dep, wet):
+        if npig == 0:
+            return jnp.broadcast_to(jnp.broadcast_to(jnp.asarray(paper_reflectance, dep.dtype), (3,)),
+                                    dep.shape[:2] + (3,))
+        return km.render_layers(dep, wet, pigments, paper_reflectance)
+
+    lin = colour(dep, wet)
+    extra = {}
+    if drying is not None and npig:
+        before = {"density": dens, "linear": lin, "srgb": km.to_srgb(lin)}
+        dried = dried_layers(state, extent, shape, drying, volatile, r, rest_density)
+        dep, wet, height = dried["deposited"], dried["wet"], dried["height"]
+        dens = dep + wet
+        lin = colour(dep, wet)
+        extra = {"before_drying": before, "drying": drying_summary(dried["result"])}
     if relief > 0:
         # shade a smoother height field (1.75 r): the r = 2 d_p splat keeps a ~1 % lattice
         # ripple that lighting would turn into a visible grid
@@ -368,7 +452,7 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
         lin = shade(lin, smooth, extent, relief=relief)
     return {"density": dens, "deposited": dep, "wet": wet, "height": height, "linear": lin,
             "srgb": km.to_srgb(lin), "extent": list(extent), "shape": list(shape), "radius": r,
-            "pigments": None if npig == 0 else list(pigments.names)}
+            "pigments": None if npig == 0 else list(pigments.names), **extra}
 
 
 def batch_density_images(states: State, extent: Extent, shape: tuple[int, int], radius: float) -> Float[Array, "b h w p"]:
@@ -378,4 +462,5 @@ def batch_density_images(states: State, extent: Extent, shape: tuple[int, int], 
 
 __all__: Sequence[str] = ("density_image", "density_layers", "height_map", "image_extent", "image_shape", "pixel_area",
                           "pixel_centres", "splat", "shade", "render_state", "total_pigment", "fluid_pigment_mass",
-                          "liquid_volume", "default_radius", "estimate_spacing", "batch_density_images")
+                          "liquid_volume", "default_radius", "estimate_spacing", "batch_density_images", "dried_layers",
+                          "drying_for", "drying_summary")

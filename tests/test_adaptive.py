@@ -137,7 +137,7 @@ def test_adaptive_argument_errors(big_dt_scene):
 
 def test_presets_have_a_finite_energy_speed_limit():
     armed = 0
-    for name in ("watercolor_drop", "watercolor_stroke", "pollock_pour", "flower", "logo_drop",
+    for name in ("watercolor_drop", "watercolor_stroke", "watercolor_wash", "pollock_pour", "flower", "logo_drop",
                  "viscoelastic_compare"):
         sc = jp.make_scene(name, dim=2)
         lim = sc.cfg.speed_limit

@@ -14,7 +14,7 @@ import jaxpaint as jp
 from jaxpaint.io import conservation
 from jaxpaint.step import step
 
-PAINT_PRESETS = ["watercolor_drop", "watercolor_stroke", "pollock_pour", "flower", "logo_drop",
+PAINT_PRESETS = ["watercolor_drop", "watercolor_stroke", "watercolor_wash", "pollock_pour", "flower", "logo_drop",
                  "viscoelastic_compare"]
 
 
