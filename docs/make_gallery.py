@@ -2,7 +2,9 @@
 
 Each preset runs in 3D at its default size through the same calls ``jaxpaint simulate`` makes,
 and its Kubelka–Munk top view (and, for the falling scenes, a side view) is written to
-``docs/img/gallery_<preset>.png``.
+``docs/img/gallery_<preset>.png``. The watercolour presets dry after the run as ``simulate``
+does (jaxpaint.physics.drying); their picture at the end of the SPH phase, still wet, is
+``gallery_<preset>_wet.png``.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import jaxpaint as jp
 from jaxpaint import figures, render
 
 OUT = Path(__file__).resolve().parent / "img"
-TOP = ("watercolor_stroke", "flower", "pollock_pour", "logo_drop")
+TOP = ("watercolor_wash", "watercolor_stroke", "flower", "pollock_pour", "logo_drop")
 SIDE = ("viscoelastic_compare", "pollock_pour")
 
 
@@ -29,8 +31,14 @@ def main(names=None) -> int:
         res = jp.simulate(scene, scene.default_steps)
         st = res.state
         if name in TOP:
-            img = render.render_state(st, resolution=8.0 / scene.cfg.spacing, rest_density=res.scene.params.rest_density)
-            figures.colour_figure(img["srgb"], img["extent"], OUT / f"gallery_{name}.png", title=name)
+            drying = render.drying_for(scene.info)
+            img = render.render_state(st, resolution=8.0 / scene.cfg.spacing, rest_density=res.scene.params.rest_density,
+                                      drying=drying and drying[0], volatile=drying and drying[1])
+            figures.colour_figure(img["srgb"], img["extent"], OUT / f"gallery_{name}.png",
+                                  title=f"{name}, dried" if drying else name)
+            if drying:
+                figures.colour_figure(img["before_drying"]["srgb"], img["extent"], OUT / f"gallery_{name}_wet.png",
+                                      title=f"{name}, wet (end of the SPH phase)")
         if name in SIDE:
             figures.side_view(st.fluid.x, OUT / f"gallery_{name}_side.png", material=np.asarray(st.fluid.material),
                               boundary_x=np.asarray(st.boundary.x))

@@ -1,27 +1,52 @@
 """Run the test suite one file per process (isolates XLA state between modules).
 
 Usage: python tests/run_suite.py [pytest args...]. Exit status is non-zero if any file fails.
+
+Files run ``JAXPAINT_TEST_JOBS`` at a time (default: the number of CPU cores, at most 4), the
+longest first: the suite is dominated by XLA compilation, which is single-threaded, so two
+files on two cores take about half the wall time of one after the other. Each file's result
+line is printed as it finishes, with its wall time.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
+import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 here = Path(__file__).resolve().parent
 files = sorted(here.glob("test_*.py"))
+# measured wall times on the 2-core CI machine (minutes): start the long ones first
+LONG_FIRST = ["test_presets.py", "test_shard.py", "test_engine.py", "test_fit.py", "test_notebooks.py",
+              "test_targets.py", "test_drying.py"]
+files.sort(key=lambda f: (LONG_FIRST.index(f.name) if f.name in LONG_FIRST else len(LONG_FIRST), f.name))
+jobs = int(os.environ.get("JAXPAINT_TEST_JOBS", min(os.cpu_count() or 1, 4)))
+
+
+def run(f: Path):
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(f), *sys.argv[1:]],
+                          capture_output=True, text=True)
+    return f, proc, time.perf_counter() - t
+
+
 totals = {"passed": 0, "failed": 0, "skipped": 0, "xfailed": 0, "errors": 0}
 bad = []
-for f in files:
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", str(f), *sys.argv[1:]], capture_output=True, text=True)
-    tail = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""
-    print(f"{f.name}: {tail}", flush=True)
-    for n, k in re.findall(r"(\d+) (passed|failed|skipped|xfailed|errors?)", tail):
-        totals["errors" if k.startswith("error") else k] += int(n)
-    if proc.returncode not in (0,):
-        bad.append(f.name)
-        print(proc.stdout[-4000:], proc.stderr[-2000:], sep="\n")
-print(f"{totals['passed']} passed, {totals['failed'] + totals['errors']} failed, {totals['skipped']} skipped")
+start = time.perf_counter()
+with ThreadPoolExecutor(max_workers=max(jobs, 1)) as pool:
+    for fut in as_completed([pool.submit(run, f) for f in files]):
+        f, proc, wall = fut.result()
+        tail = proc.stdout.strip().splitlines()[-1] if proc.stdout.strip() else ""
+        print(f"{f.name}: {tail} [{wall:.0f} s]", flush=True)
+        for n, k in re.findall(r"(\d+) (passed|failed|skipped|xfailed|errors?)", tail):
+            totals["errors" if k.startswith("error") else k] += int(n)
+        if proc.returncode != 0:
+            bad.append(f.name)
+            print(proc.stdout[-4000:], proc.stderr[-2000:], sep="\n", flush=True)
+print(f"{totals['passed']} passed, {totals['failed'] + totals['errors']} failed, {totals['skipped']} skipped "
+      f"in {time.perf_counter() - start:.0f} s ({jobs} at a time)")
 sys.exit(1 if bad else 0)

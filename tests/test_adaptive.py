@@ -148,7 +148,7 @@ def test_presets_have_a_finite_energy_speed_limit():
         assert math.isfinite(lim), name
         assert lim == pytest.approx(free_fall_speed_limit(v0, x[:, -1].max() - floor)), name
         assert lim >= 10 * math.sqrt(2 * 9.81 * sc.cfg.spacing)
-    assert armed == 6  # absorbing presets too, since soaking particles stay on the paper
+    assert armed == 7  # absorbing presets too, since soaking particles stay on the paper
     with pytest.raises(ValueError):
         free_fall_speed_limit(-1.0, 1.0)
 

@@ -32,9 +32,15 @@ def test_every_preset_runs_its_default_size_without_nan(name, dim, tmp_path):
     from PIL import Image
 
     from jaxpaint.figures import save_image
-    from jaxpaint.render import render_state
+    from jaxpaint.render import drying_for, render_state
 
-    img = render_state(res.state, rest_density=res.scene.params.rest_density)
+    drying = drying_for(scene.info)  # as `simulate` does: the watercolour presets dry
+    img = render_state(res.state, rest_density=res.scene.params.rest_density,
+                       drying=drying and drying[0], volatile=drying and drying[1])
+    if drying:
+        assert img["drying"]["regions"] >= 1
+        np.testing.assert_allclose(np.asarray(img["density"]).sum(), np.asarray(img["before_drying"]["density"]).sum(),
+                                   rtol=1e-4)
     path = save_image(img["srgb"], tmp_path / "final.png", min_height=32)
     pixels = np.asarray(Image.open(path).convert("RGB"), np.float64) / 255.0
     assert pixels.shape[0] >= 32 and pixels.shape[2] == 3
