@@ -219,7 +219,7 @@ def _observe(problem, u, target):
 
     state, _ = rollout(problem.scene.cfg, problem.params_at(u), problem.scene.state, problem.steps,
                        checkpoint="step")
-    sim = observe_state(state, problem.extent, problem.shape, problem.radius, problem.layer)
+    sim = observe_state(state, problem.extent, problem.shape, problem.radius, problem.layer, problem.drying)
     if problem.normalise:  # compare shapes: scale to the target's total
         sim = sim * (jnp.sum(target) / (jnp.sum(sim) + 1e-30))
     return sim, state
@@ -288,8 +288,8 @@ def batch_fit(problem, targets: Float[Array, "b h w"], init: Mapping[str, float]
     """
     from .inverse.fit import _optimizer, gauss_newton_std
 
-    if problem.layer not in ("total", "deposited"):
-        raise ValueError(f"batch fits support layer 'total' or 'deposited', not {problem.layer!r}")
+    if problem.layer not in ("total", "deposited", "dried"):
+        raise ValueError(f"batch fits support layer 'total', 'deposited' or 'dried', not {problem.layer!r}")
     other = sorted(k for k, v in problem.loss_weights.items() if v and k not in ("l2", "sinkhorn", "mass"))
     if other:
         raise ValueError(f"batch fits support the image losses l2, sinkhorn and mass, not {other}")
@@ -399,6 +399,7 @@ def _check_compatible(dirs, problems, cfgs):
             ("target extent", _same(p.extent, ref.extent)),
             ("loss", (p.loss_weights, p.levels, p.layer, p.normalise) ==
              (ref.loss_weights, ref.levels, ref.layer, ref.normalise)),
+            ("[fit] drying", repr(p.drying) == repr(ref.drying)),
             ("[fit] iterations, lr, clip, method",
              all(c["fit"].get(k) == rcfg["fit"].get(k) for k in ("iterations", "lr", "clip", "method"))),
         ]

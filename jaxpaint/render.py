@@ -327,9 +327,10 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
     equals :func:`density_image`'s sum to round-off."""
     r = _radius(state, radius)
     f = state.fluid
-    n_mat = int(np.max(np.asarray(f.material), initial=0)) + 1 if volatile is None else len(volatile)
-    vol_frac = jnp.ones((n_mat,), f.mass.dtype) if volatile is None else jnp.asarray(volatile, f.mass.dtype)
-    share = vol_frac[f.material][:, None]
+    if volatile is None:
+        share = jnp.ones_like(f.mass)[:, None]
+    else:
+        share = jnp.asarray(volatile, f.mass.dtype)[f.material][:, None]
     u = _plane(f.x)
     pig = fluid_pigment_mass(state)
     vol = liquid_volume(state, rest_density)[:, None]

@@ -258,3 +258,32 @@ def test_a_parameter_the_image_does_not_see_gets_infinite_std(recovery):
     assert std["paint.elasticity"] == np.inf
     assert np.isfinite(std["paint.viscosity"]) and std["paint.viscosity"] > 0
     assert np.isnan(corr[0, 1]) and np.isnan(corr[1, 0])
+
+
+def test_dried_observation_is_differentiable_and_matches_finite_differences(recovery):
+    """layer = "dried" (the paper after evaporation, jaxpaint.physics.drying) compared with a
+    target rendered the same way: d loss/d u against central differences (float64)."""
+    problem, truth = recovery_problem(KEYS, scene=recovery, start=INIT, layer="dried")
+    assert problem.drying is not None
+    u_truth = jnp.asarray(problem.space.coords([truth[k] for k in KEYS]))
+    assert float(problem.jitted("loss")(u_truth)) == pytest.approx(0.0, abs=1e-20)  # its own target
+    u = jnp.asarray(problem.space.coords([1.5 * truth[k] for k in KEYS]))
+    loss, g = problem.jitted("value_and_grad")(u)
+    assert float(loss) > 0
+    f = problem.jitted("loss")
+    e = 1e-4
+    for i, k in enumerate(KEYS):
+        du = jnp.zeros(3).at[i].set(e)
+        fd = float((f(u + du) - f(u - du)) / (2 * e))
+        assert np.isfinite(float(g[i])), k
+        assert float(g[i]) == pytest.approx(fd, rel=1e-3, abs=1e-6 * abs(float(loss))), k
+    # the dried image differs from the undried one: drying moved pigment
+    wet = observe_state_total(problem, u)
+    assert not np.allclose(np.asarray(problem.jitted("observe")(u)), wet, rtol=1e-3)
+
+
+def observe_state_total(problem, u):
+    from jaxpaint.inverse.fit import observe_state
+
+    state, _ = jp.rollout(problem.scene.cfg, problem.params_at(u), problem.scene.state, problem.steps)
+    return np.asarray(observe_state(state, problem.extent, problem.shape, problem.radius, "total"))

@@ -64,6 +64,9 @@ def _fit_dir(tmp_path: Path, toml: str, image: str | None = "png") -> Path:
     (GOOD.replace("iterations = 2", "iterations = 2\nloss = { spectrum = -1.0 }"), "png", "spectrum"),
     (GOOD.replace("iterations = 2", 'iterations = 2\nmethod = "newton"'), "png", "newton"),
     (GOOD.replace("iterations = 2", "iterations = 2\nloss = { spectrum = 1.0 }"), "png", "3D"),
+    (GOOD.replace("iterations = 2", "iterations = 2\ndrying = { settling_velocity = 1e-7 }"), "png", 'layer = "dried"'),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dried"\ndrying = { setling = 1.0 }'), "png", "setling"),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dry"'), "png", "'dry'"),
 ])
 def test_bad_fit_directory_is_a_named_error(tmp_path, capsys, toml, image, fragment):
     d = _fit_dir(tmp_path, toml, image)
@@ -93,3 +96,14 @@ def test_shipped_fit_cases_are_valid():
         cfg = read_fit_toml(c)
         assert (c / cfg["target"]["image"]).exists()
         assert (c / "LICENSE").exists()
+
+
+def test_a_fit_on_the_dried_paper_takes_its_drying_settings_from_fit_toml(tmp_path):
+    from jaxpaint.inverse.fitdir import build_problem
+
+    toml = GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dried"\ndrying = { settling_velocity = 3e-7 }')
+    d = _fit_dir(tmp_path, toml)
+    problem, start, _ = build_problem(d, read_fit_toml(d))
+    drying, volatile = problem.drying
+    assert problem.layer == "dried" and float(drying.settling_velocity) == pytest.approx(3e-7)
+    assert volatile == (1.0, 1.0)  # watercolor_stroke: binder and solvent both evaporate

@@ -31,7 +31,7 @@ import numpy as np
 import optax
 
 from ..params import PARAMS, split_key
-from ..render import density_image, density_layers
+from ..render import density_image, density_layers, dried_layers
 from ..scene import Scene
 from ..step import rollout
 from .losses import image_loss, residuals
@@ -99,9 +99,14 @@ class FitProblem:
     loss_weights: dict[str, float] = field(default_factory=lambda: {"l2": 1.0})
     radius: float | None = None
     levels: int = 3
-    # "total" (deposited + wet, what a photo sees), "deposited" (paper only) or "layers" (deposited
-    # and wet stacked as two channels, [2H, W]: sees how much liquid the paper drank)
+    # "total" (deposited + wet, what a photo sees), "deposited" (paper only), "layers" (deposited
+    # and wet stacked as two channels, [2H, W]: sees how much liquid the paper drank) or "dried"
+    # (the paper once the liquid has evaporated, jaxpaint.physics.drying: what a scan of a dry
+    # painting sees)
     layer: str = "total"
+    # for layer "dried": (Drying, volatile per material); default the scene's drying settings
+    # (jaxpaint.render.drying_for), or every material evaporating with the default Drying()
+    drying: tuple | None = None
     normalise: bool = False  # compare shapes only: scale the simulation to the target's total
     # the simulated image's [H, W] when it differs from the target's (statistics losses only:
     # the target, at the same pixel size, is then cut into tiles of this shape)
@@ -120,6 +125,11 @@ class FitProblem:
             self.scene.params.get(k)  # unknown material or parameter → ValueError
         if self.layer not in LAYERS:
             raise ValueError(f"layer must be one of {LAYERS}, got {self.layer!r}")
+        if self.layer == "dried" and self.drying is None:
+            from ..physics.drying import Drying
+            from ..render import drying_for
+
+            self.drying = drying_for(self.scene.info) or (Drying(), None)
         if self.radius is None:
             self.radius = 2.0 * self.scene.cfg.spacing  # splat radius r_g = h (MODEL.md §8)
         if self.size_lists and self.scene.info.get("sized_for_steps", -1) < self.steps:
@@ -151,7 +161,7 @@ class FitProblem:
     def _observe(self, u):
         state, _ = rollout(self.scene.cfg, self.params_at(u), self.scene.state, self.steps, checkpoint="step")
         overflow = state.fluid_nbrs.overflow | state.boundary_nbrs.overflow
-        return observe_state(state, self.extent, self.shape, self.radius, self.layer), overflow
+        return observe_state(state, self.extent, self.shape, self.radius, self.layer, self.drying), overflow
 
     def observe(self, u):
         """Simulated density image [H, W] (summed over pigments) at coordinates ``u``."""
@@ -192,14 +202,20 @@ class FitProblem:
         return sim, overflow
 
 
-LAYERS = ("total", "deposited", "layers")
+LAYERS = ("total", "deposited", "layers", "dried")
 
 
-def observe_state(state, extent, shape, radius, layer: str = "total"):
+def observe_state(state, extent, shape, radius, layer: str = "total", drying: tuple | None = None):
     """The density image [H, W] (kg/m², summed over pigments) that ``layer`` names; for
-    ``"layers"`` the deposited image on top of the wet one, [2H, W]."""
+    ``"layers"`` the deposited image on top of the wet one, [2H, W]; for ``"dried"`` the paper
+    after :func:`jaxpaint.render.dried_layers` with ``drying = (Drying, volatile)``."""
     if layer == "total":
         return jnp.sum(density_image(state, extent, shape, radius), axis=-1)
+    if layer == "dried":
+        if drying is None:
+            raise ValueError("layer 'dried' needs drying = (Drying, volatile)")
+        dried = dried_layers(state, extent, shape, drying[0], drying[1], radius)
+        return jnp.sum(dried["deposited"] + dried["wet"], axis=-1)
     dep, wet = density_layers(state, extent, shape, radius)
     if layer == "deposited":
         return jnp.sum(dep, axis=-1)
@@ -459,7 +475,7 @@ def _cached(problem: FitProblem, name: str, make):
     cache = problem.__dict__.setdefault("_compiled", {})
     t = np.asarray(problem.target)
     key = (name, problem.steps, t.shape, hash(t.tobytes()), problem.space, problem.layer,
-           tuple(sorted(problem.loss_weights.items())))
+           tuple(sorted(problem.loss_weights.items())), repr(problem.drying))
     if key not in cache:
         cache[key] = make()
     return cache[key]

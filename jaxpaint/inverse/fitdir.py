@@ -21,7 +21,8 @@
     iterations = 30
     lr = 0.1                # optional
     starts = 1              # optional: multi-start
-    layer = "total"         # optional: "total" | "deposited"
+    layer = "total"         # optional: "total" | "deposited" | "dried" (after evaporation)
+    drying = { settling_velocity = 1e-7 }  # optional, layer "dried": jaxpaint.physics.drying.Drying fields
     loss = { l2 = 1.0 }     # optional: l2, sinkhorn, mass, spectrum, edge weights (see below)
     method = "adam"         # optional: "adam" | "lm" (Levenberg–Marquardt; sum-of-squares losses)
     [fit.init]              # optional start values (default: the preset's)
@@ -34,7 +35,7 @@ tiling washes that share texture, not shape, with the simulation) needs a 3D sce
 image covers the scene's square (``scene.info["extent"]``) at ``pixels`` columns, the whole
 target (``crop = "none"``, with its ``pixel_size``) is resampled to the same pixel size and its
 statistics are averaged over tiles of the simulated image's size. ``preset`` may also name a
-fitting scene of :data:`jaxpaint.inverse.synthetic.FIT_SCENES` (``watercolor_wash``,
+fitting scene of :data:`jaxpaint.inverse.synthetic.FIT_SCENES` (``mottled_wash``,
 ``recovery_band``).
 
 Results: ``params.json`` (value and std per parameter, correlation, final loss, wall time),
@@ -52,7 +53,7 @@ import numpy as np
 
 SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options"}
 TARGET_EXTRA = {"pixels"}
-FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method"}
+FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying"}
 STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
@@ -142,8 +143,28 @@ def build_problem(fit_dir: Path, cfg: dict):
     start, space = _start_and_space(scene, ft)
     problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 60)), target=np.asarray(image),
                          extent=tuple(extent), loss_weights=dict(ft.get("loss", {"l2": 1.0})),
-                         layer=ft.get("layer", "total"), normalise=target.kind != "density")
+                         layer=ft.get("layer", "total"), normalise=target.kind != "density",
+                         drying=_drying(scene, ft))
     return problem, start, target
+
+
+def _drying(scene, ft: dict):
+    """[fit] ``drying`` (Drying fields) for layer "dried": the scene's settings with these changed."""
+    table = ft.get("drying")
+    if table is None:
+        return None
+    if ft.get("layer") != "dried":
+        raise ValueError('fit.toml [fit]: drying settings need layer = "dried"')
+    if not isinstance(table, dict):
+        raise ValueError(f"fit.toml [fit]: drying must be a table of Drying settings, got {table!r}")
+    from ..render import drying_for
+
+    info = dict(scene.info)
+    info.setdefault("drying", {})
+    try:
+        return drying_for(info, **table)
+    except TypeError as e:  # a wrong type for a field
+        raise ValueError(f"fit.toml [fit] drying: {e}") from None
 
 
 def _make(sc: dict, dim: int, ft: dict, kw: dict):
@@ -193,7 +214,7 @@ def _statistics_problem(sc: dict, ft: dict, target, pixels: int, kw: dict, dim: 
     start, space = _start_and_space(scene, ft)
     problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 40)), target=np.asarray(big),
                          extent=(x0, x0 + w * px, y0, y0 + h * px), loss_weights=weights,
-                         layer=ft.get("layer", "total"), image_shape=(h, w))
+                         layer=ft.get("layer", "total"), image_shape=(h, w), drying=_drying(scene, ft))
     return problem, start, target
 
 

@@ -143,7 +143,7 @@ def wash_scene(dim: int = 3, spacing: float | None = None, dt: float | None = No
         pts.append(layer[np.hypot(layer[:, 0] - c[0], layer[:, 1] - c[1]) <= r])
     paint = np.unique(np.round(np.concatenate(pts) / (0.5 * dp)).astype(np.int64), axis=0) * (0.5 * dp)
     paper = _paper(3, -H - 4 * dp, H + 4 * dp, dp, -H - 4 * dp, H + 4 * dp)
-    scene = paint_scene("watercolor_wash", 3, dp, dt, {"paint": mat},
+    scene = paint_scene("mottled_wash", 3, dp, dt, {"paint": mat},
                         [(film, "paint", 0.0, 0.0), (paint, "paint", PAINT_C0, 0.0)], paper, steps=40,
                         viscosity="explicit", fitted=tuple(fitted) or tuple(TRUTH), absorb_width=dp,
                         info={"extent": [-H, H, -H, H]})
@@ -152,7 +152,7 @@ def wash_scene(dim: int = 3, spacing: float | None = None, dt: float | None = No
 
 
 # scenes that ``fit.toml`` may name besides the presets of jaxpaint.scenes
-FIT_SCENES = {"watercolor_wash": wash_scene,
+FIT_SCENES = {"mottled_wash": wash_scene,
               "recovery_band": lambda dim=2, spacing=None, dt=None, full=False, fitted=(), **kw:
               recovery_scene(dim=dim, spacing=spacing or 1e-3, dt=dt, fitted=tuple(fitted) or tuple(TRUTH), **kw)}
 
