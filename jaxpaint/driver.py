@@ -18,7 +18,8 @@ from __future__ import annotations
 import functools
 import math
 import time
-from dataclasses import dataclass
+import warnings
+from dataclasses import dataclass, replace
 
 import equinox as eqx
 import jax
@@ -142,6 +143,18 @@ def dt_bounds(scene: Scene, max_speed: float, chunk_time: float = 0.0) -> dict[s
     return b
 
 
+def diffusion_substeps_needed(scene: Scene) -> int:
+    """Diffusion sub-steps that keep each explicit sub-step of Eq. (7) within its MODEL.md §4
+    bound, 0.1 h² / (ω_D (1 + c_κ κ̂_max)), at the scene's *current* parameters and Δt (1 when the
+    diffusion stage is off). Presets size the count when they are built; a larger ω_D set later
+    (``params.set``, ``--set``) needs more."""
+    cfg = scene.cfg
+    if not (cfg.features.diffusion and cfg.features.n_pigments > 0):
+        return 1
+    single = dt_bounds(scene, 0.0)["diffusion"] / cfg.diffusion_substeps
+    return max(1, int(math.ceil(cfg.dt / single - 1e-9))) if math.isfinite(single) else 1
+
+
 def _cfl_over_chunk(cfg: SimConfig, v: float, n: int) -> float:
     """Largest Δt with Δt (v + |g| n Δt) ≤ 0.4 d_p: the CFL limit holding to the end of an
     ``n``-step chunk that gravity alone accelerates (s; ``inf`` with no speed and no gravity)."""
@@ -225,6 +238,12 @@ def simulate(scene: Scene, steps: int | None = None, *, chunk: int = 50, frames:
         raise ValueError(f"frames must be 0 or >= 2, got {frames}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
+    need = diffusion_substeps_needed(scene)
+    if need > scene.cfg.diffusion_substeps:  # parameters changed since the scene was built
+        warnings.warn(f"{scene.name}: the diffusivity needs {need} diffusion sub-steps per step at dt = "
+                      f"{scene.cfg.dt:.3g} s (the scene had {scene.cfg.diffusion_substeps}); running with {need}",
+                      stacklevel=2)
+        scene = replace(scene, cfg=replace(scene.cfg, diffusion_substeps=need))
     stops = set(range(0, steps, chunk)) | {steps}
     frame_steps = []
     if frames:

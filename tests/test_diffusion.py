@@ -218,3 +218,25 @@ def test_gradient_wrt_diffusivity_weight(x64):
     fd = (float(moment(w0 * (1 + 1e-5))) - float(moment(w0 * (1 - 1e-5)))) / (2e-5 * w0)
     assert np.isfinite(g) and g > 0
     assert g == pytest.approx(fd, rel=1e-6)
+
+
+def test_simulate_raises_the_diffusion_substeps_for_a_diffusivity_set_after_the_build():
+    """A larger ω_D set after the preset was built would break the explicit limit of Eq. (7)
+    silently; simulate adds sub-steps (with a warning) and the maximum principle holds."""
+    import warnings
+
+    import jaxpaint as jp
+    from jaxpaint.driver import diffusion_substeps_needed
+
+    scene = jp.make_scene("watercolor_drop", dim=2)
+    assert diffusion_substeps_needed(scene) <= scene.cfg.diffusion_substeps  # as built: within the bound
+    fast = scene.with_params(scene.params.set("binder.diffusivity_weight", 2e-4))
+    need = diffusion_substeps_needed(fast)
+    assert need > scene.cfg.diffusion_substeps
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = jp.simulate(fast, 20, chunk=20)
+    assert any("diffusion sub-steps" in str(w.message) for w in caught)
+    assert res.scene.cfg.diffusion_substeps == need
+    c = np.asarray(res.state.fluid.pigment)
+    assert c.min() >= -1e-6 and c.max() <= float(np.asarray(scene.state.fluid.pigment).max()) + 1e-6
