@@ -42,6 +42,9 @@ def cmd_simulate(args) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.relief is not None and not (math.isfinite(args.relief) and args.relief >= 0):
+        print(f"error: --relief must be a finite number >= 0, got {args.relief}", file=sys.stderr)
+        return 2
     try:
         drying = _drying(scene, args)
     except ValueError as e:
@@ -168,8 +171,9 @@ def _write_images(out: Path, res, args) -> dict:
     st = res.state
     no_pigment = st.fluid.pigment.shape[-1] == 0 or float(np.asarray(st.fluid.pigment).max(initial=0.0)) == 0.0
     drying = _drying(res.scene, args)
+    relief = args.relief if args.relief is not None else (1.0 if no_pigment else res.scene.info.get("relief", 0.0))
     img = render_state(st, resolution=args.resolution, rest_density=res.scene.params.rest_density,
-                       relief=1.0 if no_pigment else 0.0, drying=None if drying is None else drying[0],
+                       relief=relief, drying=None if drying is None else drying[0],
                        volatile=None if drying is None else drying[1])
     save_image(img["srgb"], out / "final.png", min_height=32)
     extra = {}
@@ -251,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--animation", choices=("gif", "mp4"), default="gif",
                    help="with --frames: write DIR/rollout.gif (default) or DIR/rollout.mp4 (needs imageio-ffmpeg)")
     s.add_argument("--resolution", type=float, help="image pixels per metre (default 4 per particle spacing)")
+    s.add_argument("--relief", type=float,
+                   help="impasto shading of final.png by the paint's height, this many times exaggerated "
+                        "(default: the preset's, e.g. 3 for pollock_pour; 0 = flat colour)")
     s.add_argument("--drying", choices=("auto", "on", "off"), default="auto",
                    help="dry the liquid left on the paper after the run (edge darkening; "
                         "jaxpaint.physics.drying): auto = as the preset says (the watercolour presets do), "

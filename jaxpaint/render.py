@@ -360,17 +360,18 @@ def drying_summary(result) -> dict:
 # ---------------------------------------------------------------------------------------------
 
 def shade(rgb: Float[Array, "h w 3"], height: Float[Array, "h w"], extent: Extent, light=(-1.0, 1.0, 1.5),
-          relief: float = 1.0, ambient: float = 0.45, gloss: float = 0.15) -> Float[Array, "h w 3"]:
+          relief: float = 1.0, ambient: float = 0.45, gloss: float = 0.15, coverage=None) -> Float[Array, "h w 3"]:
     """Impasto-style shading of a linear colour image by its height map (m): Lambert lighting
     of the surface z = relief · height from direction ``light`` (x right, y up the image,
     z towards the viewer), plus a small specular term; flat areas keep their colour exactly
-    (the shading factor is normalised to 1 for a flat surface)."""
+    (the shading factor is normalised to 1 for a flat surface). ``coverage`` [H, W] in [0, 1]
+    blends the shading in (1 = fully shaded, 0 = untouched), so that only the paint is lit."""
     return _shade(rgb, height, tuple(map(float, extent)), tuple(map(float, light)), float(relief), float(ambient),
-                  float(gloss))
+                  float(gloss), coverage)
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3, 4, 5, 6))
-def _shade(rgb, height, extent, light, relief, ambient, gloss):
+def _shade(rgb, height, extent, light, relief, ambient, gloss, coverage):
     h, w = height.shape
     x0, x1, y0, y1 = extent
     dx = (x1 - x0) / w
@@ -393,7 +394,10 @@ def _shade(rgb, height, extent, light, relief, ambient, gloss):
     spec = jnp.maximum((-zx * hx - zy * hy + hz) / (hn * nrm), 0.0) ** 40
     spec0 = (hz / hn) ** 40
     factor = (ambient + (1 - ambient) * jnp.maximum(lam, 0.0) / flat)
-    out = rgb * factor[..., None] + gloss * (spec - spec0)[..., None] * (height > 0)[..., None]
+    if coverage is not None:  # light the paint, not the paper around it
+        factor = 1.0 + coverage * (factor - 1.0)
+    lit = (height > 0) if coverage is None else coverage
+    out = rgb * factor[..., None] + gloss * (spec - spec0)[..., None] * lit[..., None]
     return jnp.clip(out, 0.0, 1.0)
 
 
@@ -450,7 +454,8 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
         # shade a smoother height field (1.75 r): the r = 2 d_p splat keeps a ~1 % lattice
         # ripple that lighting would turn into a visible grid
         smooth = height_map(state, extent, shape, 1.75 * r, rest_density)
-        lin = shade(lin, smooth, extent, relief=relief)
+        coverage = jnp.clip(height / (0.2 * jnp.maximum(jnp.max(height), 1e-30)), 0.0, 1.0)
+        lin = shade(lin, smooth, extent, relief=relief, coverage=coverage)
     return {"density": dens, "deposited": dep, "wet": wet, "height": height, "linear": lin,
             "srgb": km.to_srgb(lin), "extent": list(extent), "shape": list(shape), "radius": r,
             "pigments": None if npig == 0 else list(pigments.names), **extra}

@@ -47,6 +47,7 @@ def test_simulate_writes_the_documented_files(tmp_path):
     (["simulate", "dam_break", "--set", "water.viscosty=1"], "unknown parameter"),
     (["simulate", "dam_break", "--dt", "-0.1"], "dt must be"),
     (["simulate", "dam_break", "--spacing", "0"], "spacing must be"),
+    (["simulate", "dam_break", "--relief", "-1"], "relief must be"),
 ])
 def test_simulate_rejects_bad_input_with_a_named_error(argv, message, capsys, tmp_path):
     rc = main(argv + ["--out", str(tmp_path), "--quiet"])

@@ -260,6 +260,12 @@ def test_shading_keeps_flat_paint_and_lights_a_bump():
     bump = 2e-3 * np.exp(-((xs[None] - 0.016) ** 2 + (ys[:, None] - 0.016) ** 2) / (2 * 0.004**2))
     out = np.asarray(render.shade(rgb, jnp.asarray(bump), ext, light=(-1.0, 0.0, 1.0)))
     assert out[16, 12, 0] > 0.5 > out[16, 20, 0]  # lit from the left (−x)
+    # coverage: the paper (coverage 0) keeps its colour, the paint (coverage 1) is shaded as before
+    cov = np.zeros((32, 32))
+    cov[:, :16] = 1.0
+    part = np.asarray(render.shade(rgb, jnp.asarray(bump), ext, light=(-1.0, 0.0, 1.0), coverage=jnp.asarray(cov)))
+    np.testing.assert_allclose(part[:, 16:], 0.5, rtol=1e-6)
+    np.testing.assert_allclose(part[:, :16], out[:, :16], rtol=1e-6)
 
 
 # --------------------------------------------------------------------------------------------
