@@ -31,7 +31,7 @@ def main(names=None) -> int:
         res = jp.simulate(scene, scene.default_steps)
         st = res.state
         if name in TOP:
-            drying = render.drying_for(scene.info)
+            drying = render.drying_for(scene.info, params=scene.params)
             img = render.render_state(st, resolution=8.0 / scene.cfg.spacing, rest_density=res.scene.params.rest_density,
                                       drying=drying and drying[0], volatile=drying and drying[1],
                                       relief=scene.info.get("relief", 0.0))

@@ -155,7 +155,7 @@ def _drying(scene, args):
         if overrides:
             raise ValueError(f"--dry-set: the {scene.name} preset does not dry; add --drying on")
         return None
-    return drying_for(info, **overrides)
+    return drying_for(info, params=scene.params, **overrides)
 
 
 def _write_images(out: Path, res, args) -> dict:
@@ -179,6 +179,10 @@ def _write_images(out: Path, res, args) -> dict:
     extra = {}
     if "before_drying" in img:
         save_image(img["before_drying"]["srgb"], out / "wet.png", min_height=32)
+        if not img["drying"]["quasi_static"]:
+            print(f"warning: drying assumes the film relaxes its shape much faster than it dries; here "
+                  f"relaxation/drying = {img['drying']['relaxation_ratio']:.3g} (viscous paint), so the dark "
+                  f"edge of final.png is overstated", file=sys.stderr)
         extra = {"wet_png": "wet.png", "drying": {**img["drying"], "settings": _drying_settings(drying)}}
     np.save(out / "density.npy", np.asarray(img["density"]))
     np.save(out / "height.npy", np.asarray(img["height"]))

@@ -294,11 +294,13 @@ def height_map(state: State, extent: Extent, shape: tuple[int, int], radius: flo
 # Drying (jaxpaint.physics.drying): the picture once the volatile liquid has evaporated
 # ---------------------------------------------------------------------------------------------
 
-def drying_for(scene_info: dict | None, materials: Sequence[str] | None = None, **overrides
+def drying_for(scene_info: dict | None, materials: Sequence[str] | None = None, params=None, **overrides
                ) -> tuple[Drying, tuple[float, ...]] | None:
     """The drying settings a scene asks for (``scene.info["drying"]``: ``volatile`` material names
     plus :class:`~jaxpaint.physics.drying.Drying` fields), as ``(Drying, volatile per material)``;
-    ``None`` if the scene does not dry. ``overrides`` replace fields (a bad name is an error)."""
+    ``None`` if the scene does not dry. ``overrides`` replace fields (a bad name is an error).
+    With ``params`` (the scene's :class:`~jaxpaint.params.Materials`) the quasi-static check uses
+    the largest viscosity and the smallest surface tension of the volatile materials."""
     if (scene_info or {}).get("drying") is None and not overrides:
         return None
     spec = dict((scene_info or {}).get("drying") or {})
@@ -308,6 +310,9 @@ def drying_for(scene_info: dict | None, materials: Sequence[str] | None = None, 
     if unknown:
         raise ValueError(f"drying: volatile material(s) {unknown} are not in the scene's materials {names}")
     spec.update(overrides)
+    if params is not None and volatile_names:
+        spec.setdefault("viscosity", max(float(params.get(f"{n}.viscosity")) for n in volatile_names))
+        spec.setdefault("surface_tension", min(float(params.get(f"{n}.surface_tension")) for n in volatile_names))
     fields = set(Drying.__dataclass_fields__)
     bad = sorted(set(spec) - fields)
     if bad:
@@ -352,7 +357,9 @@ def drying_summary(result) -> dict:
     """summary.json's ``"drying"`` diagnostics of a :class:`~jaxpaint.physics.drying.DryingResult`."""
     return {"regions": int(result.regions), "drying_time_s": float(result.drying_time),
             "max_courant": float(result.courant), "shape_residual": float(result.shape_residual),
-            "flow_residual": float(result.flow_residual), "wet_pixels": int(np.asarray(result.wet).sum())}
+            "flow_residual": float(result.flow_residual), "wet_pixels": int(np.asarray(result.wet).sum()),
+            "relaxation_ratio": float(result.relaxation_ratio),
+            "quasi_static": bool(float(result.relaxation_ratio) < 0.1)}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -168,6 +168,19 @@ def test_gradients_match_central_differences(x64):
         assert float(g) == pytest.approx(float(fd), rel=1e-5), (i, float(g), float(fd))
 
 
+def test_quasi_static_check_flags_a_paint_too_viscous_to_flow(x64):
+    n = 48
+    _, h0 = disc(n, thickness=2e-4)
+    sig = (h0 > 0).astype(float)[..., None]
+    water = dry(h0, sig, EXT, Drying(viscosity=1e-3))
+    honey = dry(h0, sig, EXT, Drying(viscosity=10.0))
+    # 3 μ ℓ⁴ / (γ h̄³) over t_dry = h̄ / J₀, with ℓ = ℓ_c here (the disc is wider)
+    expected = 3 * 1e-3 * 2.7e-3 ** 4 / (0.072 * 2e-4 ** 3) / (2e-4 / 1e-7)
+    assert float(water.relaxation_ratio) == pytest.approx(expected, rel=1e-6)
+    assert float(water.relaxation_ratio) < 0.1 < float(honey.relaxation_ratio)
+    assert float(honey.relaxation_ratio) == pytest.approx(1e4 * float(water.relaxation_ratio), rel=1e-9)
+
+
 def test_regions_and_distances_are_discrete_geometry():
     wet = np.zeros((7, 9), bool)
     wet[1:4, 1:4] = True
@@ -205,6 +218,11 @@ def test_drying_settings_from_a_scene_name_their_errors():
     info = {"materials": ["binder", "solvent"], "drying": {"volatile": ["solvent"], "settling_velocity": 1e-7}}
     d, volatile = drying_for(info)
     assert volatile == (0.0, 1.0) and float(d.settling_velocity) == 1e-7
+    from jaxpaint.params import Materials
+
+    params = Materials.create({"binder": {"viscosity": 2.0}, "solvent": {"viscosity": 1e-3, "surface_tension": 0.07}})
+    d, _ = drying_for(info, params=params)  # the quasi-static check takes the volatile liquid's values
+    assert float(d.viscosity) == pytest.approx(1e-3) and float(d.surface_tension) == pytest.approx(0.07)
     assert drying_for({"materials": ["water"]}) is None  # a scene that does not dry
     with pytest.raises(ValueError, match="settling_velocty"):
         drying_for(info, settling_velocty=1.0)

@@ -34,7 +34,7 @@ def test_every_preset_runs_its_default_size_without_nan(name, dim, tmp_path):
     from jaxpaint.figures import save_image
     from jaxpaint.render import drying_for, render_state
 
-    drying = drying_for(scene.info)  # as `simulate` does: the watercolour presets dry
+    drying = drying_for(scene.info, params=scene.params)  # as `simulate` does: the watercolour presets dry
     img = render_state(res.state, rest_density=res.scene.params.rest_density,
                        drying=drying and drying[0], volatile=drying and drying[1])
     if drying:

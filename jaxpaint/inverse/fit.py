@@ -129,7 +129,7 @@ class FitProblem:
             from ..physics.drying import Drying
             from ..render import drying_for
 
-            self.drying = drying_for(self.scene.info) or (Drying(), None)
+            self.drying = drying_for(self.scene.info, params=self.scene.params) or (Drying(), None)
         if self.radius is None:
             self.radius = 2.0 * self.scene.cfg.spacing  # splat radius r_g = h (MODEL.md §8)
         if self.size_lists and self.scene.info.get("sized_for_steps", -1) < self.steps:

@@ -162,7 +162,7 @@ def _drying(scene, ft: dict):
     info = dict(scene.info)
     info.setdefault("drying", {})
     try:
-        return drying_for(info, **table)
+        return drying_for(info, params=scene.params, **table)
     except TypeError as e:  # a wrong type for a field
         raise ValueError(f"fit.toml [fit] drying: {e}") from None
 

@@ -99,6 +99,11 @@ class Drying(eqx.Module):
     - ``capillary_length`` ℓ_c (m; ``inf`` for no gravity): see :func:`capillary_length`;
     - ``settling_velocity`` v_s (m/s): Stokes sedimentation of the pigment onto the paper
       (:func:`stokes_velocity`; 0 leaves all of it free to move to the edge);
+    - ``viscosity`` μ (Pa s) and ``surface_tension`` γ (N/m) of the drying liquid: only for the
+      check of the quasi-static assumption, ``relaxation_ratio`` = (3 μ ℓ⁴ / (γ h̄³)) / t_dry with
+      ℓ = min(ℓ_c, d_max) and h̄ the region's mean thickness (a viscous paint that cannot relax
+      its shape within the drying time does not flow to its edge: ratio ≳ 0.1 means this model
+      overstates the edge);
     - ``mobility_floor``: the lubrication mobility h³ is floored at this fraction of the
       thickest film cubed (keeps the flow solve well conditioned in float32);
     - ``wet_fraction``: pixels thicker than this fraction of the thickest are wet (Ω);
@@ -111,6 +116,8 @@ class Drying(eqx.Module):
     edge_exponent: float | Array = 0.5
     capillary_length: float | Array = 2.7e-3
     settling_velocity: float | Array = 5e-7
+    viscosity: float | Array = 1e-3
+    surface_tension: float | Array = 0.072
     mobility_floor: float = eqx.field(static=True, default=0.05)
     wet_fraction: float = eqx.field(static=True, default=0.02)
     final_fraction: float = eqx.field(static=True, default=1e-3)
@@ -119,6 +126,7 @@ class Drying(eqx.Module):
 
     def __check_init__(self):
         checks = {"evaporation_rate": (0.0, None, "> 0"), "capillary_length": (0.0, None, "> 0"),
+                  "viscosity": (0.0, None, "> 0"), "surface_tension": (0.0, None, "> 0"),
                   "settling_velocity": (None, None, "≥ 0"), "edge_exponent": (None, 1.0, "in [0, 1) (an integrable edge flux)")}
         for name, (above, below, text) in checks.items():
             lo_hi = _bounds(getattr(self, name))
@@ -145,7 +153,8 @@ class DryingResult(NamedTuple):
     ``deposited`` [H, W, P] kg/m²; ``courant`` the largest per-step outflow fraction before the
     cap (≤ 1 means the cap never acted); ``shape_residual`` and ``flow_residual`` the relative
     residuals of the two solves; ``regions`` the number of wet regions; ``drying_time`` the
-    longest region's t_dry (s); ``wet`` the footprint Ω [H, W].
+    longest region's t_dry (s); ``relaxation_ratio`` the largest capillary relaxation time over
+    t_dry (the quasi-static assumption wants ≪ 1; see :class:`Drying`); ``wet`` the footprint Ω.
     """
 
     deposited: Float[Array, "h w p"]
@@ -154,6 +163,7 @@ class DryingResult(NamedTuple):
     flow_residual: Float[Array, ""]
     regions: Int[Array, ""]
     drying_time: Float[Array, ""]
+    relaxation_ratio: Float[Array, ""]
     wet: Bool[Array, "h w"]
 
 
@@ -385,8 +395,14 @@ def dry(height: Float[Array, "h w"], suspended: Float[Array, "h w p"], extent, d
 
     (free, settled), _ = jax.lax.scan(step, (free, settled), None, length=drying.steps)
     deposited = settled + free
+    # quasi-static check: capillary relaxation 3 μ ℓ⁴ / (γ h̄³) against t_dry, per region
+    ell = jnp.minimum(jnp.asarray(drying.capillary_length, dt_), jnp.maximum(dmax, 0.5 * min(dx, dy)))
+    mean_h = jnp.where(wet, volume / jnp.where(wet, region_area, 1.0), 1.0)
+    relax = 3 * drying.viscosity * ell ** 4 / (drying.surface_tension * mean_h ** 3)
+    ratio = jnp.max(jnp.where(wet, relax / jnp.where(wet, t_dry, 1.0), 0.0))
     return DryingResult(deposited=deposited, courant=jnp.max(theta), shape_residual=shape_res,
-                        flow_residual=flow_res, regions=regions, drying_time=jnp.max(t_dry), wet=wet)
+                        flow_residual=flow_res, regions=regions, drying_time=jnp.max(t_dry),
+                        relaxation_ratio=ratio, wet=wet)
 
 
 __all__ = ("Drying", "DryingResult", "capillary_length", "stokes_velocity", "dry", "edge_distance", "equilibrium_shape",
