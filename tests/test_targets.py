@@ -483,3 +483,130 @@ def test_dry_brush_load_runs_out_along_the_turned_stroke(angle):
     along, across = x @ [math.cos(t), math.sin(t)], x @ [-math.sin(t), math.cos(t)]
     assert along.min() == pytest.approx(-L / 2, abs=dp) and along.max() == pytest.approx(0.0, abs=dp)
     assert abs(across.mean()) < 0.5 * dp and np.abs(across).max() < w / 2 + 0.5 * dp
+
+
+# --- the stroke's bend and dry-brush load from the target ---------------------------------------
+
+def _stroke(shape, length, width, angle_deg, bend=0.0, load=1.0, streaks=3, streak_width=0.12, ss=4):
+    """A stroke drawn as the watercolor_stroke preset lays it (y up, centred in the image; sizes
+    in px): in the frame turned by angle_deg, |u| ≤ length/2 and |v − bend·width·(cos(πu/length)
+    − 2/π)| ≤ width/2, anti-aliased by ss×ss supersampling. Past the first ``load`` of its length
+    (u from −length/2) only ``streaks`` bristle streaks, ``streak_width`` × width each, carry
+    paint: a dry-brush tail at the same density, covering 36 % of the width by default."""
+    h, w = shape
+    off = (np.arange(ss) + 0.5) / ss
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    t = math.radians(angle_deg)
+    centres = (np.arange(streaks) + 0.5) / streaks - 0.5
+    acc = np.zeros(shape)
+    for oy in off:
+        for ox in off:
+            x, y = xx + ox - w / 2, -(yy + oy - h / 2)
+            u, v = x * math.cos(t) + y * math.sin(t), -x * math.sin(t) + y * math.cos(t)
+            v = v - bend * width * (np.cos(np.pi * u / length) - 2 / np.pi)
+            streak = np.zeros(shape, bool)
+            for c in centres:
+                streak |= np.abs(v / width - c) <= streak_width / 2
+            acc += (np.abs(u) <= length / 2) & (np.abs(v) <= width / 2) & ((u + length / 2 <= load * length) | streak)
+    return acc / ss ** 2
+
+
+@pytest.mark.parametrize("angle", [30.0, -60.0])
+@pytest.mark.parametrize("bend", [-0.4, 0.0, 0.4])
+def test_stroke_geometry_recovers_the_signed_bend(angle, bend):
+    """The preset's bend (sagitta / width, signed in the frame turned by the angle, y up) is read
+    off the centre line of a synthetic stroke, and the width is that of the stroke, not of its
+    bent moments. Tolerance 0.03 in bend: the estimate is within 0.002 here (0.1 mm pixels); 0.03
+    is a sagitta error of 0.24 mm on an 8 mm stroke, against 0.15–0.65 for the fixed default
+    0.25 of either sign. A fully loaded stroke has no load."""
+    px = 1e-4
+    g = T.stroke_geometry(_stroke((400, 400), 320.0, 80.0, angle, bend=bend), pixel_size=px)
+    assert math.degrees(g.angle) == pytest.approx(angle, abs=0.5)
+    assert g.bend == pytest.approx(bend, abs=0.03) and g.bend_se < 0.01
+    assert g.width == pytest.approx(80 * px, rel=0.01) and g.length == pytest.approx(320 * px, rel=0.01)
+    assert g.moments_width >= g.width and g.load is None
+
+
+def test_stroke_geometry_is_conservative():
+    """No bend or load where the target cannot tell them: a blob with no clear axis, or a
+    stroke drowned in noise, keeps the preset's defaults (None); a full stroke whose paint thins
+    gently along it (a taper, not a dry brush) keeps a full load."""
+    px = 1e-4
+    blob = T.stroke_geometry(_ellipse((200, 200), (100, 100), 60, 50, 20.0), pixel_size=px)
+    assert blob.bend is None and blob.load is None
+    rng = np.random.default_rng(0)
+    noisy = _stroke((200, 240), 100.0, 40.0, 30.0, bend=0.3) + rng.normal(0.0, 3.0, (200, 240))
+    assert T.stroke_geometry(noisy, pixel_size=px).bend is None
+    yy, xx = np.mgrid[0:200, 0:400]
+    taper = _stroke((200, 400), 320.0, 80.0, 0.0) * (1.0 - 0.5 * xx / 400)
+    g = T.stroke_geometry(taper, pixel_size=px)
+    assert g.load is None and g.bend == pytest.approx(0.0, abs=0.03)
+
+
+@pytest.mark.parametrize("angle", [30.0, -60.0, 150.0])
+@pytest.mark.parametrize("load", [0.4, 0.6])
+def test_stroke_geometry_recovers_the_dry_brush_load(angle, load):
+    """A dry-brush stroke: the start is the end with the paint, so the angle points from it
+    along the stroke (150°, not the principal axis's −30°), and ``load`` is where the preset,
+    which keeps paint over the first load × L of its stroke of the moments' length L centred on
+    the centroid, has the dense paint run out: (s_out + L/2) / L with s_out the true end of the
+    dense part from the centroid along the axis. Within 0.03 (≈ 1 mm of a 32 mm stroke)."""
+    px = 1e-4
+    img = _stroke((400, 400), 320.0, 80.0, angle, bend=0.2, load=load)
+    g = T.stroke_geometry(img, pixel_size=px)
+    t = math.radians(angle)
+    assert math.cos(g.angle - t) > math.cos(math.radians(2.0))
+    end = np.array([200.0, 200.0]) * px + (-0.5 + load) * 320 * px * np.array([math.cos(t), math.sin(t)])
+    s_out = float((end - g.centroid) @ [math.cos(g.angle), math.sin(g.angle)])
+    assert g.load == pytest.approx((s_out + g.length / 2) / g.length, abs=0.03)
+    assert g.bend is not None and g.bend > 0  # bent the same side, seen from the start
+
+
+def _laid_paint(problem):
+    x = np.asarray(problem.scene.state.fluid.x)
+    return x[np.asarray(problem.scene.state.fluid.pigment).sum(-1) > 0, :2]
+
+
+def test_stroke_fit_initial_condition_takes_the_target_bend(tmp_path):
+    """``from_target`` lays the stroke bent as the target is: the laid paint's centre line,
+    regressed on cos(π u/L) − 2/π in the target's principal frame, has the target's sagitta /
+    width (within 0.05; the lattice is 2 mm on a 10 mm stroke). (The preset's bend used to be
+    the fixed 0.25, bulging the other side from this target's; both signs of the estimate are
+    checked above, without a scene.)"""
+    from jaxpaint.inverse.fitdir import build_problem, read_fit_toml
+
+    bend = -0.5
+
+    lin = 0.85 - 0.75 * _stroke((500, 500), 360.0, 100.0, 30.0, bend=bend)
+    _save(tmp_path, "target.png", _srgb8(np.repeat(lin[..., None], 3, -1)), dpi=(254, 254))
+    (tmp_path / "fit.toml").write_text(STROKE_FIT)
+    problem, _, target = build_problem(tmp_path, read_fit_toml(tmp_path))
+    _, a, length, _ = target.moments()
+    x = _laid_paint(problem)
+    u, v = x @ [math.cos(a), math.sin(a)], x @ [-math.sin(a), math.cos(a)]
+    A = np.stack([np.ones_like(u), u, np.cos(np.pi * u / length) - 2 / np.pi], 1)
+    sagitta = np.linalg.lstsq(A, v, rcond=None)[0][2]
+    assert sagitta / 0.010 == pytest.approx(bend, abs=0.05)
+
+
+def test_dry_brush_fit_initial_condition_takes_the_target_load(tmp_path):
+    """``from_target`` on a dry-brush target lays paint from the stroke's loaded end to where
+    its dense part runs out (within one 2 mm lattice spacing), not over the streaky tail; the
+    loaded end is the lower right here (the stroke runs at 150°), so the scene's angle is turned
+    by π from the principal axis's −30°."""
+    from jaxpaint.inverse.fitdir import build_problem, read_fit_toml
+
+    angle, L0, load, px = 150.0, 360.0, 0.5, 1e-4
+    dens = _stroke((500, 500), L0, 100.0, angle, load=load)
+    lin = 0.85 - 0.75 * dens
+    _save(tmp_path, "target.png", _srgb8(np.repeat(lin[..., None], 3, -1)), dpi=(254, 254))
+    (tmp_path / "fit.toml").write_text(STROKE_FIT)
+    problem, _, _ = build_problem(tmp_path, read_fit_toml(tmp_path))
+    # the image centre in the centred target's frame (origin at the density centroid)
+    centroid, *_ = T.centroid_and_axis(dens, pixel_size=px)
+    centre = np.array([250.0, 250.0]) * px - centroid
+    t = math.radians(angle)
+    along = (_laid_paint(problem) - centre) @ [math.cos(t), math.sin(t)]
+    dense_end = (-0.5 + load) * L0 * px
+    assert along.max() == pytest.approx(dense_end, abs=2e-3)
+    assert along.min() < -0.4 * L0 * px  # from the loaded end

@@ -8,7 +8,7 @@
     steps = 60
     spacing = 2e-3          # optional: metres
     dt = 1e-3               # optional: seconds
-    from_target = true      # strokes: length, width and angle from the target's moments
+    from_target = true      # strokes: length, width, angle, bend and dry-brush load from the target
     options = {}            # optional: further preset keywords
 
     [target]                # jaxpaint.inverse.targets.load_target keys
@@ -125,11 +125,7 @@ def build_problem(fit_dir: Path, cfg: dict):
     if {k for k, v in weights.items() if v} <= STAT_LOSSES:
         return _statistics_problem(sc, ft, target, pixels, kw, dim, weights)
     if sc.get("from_target"):
-        _, angle, length, width = target.moments()
-        kw.setdefault("length", float(length))
-        kw.setdefault("width", float(width))
-        if dim == 3:
-            kw.setdefault("angle", float(angle))
+        _stroke_options(kw, target, dim)
     scene = _make(sc, dim, ft, kw)
     # the fitting grid: the target's extent at ``pixels`` columns (square pixels)
     x0, x1, y0, y1 = target.extent
@@ -146,6 +142,31 @@ def build_problem(fit_dir: Path, cfg: dict):
                          layer=ft.get("layer", "total"), normalise=target.kind != "density",
                          drying=_drying(scene, ft))
     return problem, start, target
+
+
+def _stroke_options(kw: dict, target, dim: int) -> dict:
+    """``from_target``: the stroke preset's geometry from the target
+    (:func:`jaxpaint.inverse.targets.stroke_geometry`), for the keywords [scene] ``options``
+    does not set: length, width and (3D) angle from the moments; in 3D also the signed bend and
+    the dry-brush load where the target shows them clearly (else the preset's defaults: bend
+    0.25, full load). With the estimated bend the width is the moments width less the bend's
+    spread; the angle points from the stroke's start (the end with the paint) to its end. An
+    ``angle`` given in ``options`` keeps the preset's bend and load (they are measured in the
+    estimated frame) unless ``options`` gives them too."""
+    from .targets import stroke_geometry
+
+    geo = stroke_geometry(target.density, extent=target.extent)
+    own_frame = dim == 3 and "angle" not in kw  # bend and load are measured in the estimated frame
+    use_bend = own_frame and geo.bend is not None and "bend" not in kw
+    kw.setdefault("length", float(geo.length))
+    kw.setdefault("width", float(geo.width if use_bend else geo.moments_width))
+    if own_frame:
+        kw["angle"] = float(geo.angle)
+        if use_bend:
+            kw["bend"] = float(geo.bend)
+        if geo.load is not None:
+            kw.setdefault("load", float(geo.load))
+    return kw
 
 
 def _drying(scene, ft: dict):
