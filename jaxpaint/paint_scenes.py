@@ -36,8 +36,9 @@ TABLE1 = {
 }
 PAINT_C0 = 0.3  # pigment mass fraction of paint (MODEL.md §8 proposed default)
 # watercolour dries after the SPH phase (jaxpaint.physics.drying): gum-arabic binder and water
-# both evaporate; Stokes settling of ~0.3 µm pigment grains (jaxpaint.render.drying_for)
-WATERCOLOUR_DRYING = {"volatile": ["binder", "solvent"], "settling_velocity": 2e-7}
+# both evaporate; Stokes settling of ~0.3 µm pigment grains, which granulate in the paper's
+# valleys (jaxpaint.render.drying_for)
+WATERCOLOUR_DRYING = {"volatile": ["binder", "solvent"], "settling_velocity": 2e-7, "granulation": 0.7}
 
 
 def features_for(materials: Mapping[str, Mapping[str, float]], n_pigments: int, has_paper: bool,

@@ -199,6 +199,7 @@ def test_regions_and_distances_are_discrete_geometry():
     ({"wet_fraction": 1.5}, "wet_fraction"),
     ({"final_fraction": 0.0}, "final_fraction"),
     ({"steps": 0}, "steps"),
+    ({"granulation": 1.5}, "granulation"),
 ])
 def test_bad_settings_are_named(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -279,3 +280,25 @@ def test_simulate_writes_the_dried_and_the_wet_picture(tmp_path, capsys):
     rc = main(["simulate", "watercolor_wash", "--dim", "2", "--steps", "1", "--drying", "off",
                "--out", str(tmp_path / "off"), "--quiet"])
     assert rc == 0 and not (tmp_path / "off" / "wet.png").exists()
+
+
+def test_granulation_moves_pigment_into_the_papers_valleys_and_conserves_it(x64):
+    from jaxpaint.physics.drying import granulate, paper_texture
+
+    n = 64
+    tex = paper_texture((n, n), L / n, L / n, 4e-4, seed=3)
+    assert abs(tex.mean()) < 1e-12 and tex.std() == pytest.approx(1.0)
+    np.testing.assert_array_equal(tex, paper_texture((n, n), L / n, L / n, 4e-4, seed=3))  # fixed per paper
+    wet = np.zeros((n, n), bool)
+    wet[8:56, 8:56] = True
+    dep = np.where(wet, 1.0, 0.0)[..., None] * np.array([1.0, 2.0])
+    same = np.asarray(granulate(dep, tex, wet, 0.0))
+    np.testing.assert_array_equal(same, dep)  # none: untouched
+    out = np.asarray(granulate(dep, tex, wet, 1.0))
+    np.testing.assert_allclose(out.sum((0, 1)), dep.sum((0, 1)), rtol=1e-13)
+    np.testing.assert_array_equal(out[~wet], 0.0)  # stays in the wet region
+    assert out.min() >= 0.0
+    corr = np.corrcoef(out[wet][:, 0], -tex[wet])[0, 1]
+    assert corr > 0.3, corr  # valleys (low τ) hold more pigment
+    weak = np.asarray(granulate(dep, tex, wet, 0.3))
+    assert np.corrcoef(weak[wet][:, 0], -tex[wet])[0, 1] < corr

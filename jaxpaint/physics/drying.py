@@ -36,6 +36,12 @@ the contact line is pinned at its edge, as absorbent paper pins it):
    h = f h_eq that share is again fixed. The balance of settling and outward flow, v_s/J₀
    against the film's shape, decides how dark the edge gets. What is still suspended when f
    reaches ``final_fraction`` settles where it is.
+5. **Granulation** (optional). Paper is not flat: its surface has valleys between fibres, a
+   texture τ(u) of correlation length ``paper_grain`` (a seeded random field, fixed per paper).
+   Settling pigment rolls into the valleys: the dried deposit in the wet region drifts down
+   the texture, in ``granulation_steps`` conservative upwind transfers whose largest share per
+   face is ``granulation / granulation_steps`` (0 = none, 1 = the steepest faces pass on their
+   whole content over the drying). Pigment is still conserved to round-off.
 
 Exact: pigment is conserved to round-off (flux form), and nothing is created or lost.
 Checked against analytics (tests/test_drying.py): for a disc with uniform evaporation and no
@@ -104,6 +110,8 @@ class Drying(eqx.Module):
       ℓ = min(ℓ_c, d_max) and h̄ the region's mean thickness (a viscous paint that cannot relax
       its shape within the drying time does not flow to its edge: ratio ≳ 0.1 means this model
       overstates the edge);
+    - ``granulation`` g in [0, 1]: how far settled pigment drifts into the paper's valleys (step 5);
+    - ``paper_grain`` (m) and ``paper_seed``: the paper texture's correlation length and seed;
     - ``mobility_floor``: the lubrication mobility h³ is floored at this fraction of the
       thickest film cubed (keeps the flow solve well conditioned in float32);
     - ``wet_fraction``: pixels thicker than this fraction of the thickest are wet (Ω);
@@ -118,6 +126,10 @@ class Drying(eqx.Module):
     settling_velocity: float | Array = 5e-7
     viscosity: float | Array = 1e-3
     surface_tension: float | Array = 0.072
+    granulation: float | Array = 0.0
+    paper_grain: float = eqx.field(static=True, default=4e-4)
+    paper_seed: int = eqx.field(static=True, default=0)
+    granulation_steps: int = eqx.field(static=True, default=8)
     mobility_floor: float = eqx.field(static=True, default=0.05)
     wet_fraction: float = eqx.field(static=True, default=0.02)
     final_fraction: float = eqx.field(static=True, default=1e-3)
@@ -127,7 +139,8 @@ class Drying(eqx.Module):
     def __check_init__(self):
         checks = {"evaporation_rate": (0.0, None, "> 0"), "capillary_length": (0.0, None, "> 0"),
                   "viscosity": (0.0, None, "> 0"), "surface_tension": (0.0, None, "> 0"),
-                  "settling_velocity": (None, None, "≥ 0"), "edge_exponent": (None, 1.0, "in [0, 1) (an integrable edge flux)")}
+                  "settling_velocity": (None, None, "≥ 0"), "granulation": (None, 1.0 + 1e-12, "in [0, 1]"),
+                  "edge_exponent": (None, 1.0, "in [0, 1) (an integrable edge flux)")}
         for name, (above, below, text) in checks.items():
             lo_hi = _bounds(getattr(self, name))
             if lo_hi is None:  # traced (inside jit or grad): checked where it was concrete
@@ -136,6 +149,9 @@ class Drying(eqx.Module):
             if (above is not None and not lo > above) or (above is None and not lo >= 0) or \
                     (below is not None and not hi < below):
                 raise ValueError(f"Drying.{name} must be {text}, got {getattr(self, name)!r}")
+        if not self.paper_grain > 0 or int(self.granulation_steps) < 1:
+            raise ValueError(f"Drying.paper_grain must be > 0 and granulation_steps ≥ 1, got {self.paper_grain!r}, "
+                             f"{self.granulation_steps!r}")
         if not 0 <= self.mobility_floor < 1:
             raise ValueError(f"Drying.mobility_floor must be in [0, 1), got {self.mobility_floor!r}")
         if not 0 < self.wet_fraction < 1:
@@ -270,6 +286,54 @@ def _region_max(values, labels, n):
     return jnp.where(labels >= 0, mx[flat].reshape(labels.shape), 0.0)
 
 
+def paper_texture(shape: tuple[int, int], dx: float, dy: float, grain: float, seed: int = 0) -> "np.ndarray":
+    """The paper's surface texture τ [H, W] (zero mean, unit standard deviation): seeded white noise
+    smoothed by a Gaussian of standard deviation ``grain`` (m), periodic (host side, deterministic)."""
+    h, w = shape
+    noise = np.random.default_rng(seed).standard_normal((h, w))
+    ky = np.fft.fftfreq(h, d=dy if h > 1 else 1.0)[:, None]
+    kx = np.fft.fftfreq(w, d=dx)[None, :]
+    k2 = kx ** 2 + (ky ** 2 if h > 1 else 0.0)
+    field = np.real(np.fft.ifft2(np.fft.fft2(noise) * np.exp(-2 * (np.pi * grain) ** 2 * k2)))
+    field -= field.mean()
+    sd = field.std()
+    return field / sd if sd > 0 else field
+
+
+def granulate(deposit: Float[Array, "h w p"], texture: Float[Array, "h w"], wet: Bool[Array, "h w"], granulation,
+              steps: int = 8) -> Float[Array, "h w p"]:
+    """Step 5: ``deposit`` (kg/m²) drifts down ``texture`` inside ``wet``: ``steps`` upwind transfers,
+    each face passing ``(granulation / steps) · Δτ / max Δτ`` of the higher cell's pigment to the
+    lower one (≤ 1/4 per face, so content stays non-negative). Conserves pigment exactly."""
+    h, w = texture.shape
+    g = jnp.clip(jnp.asarray(granulation, deposit.dtype), 0.0, 1.0) / steps * 0.25
+    dtx = texture[:, :-1] - texture[:, 1:]  # > 0: left cell higher, pigment moves right
+    fx = wet[:, :-1] & wet[:, 1:]
+    if h > 1:
+        dty = texture[:-1, :] - texture[1:, :]
+        fy = wet[:-1, :] & wet[1:, :]
+        scale = jnp.maximum(jnp.max(jnp.abs(dtx)), jnp.max(jnp.abs(dty)))
+    else:
+        scale = jnp.max(jnp.abs(dtx))
+    scale = jnp.maximum(scale, 1e-30)
+    right = jnp.where(fx, g * jnp.maximum(dtx, 0) / scale, 0.0)[..., None]
+    left = jnp.where(fx, g * jnp.maximum(-dtx, 0) / scale, 0.0)[..., None]
+    if h > 1:
+        down = jnp.where(fy, g * jnp.maximum(dty, 0) / scale, 0.0)[..., None]
+        up = jnp.where(fy, g * jnp.maximum(-dty, 0) / scale, 0.0)[..., None]
+
+    def one(dep, _):
+        tx = dep[:, :-1] * right - dep[:, 1:] * left
+        new = dep.at[:, :-1].add(-tx).at[:, 1:].add(tx)
+        if h > 1:
+            ty = dep[:-1, :] * down - dep[1:, :] * up
+            new = new.at[:-1, :].add(-ty).at[1:, :].add(ty)
+        return new, None
+
+    out, _ = jax.lax.scan(one, deposit, None, length=steps)
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # The stage
 # ---------------------------------------------------------------------------------------------
@@ -395,6 +459,9 @@ def dry(height: Float[Array, "h w"], suspended: Float[Array, "h w p"], extent, d
 
     (free, settled), _ = jax.lax.scan(step, (free, settled), None, length=drying.steps)
     deposited = settled + free
+    # (a traced granulation of 0 passes everything through unchanged, exactly)
+    texture = jnp.asarray(paper_texture((h, w), dx, dy, drying.paper_grain, drying.paper_seed), dt_)
+    deposited = granulate(deposited, texture, wet, drying.granulation, drying.granulation_steps)
     # quasi-static check: capillary relaxation 3 μ ℓ⁴ / (γ h̄³) against t_dry, per region
     ell = jnp.minimum(jnp.asarray(drying.capillary_length, dt_), jnp.maximum(dmax, 0.5 * min(dx, dy)))
     mean_h = jnp.where(wet, volume / jnp.where(wet, region_area, 1.0), 1.0)
@@ -405,5 +472,5 @@ def dry(height: Float[Array, "h w"], suspended: Float[Array, "h w p"], extent, d
                         relaxation_ratio=ratio, wet=wet)
 
 
-__all__ = ("Drying", "DryingResult", "capillary_length", "stokes_velocity", "dry", "edge_distance", "equilibrium_shape",
+__all__ = ("Drying", "DryingResult", "capillary_length", "stokes_velocity", "paper_texture", "granulate", "dry", "edge_distance", "equilibrium_shape",
            "region_labels")
