@@ -21,7 +21,9 @@ The chain, and the units at each step
 6. Scale: :func:`pixel_size_m` from the dpi (400 dpi → 63.5 µm), or :func:`scale_from_bar`
    from a printed scale bar, or a given pixel size.
 7. Alignment: :func:`centroid_and_axis` (image moments: centroid, principal-axis angle, length
-   and width of the equivalent uniform rectangle) and :func:`resample` (bilinear, optionally
+   and width of the equivalent uniform rectangle), :func:`stroke_geometry` (those in the
+   ``watercolor_stroke`` preset's terms, with the signed bend of the centre line and the
+   dry-brush load where the image shows them) and :func:`resample` (bilinear, optionally
    anti-aliased, onto another extent and shape).
 
 Coordinates
