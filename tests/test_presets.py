@@ -138,3 +138,27 @@ def test_watercolor_drop_gradients_are_alive_and_match_finite_differences(drop_l
     fd = float((loss(key, value + eps) - loss(key, value - eps)) / (2 * eps))
     assert np.isfinite(g) and g != 0.0
     assert g == pytest.approx(fd, rel=1e-3)
+
+
+def test_pollock_pour_lays_a_rope_along_the_hands_figure_of_eight():
+    """3D pollock_pour: the rope lands along the path the hand traced (0.1 m loops), thick and
+    not spread into a sheet: most pigment lies within 2 cm of the path, none in the loops' eyes."""
+    from jaxpaint.render import density_image, pixel_area, pixel_centres
+
+    scene = jp.make_scene("pollock_pour", dim=3)
+    res = jp.simulate(scene, 300, chunk=100)  # everything has landed by ~0.25 s
+    st = res.state
+    x = np.asarray(st.fluid.x)
+    assert x[:, 2].max() < 0.05  # nothing left in the air
+    ext, shape = (-0.16, 0.16, -0.12, 0.12), (96, 128)
+    dens = np.asarray(density_image(st, ext, shape, 2 * scene.cfg.spacing))[..., 0]
+    xs, ys = pixel_centres(ext, shape)
+    theta = np.linspace(0, 2 * np.pi, 721)
+    path = 0.1 * np.column_stack([np.sin(theta), 0.8 * np.sin(theta) * np.cos(theta)])
+    px = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
+    dist = np.min(np.linalg.norm(px[:, None, :] - path[None, :, :], axis=-1), axis=1).reshape(shape)
+    total = dens.sum()
+    assert dens[dist < 0.02].sum() > 0.85 * total
+    eyes = (np.hypot(px[:, 0] - 0.065, px[:, 1]) < 0.012) | (np.hypot(px[:, 0] + 0.065, px[:, 1]) < 0.012)
+    assert dens.reshape(-1)[eyes].sum() < 1e-3 * total
+    assert abs(total * pixel_area(ext, shape) / float(np.sum(np.asarray(st.fluid.mass * st.fluid.pigment[:, 0]))) - 1) < 0.01
