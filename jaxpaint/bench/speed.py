@@ -62,7 +62,8 @@ def time_case(name: str, scene, steps: int) -> dict:
     }
 
 
-PAINT = ["watercolor_drop", "watercolor_stroke", "pollock_pour", "flower", "logo_drop", "viscoelastic_compare"]
+PAINT = ["watercolor_drop", "watercolor_stroke", "watercolor_wash", "pollock_pour", "flower", "logo_drop",
+         "viscoelastic_compare"]
 
 
 def _without(scene, **off):

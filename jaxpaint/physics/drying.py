@@ -366,7 +366,7 @@ def dry(height: Float[Array, "h w"], suspended: Float[Array, "h w p"], extent, d
         ) -> DryingResult:
     """Dry the liquid film ``height`` (m) carrying ``suspended`` pigment (kg/m²) on the image grid
     over ``extent`` (m; ``(x0, x1, y0, y1)``, y ignored for one row) and return the deposit
-    (kg/m²) it leaves, with diagnostics (module docstring, steps 1–4). Jittable with ``extent``
+    (kg/m²) it leaves, with diagnostics (module docstring, steps 1–5). Jittable with ``extent``
     static; pigment is conserved to round-off."""
     drying = Drying() if drying is None else drying
     hgt = jnp.asarray(height)
