@@ -152,7 +152,8 @@ def diffusion_substeps_needed(scene: Scene) -> int:
     if not (cfg.features.diffusion and cfg.features.n_pigments > 0):
         return 1
     single = dt_bounds(scene, 0.0)["diffusion"] / cfg.diffusion_substeps
-    return max(1, int(math.ceil(cfg.dt / single - 1e-9))) if math.isfinite(single) else 1
+    ratio = cfg.dt / single  # (the parameters are float32: forgive their last-digit rounding)
+    return max(1, int(math.ceil(ratio * (1 - 1e-6)))) if math.isfinite(single) else 1
 
 
 def _cfl_over_chunk(cfg: SimConfig, v: float, n: int) -> float:

@@ -3,9 +3,12 @@
 
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -138,9 +141,15 @@ def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, bo
     return Scene(name=name, cfg=cfg, params=params, state=state, default_steps=default_steps, info=dict(info or {}))
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _built_neighbors(cfg: SimConfig, x, boundary):
+    # one compilation per configuration and shape, instead of one per primitive op-by-op
+    return rebuild_neighbors(cfg, x, boundary)
+
+
 def fresh_state(cfg: SimConfig, fluid: Fluid, boundary: Boundary, n_pigments: int, dtype) -> State:
     """A state with neighbour lists built for ``cfg``'s specs at the fluid's positions."""
-    ff, fb = rebuild_neighbors(cfg, fluid.x, boundary)
+    ff, fb = _built_neighbors(cfg, fluid.x, boundary)
     return State(fluid=fluid, boundary=boundary, fluid_nbrs=ff, boundary_nbrs=fb, x_ref=fluid.x,
                  time=jnp.zeros((), dtype), step=jnp.zeros((), jnp.int32), health=Health.fresh(dtype),
                  pigment_internal=jnp.zeros((n_pigments,), dtype))
