@@ -140,10 +140,11 @@ def _drying(scene, args):
         key, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--dry-set expects NAME=VALUE, got {item!r}")
+        whole = key.strip() in ("steps", "solver_iterations", "granulation_steps", "paper_seed")
         try:
-            overrides[key.strip()] = float(value) if key.strip() not in ("steps", "solver_iterations") else int(value)
+            overrides[key.strip()] = int(value) if whole else float(value)
         except ValueError:
-            raise ValueError(f"--dry-set {key.strip()}: {value!r} is not a number") from None
+            raise ValueError(f"--dry-set {key.strip()}: {value!r} is not a {'whole ' if whole else ''}number") from None
     if args.drying == "off":
         if overrides:
             raise ValueError("--dry-set has no effect with --drying off")
