@@ -46,7 +46,7 @@ def cmd_simulate(args) -> int:
         print(f"error: --relief must be a finite number >= 0, got {args.relief}", file=sys.stderr)
         return 2
     try:
-        drying = _drying(scene, args)
+        _drying(scene, args)  # bad drying settings fail before the run, not after it
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
