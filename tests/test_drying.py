@@ -302,3 +302,17 @@ def test_granulation_moves_pigment_into_the_papers_valleys_and_conserves_it(x64)
     assert corr > 0.3, corr  # valleys (low τ) hold more pigment
     weak = np.asarray(granulate(dep, tex, wet, 0.3))
     assert np.corrcoef(weak[wet][:, 0], -tex[wet])[0, 1] < corr
+
+
+def test_readme_drying_example_runs_when_pasted(tmp_path):
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text[text.index("### Drying"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (tmp_path / "dried.png").stat().st_size > 1000 and "drying_time_s" in proc.stdout
