@@ -274,7 +274,7 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
     else:
         # a thin rope of paint falling from a hand that traces a figure of eight: the layer at
         # height z left the hand at the point of the path it will land on, so the stream lays
-        # a looping rope across the canvas (d_p = 5 mm, rope 3 d_p across, 0.1 m loops)
+        # a looping rope across the canvas (d_p = 5 mm, rope 2–4.4 d_p across, 0.1 m loops)
         dp = spacing or 5e-3
         side = 0.32
         paper = _paper(3, -side / 2, side / 2, dp, -side / 2, side / 2)
