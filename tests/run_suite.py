@@ -44,7 +44,9 @@ with ThreadPoolExecutor(max_workers=max(jobs, 1)) as pool:
         print(f"{f.name}: {tail} [{wall:.0f} s]", flush=True)
         for n, k in re.findall(r"(\d+) (passed|failed|skipped|xfailed|errors?)", tail):
             totals["errors" if k.startswith("error") else k] += int(n)
-        if proc.returncode != 0:
+        # pytest's 5 ("no tests collected") is a failure for the plain suite, not when -k/-m
+        # arguments deselect every test of a file
+        if proc.returncode != 0 and not (proc.returncode == 5 and sys.argv[1:]):
             bad.append(f.name)
             print(proc.stdout[-4000:], proc.stderr[-2000:], sep="\n", flush=True)
 print(f"{totals['passed']} passed, {totals['failed'] + totals['errors']} failed, {totals['skipped']} skipped "
