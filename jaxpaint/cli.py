@@ -46,7 +46,7 @@ def cmd_simulate(args) -> int:
         print(f"error: --relief must be a finite number >= 0, got {args.relief}", file=sys.stderr)
         return 2
     try:
-        _drying(scene, args)  # bad drying settings fail before the run, not after it
+        drying = _drying(scene, args)  # bad drying settings fail before the run, not after it
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -95,7 +95,7 @@ def cmd_simulate(args) -> int:
     write_npz(out / "state.npz", **state_arrays(st))
     if args.frames:
         write_npz(out / "frames.npz", t=res.frames_t, x=res.frames_x)
-    image = _write_images(out, res, args)
+    image = _write_images(out, res, args, drying)
     h = st.health
     summary = {
         "scene": scene.name, "dim": scene.cfg.dim, "n_fluid": scene.n_fluid, "n_boundary": scene.n_boundary,
@@ -159,7 +159,7 @@ def _drying(scene, args):
     return drying_for(info, params=scene.params, **overrides)
 
 
-def _write_images(out: Path, res, args) -> dict:
+def _write_images(out: Path, res, args, drying) -> dict:
     """final.png (sRGB), density.npy [H, W, P] (kg/m²), height.npy [H, W] (m), and with frames a
     side-view animation rollout.gif (or .mp4). With drying, final.png and the arrays show the
     dried paper and wet.png the paper at the end of the run. Returns the summary's ``"image"``
@@ -171,7 +171,6 @@ def _write_images(out: Path, res, args) -> dict:
 
     st = res.state
     no_pigment = st.fluid.pigment.shape[-1] == 0 or float(np.asarray(st.fluid.pigment).max(initial=0.0)) == 0.0
-    drying = _drying(res.scene, args)
     relief = args.relief if args.relief is not None else (1.0 if no_pigment else res.scene.info.get("relief", 0.0))
     img = render_state(st, resolution=args.resolution, rest_density=res.scene.params.rest_density,
                        relief=relief, drying=None if drying is None else drying[0],

@@ -284,8 +284,8 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
         z = 0.05 + (np.arange(n_layers) + 0.5) * dp
         # the flow from the can swells and thins: rope radius 1–2.2 d_p along the path
         radius = dp * (1.0 + 1.2 * (0.5 + 0.5 * np.sin(3 * theta + 0.7)))
-        stream = [np.column_stack([_ball(2, c, r, dp), np.full(len(_ball(2, c, r, dp)), zz)])
-                  for c, r, zz in zip(path, radius, z)]
+        discs = [_ball(2, c, r, dp) for c, r in zip(path, radius)]
+        stream = [np.column_stack([d, np.full(len(d), zz)]) for d, zz in zip(discs, z)]
         # drips flung off the stick: small drops beside the path, falling after the rope
         for k, (a, off) in enumerate(zip((0.6, 1.9, 2.8, 3.7, 4.6, 5.6), (0.03, -0.035, 0.025, -0.03, 0.04, -0.025))):
             c = 0.1 * np.array([np.sin(a), 0.8 * np.sin(a) * np.cos(a)]) + off * np.array([np.cos(a), np.sin(a)])

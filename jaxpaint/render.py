@@ -321,7 +321,7 @@ def drying_for(scene_info: dict | None, materials: Sequence[str] | None = None, 
 
 
 def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: Drying, volatile=None,
-                 radius: float | None = None, rest_density=None) -> dict:
+                 radius: float | None = None, rest_density=None, paper_deposit=None) -> dict:
     """The paper once the volatile liquid has dried (:func:`jaxpaint.physics.drying.dry`).
 
     ``volatile`` is the evaporating fraction per material (``[n_materials]``, default all 1):
@@ -329,7 +329,8 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
     wet. Returns ``deposited`` (kg/m², SPH deposit plus the dried deposit), ``wet`` (pigment in
     the liquid that stays), ``height`` (m, that liquid's thickness) and ``result`` (the
     :class:`~jaxpaint.physics.drying.DryingResult`). Pigment is conserved: Σ (deposited + wet)
-    equals :func:`density_image`'s sum to round-off."""
+    equals :func:`density_image`'s sum to round-off. ``paper_deposit`` is the SPH deposit
+    already splatted on this grid (the first of :func:`density_layers`), if the caller has it."""
     r = _radius(state, radius)
     f = state.fluid
     if volatile is None:
@@ -339,13 +340,16 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
     u = _plane(f.x)
     pig = fluid_pigment_mass(state)
     vol = liquid_volume(state, rest_density)[:, None]
-    dep = splat(_plane(state.boundary.x), state.boundary.pigment, extent, shape, r)
-    film = splat(u, vol * share, extent, shape, r)[..., 0]
-    suspended = splat(u, pig * share, extent, shape, r)
-    staying = splat(u, pig * (1 - share), extent, shape, r)
-    height = splat(u, vol * (1 - share), extent, shape, r)[..., 0]
+    if paper_deposit is None:
+        paper_deposit = splat(_plane(state.boundary.x), state.boundary.pigment, extent, shape, r)
+    # one splat of [volatile volume, staying volume, volatile pigment, staying pigment]
+    layers = splat(u, jnp.concatenate([vol * share, vol * (1 - share), pig * share, pig * (1 - share)], axis=1),
+                   extent, shape, r)
+    n_pig = pig.shape[1]
+    film, height = layers[..., 0], layers[..., 1]
+    suspended, staying = layers[..., 2:2 + n_pig], layers[..., 2 + n_pig:]
     res = _dry(film, suspended, tuple(map(float, extent)), drying)
-    return {"deposited": dep + res.deposited, "wet": staying, "height": height, "result": res}
+    return {"deposited": paper_deposit + res.deposited, "wet": staying, "height": height, "result": res}
 
 
 @functools.partial(jax.jit, static_argnums=(2,))
@@ -452,7 +456,7 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
     extra = {}
     if drying is not None and npig:
         before = {"density": dens, "linear": lin, "srgb": km.to_srgb(lin)}
-        dried = dried_layers(state, extent, shape, drying, volatile, r, rest_density)
+        dried = dried_layers(state, extent, shape, drying, volatile, r, rest_density, paper_deposit=dep)
         dep, wet, height = dried["deposited"], dried["wet"], dried["height"]
         dens = dep + wet
         lin = colour(dep, wet)

@@ -240,7 +240,8 @@ def region_labels(wet: Bool[Array, "h w"]) -> Int[Array, "h w"]:
 
     def body(carry):
         lab, _ = carry
-        nb = jnp.maximum(jnp.maximum(*_neighbours(lab, -1)[:2]), jnp.maximum(*_neighbours(lab, -1)[2:]))
+        left, right, up, down = _neighbours(lab, -1)
+        nb = jnp.maximum(jnp.maximum(left, right), jnp.maximum(up, down))
         new = jnp.where(wet, jnp.maximum(lab, nb), -1)
         return new, jnp.any(new != lab)
 
