@@ -81,6 +81,7 @@ class SimConfig:
     periodic_length: tuple[float, ...] = ()
     # paint stages (used only when the matching Features flag is on)
     curvature_coeff: float = 1.0  # c_κ of Eq. (8); 0 → constant diffusivity ω_D
+    curvature_max: float = 3.0  # κ̂_max of Eq. (8): D ≤ ω_D (1 + c_κ κ̂_max)
     diffusion_substeps: int = 1
     diffusion_harmonic: bool = True
     plastic_smooth: float = 0.0  # softplus temperature of the yield switch (0 → exact max)
@@ -90,6 +91,9 @@ class SimConfig:
     deposit_fraction: float = 1.0  # f_dep
     speed_limit: float = math.inf  # m/s; a rollout faster than this fails loudly
     density_limit: float = 0.5  # relative compression past which a rollout fails loudly
+    solver_limit: float = 0.1  # relative residual of an implicit solve past which a rollout fails loudly
+    # stages beyond the built-in ones (instances of jaxpaint.physics.Stage; see jaxpaint.physics.base)
+    extra_stages: tuple = ()
 
     def __post_init__(self):
         if self.dim not in (2, 3):
@@ -118,6 +122,15 @@ class SimConfig:
             raise ValueError("PCISPH needs at least one iteration")
         if not (0 < self.pci_tol < 1):
             raise ValueError(f"pci_tol is a relative density error in (0, 1), got {self.pci_tol}")
+        if not (self.curvature_max > 0 and math.isfinite(self.curvature_max)):
+            raise ValueError(f"curvature_max (κ̂_max of Eq. 8) must be a positive number, got {self.curvature_max!r}")
+        from .physics.base import PHASES, Stage  # (the stages import nothing from here at import time)
+
+        object.__setattr__(self, "extra_stages", tuple(self.extra_stages))
+        for s in self.extra_stages:
+            if not isinstance(s, Stage) or s.phase not in PHASES:
+                raise TypeError(f"extra_stages holds jaxpaint.physics.Stage instances with a phase in {PHASES}, "
+                                f"got {s!r}")
 
     @property
     def kern(self) -> Kernel:
@@ -145,17 +158,3 @@ class SimConfig:
     def with_dt(self, dt: float) -> "SimConfig":
         """This configuration with time step ``dt`` (s)."""
         return replace(self, dt=float(dt))
-
-    def stable_dt_bounds(self, max_viscosity: float, max_elasticity: float, rest_density: float,
-                         max_speed: float, max_diffusivity: float = 0.0) -> dict[str, float]:
-        """The Δt limits of MODEL.md §6 (s); ``inf`` where a limit does not apply."""
-        h = self.support
-        out = {
-            "cfl": 0.4 * self.spacing / max_speed if max_speed > 0 else math.inf,
-            "viscous": 0.125 * rest_density * h * h / max_viscosity if max_viscosity > 0 else math.inf,
-            "elastic": 0.4 * h / math.sqrt(max_elasticity / rest_density) if max_elasticity > 0 else math.inf,
-            "diffusion": 0.1 * h * h / max_diffusivity if max_diffusivity > 0 else math.inf,
-        }
-        if self.features.viscosity == "implicit":
-            out["viscous"] = math.inf
-        return out

@@ -1,16 +1,14 @@
-"""The forward driver: chunks of steps, neighbour re-allocation, loud failure, progress.
+"""The forward driver: one run loop of chunks, neighbour re-allocation, loud failure, progress.
 
-:func:`simulate` runs a scene for a number of steps in chunks (one compiled function for any
-chunk length). Between chunks it checks the neighbour lists' overflow flag (then grows the
-capacity, rebuilds the lists at the chunk's start and re-runs the chunk) and the health
-record (then raises :class:`SimulationError` naming the step, the quantity, the number of
-particles and a time step that would be stable).
-
-With ``adaptive_dt=True`` the step is chosen at the start of every chunk from the Δt limits
-of MODEL.md §6 (CFL, viscous, elastic, diffusion; :func:`dt_bounds`) times a safety factor,
-and passed to the compiled chunk as data, so changing it does not recompile. A chunk whose
-particles outran the CFL limit of its own step, or that broke a health limit, is re-run
-from its start at a smaller step. :attr:`RunResult.dt_log` records every chunk.
+:func:`run_chunk` runs one chunk of steps (one compiled function for any chunk length and Δt,
+the step passed as data) and, when a neighbour list overflowed, grows the capacities, rebuilds
+the lists at the chunk's start and re-runs it. :func:`run` drives a scene to a list of stops
+with a step-size controller (:mod:`jaxpaint.timestep`: :class:`~jaxpaint.timestep.FixedStep`
+or :class:`~jaxpaint.timestep.AdaptiveStep`), which plans each chunk and judges it (accept,
+re-run at a smaller step, or raise :class:`SimulationError` naming the step, the quantity, the
+number of particles and a time step that would be stable). :func:`simulate` is the public
+front: fixed steps or ``adaptive_dt=True``, frames, a progress bar. Every forward caller
+(benchmarks, batches, fits sizing their lists) runs through :func:`run_chunk` or :func:`run`.
 """
 
 from __future__ import annotations
@@ -23,26 +21,25 @@ from dataclasses import dataclass, replace
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .config import SimConfig
+from .failure import Failure, describe
 from .params import Materials
 from .scene import Scene, reallocate
 from .state import State
-from .step import FAILURES, step
-
-
-DT_SAFETY = 0.5  # Δt = this × the smallest §6 bound
-DT_GROWTH = 1.5  # Δt grows by at most this factor from one chunk to the next
-DENSITY_TARGET = 0.05  # adaptive runs re-run a chunk whose density error passed this (as bench stability judges)
+from .step import step
+from .timestep import (DENSITY_TARGET, DT_GROWTH, DT_SAFETY, CFL_NUMBER, AdaptiveStep, Chunk, FixedStep,  # noqa: F401
+                       diffusion_substeps_needed, dt_bounds, dt_summary, suggested_dt)
 
 
 class SimulationError(RuntimeError):
-    """A rollout broke a stability limit; carries the step, quantity and a suggested Δt."""
+    """A rollout broke a stability limit; carries the step, quantity, failure code and a suggested Δt."""
 
-    def __init__(self, step: int, quantity: str, count: int, dt: float, suggested_dt: float, detail: str = ""):
+    def __init__(self, step: int, quantity: str, count: int, dt: float, suggested_dt: float, detail: str = "",
+                 failure: Failure | None = None):
         self.step, self.quantity, self.count, self.dt, self.suggested_dt = step, quantity, count, dt, suggested_dt
+        self.failure = failure
         super().__init__(
             f"simulation became unstable at step {step}: {quantity} in {count} particle(s) at dt = {dt:.3g} s. "
             f"Try dt <= {suggested_dt:.3g} s{detail}")
@@ -68,10 +65,10 @@ class RunResult:
 
 @functools.lru_cache(maxsize=32)
 def _chunk_fn(cfg: SimConfig):
-    def run(params: Materials, state: State, n):
-        return jax.lax.fori_loop(0, n, lambda _, s: step(cfg, params, s), state)
+    def run_steps(params: Materials, state: State, n, dt):
+        return jax.lax.fori_loop(0, n, lambda _, s: step(cfg, params, s, dt), state)
 
-    return jax.jit(run)
+    return jax.jit(run_steps)
 
 
 _COMPILED: dict = {}
@@ -84,121 +81,154 @@ def _signature(tree):
 
 
 def compiled_chunk(cfg: SimConfig, params: Materials, state: State):
-    """The compiled chunk runner for these shapes, and the seconds spent compiling it now (0 if cached)."""
+    """The compiled chunk runner ``fn(params, state, n, dt)`` for these shapes (``n`` steps of
+    ``dt`` seconds, both data: one compilation serves every chunk length and Δt), and the seconds
+    spent compiling it now (0 if cached)."""
     key = (cfg, _signature(params), _signature(state))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
     t = time.perf_counter()
-    fn = _chunk_fn(cfg).lower(params, state, 1).compile()
+    fn = _chunk_fn(cfg).lower(params, state, 1, np.asarray(cfg.dt, state.fluid.x.dtype)).compile()
     if len(_COMPILED) > 32:
         _COMPILED.clear()
     _COMPILED[key] = fn
     return fn, time.perf_counter() - t
-
-
-@functools.lru_cache(maxsize=32)
-def _chunk_fn_dt(cfg: SimConfig):
-    def run(params: Materials, state: State, n, dt):
-        return jax.lax.fori_loop(0, n, lambda _, s: step(cfg, params, s, dt), state)
-
-    return jax.jit(run)
-
-
-def compiled_chunk_dt(cfg: SimConfig, params: Materials, state: State):
-    """Like :func:`compiled_chunk`, but the runner takes the time step as a traced argument:
-    ``fn(params, state, n, dt)``. One compilation serves every Δt."""
-    key = ("dt", cfg, _signature(params), _signature(state))
-    if key in _COMPILED:
-        return _COMPILED[key], 0.0
-    t = time.perf_counter()
-    fn = _chunk_fn_dt(cfg).lower(params, state, 1, np.asarray(cfg.dt, state.fluid.x.dtype)).compile()
-    if len(_COMPILED) > 32:
-        _COMPILED.clear()
-    _COMPILED[key] = fn
-    return fn, time.perf_counter() - t
-
-
-KAPPA_MAX = 3.0  # largest normalised curvature κ̂ of Eq. (8), as paint_scenes sizes the diffusion sub-steps
-
-
-def dt_bounds(scene: Scene, max_speed: float, chunk_time: float = 0.0) -> dict[str, float]:
-    """The Δt limits of MODEL.md §6 for ``scene`` (s; ``inf`` where one does not apply).
-
-    ``cfl`` is 0.4 d_p / v with v = ``max_speed`` + |g| · ``chunk_time`` (the speed gravity
-    alone adds over a chunk); ``viscous`` only for explicit viscosity; ``elastic`` only when
-    the elastic stage is compiled; ``diffusion`` is 0.1 h² / (ω_D (1 + c_κ κ̂_max)) per
-    diffusion sub-step, so it limits Δt / ``cfg.diffusion_substeps``.
-    """
-    cfg, p = scene.cfg, scene.params
-    feats = cfg.features
-    mu = float(np.max(np.asarray(p.viscosity))) if feats.viscosity == "explicit" else 0.0
-    me = float(np.max(np.asarray(p.elasticity))) if feats.elastic else 0.0
-    rho0 = float(np.min(np.asarray(p.rest_density)))
-    wd = 0.0
-    if feats.diffusion and feats.n_pigments > 0:
-        wd = float(np.max(np.asarray(p.diffusivity_weight))) * (1.0 + cfg.curvature_coeff * KAPPA_MAX)
-    g = float(np.linalg.norm(cfg.gravity))
-    b = cfg.stable_dt_bounds(mu, me, rho0, max(float(max_speed), 0.0) + g * chunk_time, wd)
-    b["diffusion"] *= cfg.diffusion_substeps
-    return b
-
-
-def diffusion_substeps_needed(scene: Scene) -> int:
-    """Diffusion sub-steps that keep each explicit sub-step of Eq. (7) within its MODEL.md §4
-    bound, 0.1 h² / (ω_D (1 + c_κ κ̂_max)), at the scene's *current* parameters and Δt (1 when the
-    diffusion stage is off). Presets size the count when they are built; a larger ω_D set later
-    (``params.set``, ``--set``) needs more."""
-    cfg = scene.cfg
-    if not (cfg.features.diffusion and cfg.features.n_pigments > 0):
-        return 1
-    single = dt_bounds(scene, 0.0)["diffusion"] / cfg.diffusion_substeps
-    ratio = cfg.dt / single  # (the parameters are float32: forgive their last-digit rounding)
-    return max(1, int(math.ceil(ratio * (1 - 1e-6)))) if math.isfinite(single) else 1
-
-
-def _cfl_over_chunk(cfg: SimConfig, v: float, n: int) -> float:
-    """Largest Δt with Δt (v + |g| n Δt) ≤ 0.4 d_p: the CFL limit holding to the end of an
-    ``n``-step chunk that gravity alone accelerates (s; ``inf`` with no speed and no gravity)."""
-    g = float(np.linalg.norm(cfg.gravity)) * n
-    c = 0.4 * cfg.spacing
-    if g <= 0:
-        return c / v if v > 0 else math.inf
-    return 2.0 * c / (v + math.sqrt(v * v + 4.0 * g * c))
-
-
-def suggested_dt(scene: Scene, state: State, dt: float | None = None) -> float:
-    """Half the smallest MODEL.md §6 bound at the state's speeds (s)."""
-    p = scene.params
-    cfg = scene.cfg
-    v = np.asarray(state.fluid.v)
-    vmax = float(np.nanmax(np.linalg.norm(np.where(np.isfinite(v), v, 0), axis=-1), initial=0.0))
-    vmax = max(vmax, float(state.health.max_speed), math.sqrt(2 * 9.81 * cfg.spacing))
-    rho0 = float(np.min(np.asarray(p.rest_density)))
-    bounds = cfg.stable_dt_bounds(float(np.max(np.asarray(p.viscosity))), float(np.max(np.asarray(p.elasticity))),
-                                  rho0, vmax, float(np.max(np.asarray(p.diffusivity_weight))) * 4.0)
-    return 0.5 * min(min(bounds.values()), cfg.dt if dt is None else dt)
 
 
 def check_health(scene: Scene, state: State, dt: float | None = None) -> None:
     """Raise :class:`SimulationError` if ``state.health`` recorded a broken limit (``dt``: the
-    step that was run, default ``cfg.dt``)."""
+    step that was run, default ``cfg.dt``); the suggested Δt is :func:`~jaxpaint.timestep.suggested_dt`."""
     h = state.health
     bad = int(h.bad_step)
     if bad >= 0:
         code = int(h.bad_code)
         dt = scene.cfg.dt if dt is None else dt
-        raise SimulationError(bad, FAILURES.get(code, f"failure code {code}"), int(h.bad_count), dt,
-                              suggested_dt(scene, state, dt))
+        failure = Failure(code) if code in set(Failure) else None
+        raise SimulationError(bad, describe(code), int(h.bad_count), dt,
+                              suggested_dt(scene.cfg, scene.params, state, dt), failure=failure)
 
 
-def _grow(scene: Scene, state: State, overflowed: State, realloc: int, max_reallocations: int):
-    """The scene re-allocated to ``overflowed``'s neighbour counts, and the re-allocation count;
-    an error once it passes ``max_reallocations``."""
-    realloc += 1
-    if realloc > max_reallocations:
-        raise RuntimeError("neighbour lists keep overflowing after re-allocation; the scene is "
-                           "probably collapsing (particles clustering)")
-    return reallocate(scene, state, overflowed), realloc
+def overflowed(state: State) -> bool:
+    """Whether a neighbour list of ``state`` (or of any element of a batch of states) overflowed."""
+    return bool(np.any(np.asarray(state.fluid_nbrs.overflow))) or \
+        bool(np.any(np.asarray(state.boundary_nbrs.overflow)))
+
+
+def largest_counts(states: State) -> State:
+    """A batch of states ``[B, ...]`` reduced to the largest neighbour counts over the batch
+    (what :func:`jaxpaint.scene.reallocate` reads); a single state is returned as it is."""
+    if np.ndim(states.fluid_nbrs.max_count) == 0:
+        return states
+    return jax.tree.map(lambda a: jax.numpy.max(a, axis=0), states)
+
+
+def until_fits(scene: Scene, attempt, *, fits=None, grow=None, max_reallocations: int = 8):
+    """Run ``attempt(scene) -> (out, states)`` until its neighbour lists fit, growing them between tries.
+
+    The one grow-and-re-run rule of every forward caller (chunks, batches, fits sizing their
+    lists). ``fits(scene, states)`` (default: no list overflowed) says whether the run can
+    stand; otherwise ``grow(scene, states)`` (default: :func:`jaxpaint.scene.reallocate` to the
+    largest counts of ``states``, a batch included) gives the scene to try again. Returns
+    ``(scene, out, states, reallocations)``; a ``RuntimeError`` after ``max_reallocations``
+    growths that did not fit.
+    """
+    fits = fits or (lambda sc, st: not overflowed(st))
+    grow = grow or (lambda sc, st: reallocate(sc, sc.state, largest_counts(st)))
+    for reallocations in range(max_reallocations + 1):
+        out, states = attempt(scene)
+        if fits(scene, states):
+            return scene, out, states, reallocations
+        if reallocations < max_reallocations:
+            scene = grow(scene, states)
+    raise RuntimeError("neighbour lists keep overflowing after re-allocation; the scene is "
+                       "probably collapsing (particles clustering)")
+
+
+def _finite(state: State) -> bool:
+    f = state.fluid
+    return bool(np.all(np.isfinite(np.asarray(f.x)))) and bool(np.all(np.isfinite(np.asarray(f.v))))
+
+
+@dataclass
+class ChunkRun:
+    """One chunk as run: the scene (capacities may have grown; ``.state`` is the chunk's start
+    with lists that fit), the state after the chunk, compile seconds and re-allocations so far."""
+    scene: Scene
+    state: State
+    compile_s: float
+    reallocations: int
+
+
+def run_chunk(scene: Scene, start: State, steps: int, dt: float | None = None, *, reallocations: int = 0,
+              max_reallocations: int = 8) -> ChunkRun:
+    """Run ``steps`` steps of ``dt`` (default ``cfg.dt``) from ``start``. Where a neighbour list
+    overflowed (and the state is still finite: a blown-up state's counts mean nothing), grow the
+    capacities to what the chunk needed, rebuild the lists at ``start`` and run it again
+    (:func:`until_fits`; ``reallocations`` growths so far count against ``max_reallocations``)."""
+    compile_s = 0.0
+    dt = np.asarray(scene.cfg.dt if dt is None else dt, start.fluid.x.dtype)
+
+    def attempt(sc: Scene):
+        nonlocal compile_s
+        fn, dc = compiled_chunk(sc.cfg, sc.params, sc.state)
+        compile_s += dc
+        return None, fn(sc.params, sc.state, steps, dt)
+
+    scene, _, new, grew = until_fits(scene.with_state(start), attempt,
+                                     fits=lambda sc, st: not overflowed(st) or not _finite(st),
+                                     max_reallocations=max_reallocations - reallocations)
+    return ChunkRun(scene, new, compile_s, reallocations + grew)
+
+
+def _reset_maxima(state: State) -> State:
+    h = state.health
+    return eqx.tree_at(lambda s: (s.health.max_speed, s.health.max_density_error), state,
+                       (h.max_speed * 0, h.max_density_error * 0))
+
+
+def run(scene: Scene, controller, stops, *, record=None, bar=None, max_reallocations: int = 8):
+    """Drive ``scene`` through ``stops`` (increasing, in the controller's progress unit: steps for
+    :class:`~jaxpaint.timestep.FixedStep`, seconds for :class:`~jaxpaint.timestep.AdaptiveStep`).
+
+    Each chunk is planned by ``controller.plan``, run by :func:`run_chunk` (from a state whose
+    speed and density maxima are reset, so the controller judges the chunk alone; the run's maxima
+    are kept), judged by ``controller.judge`` (accept, re-plan a smaller step, or raise) and
+    reported to ``controller.accepted``. ``record(state)`` is called at every stop, ``bar`` (tqdm)
+    advances by the progress made. Returns ``(scene, steps, compile_s, reallocations)``; the
+    scene holds the final state and the (possibly grown) configuration.
+    """
+    state = scene.state
+    steps, t, compile_s, realloc = 0, 0.0, 0.0, 0
+    run_v, run_rho = state.health.max_speed, state.health.max_density_error
+    for stop in stops:
+        while (remaining := stop - controller.progress(steps, t)) > 1e-12 * max(abs(stop), 1.0):
+            chunk = controller.plan(scene, state, remaining)
+            while True:
+                done = run_chunk(scene, _reset_maxima(state), chunk.steps, chunk.dt, reallocations=realloc,
+                                 max_reallocations=max_reallocations)
+                scene, compile_s, realloc = done.scene, compile_s + done.compile_s, done.reallocations
+                state = scene.state
+                retry = controller.judge(scene, done.state, chunk, remaining)
+                if retry is None:
+                    break
+                chunk = retry
+            new = done.state
+            run_v = np.maximum(run_v, new.health.max_speed)
+            run_rho = np.maximum(run_rho, new.health.max_density_error)
+            controller.accepted(new, chunk, t)
+            state = eqx.tree_at(lambda s: (s.health.max_speed, s.health.max_density_error), new,
+                                (jax.numpy.asarray(run_v), jax.numpy.asarray(run_rho)))
+            before = controller.progress(steps, t)
+            steps, t = steps + chunk.steps, t + chunk.steps * chunk.dt
+            if bar is not None:
+                bar.update(controller.progress(steps, t) - before)
+                bar.set_postfix(t=f"{float(state.time):.3g}s", dt=f"{chunk.dt:.3g}s", refresh=False)
+        if controller.unit == "s":
+            t = stop  # (land exactly: the last chunk's steps were fitted to the stop)
+        if record is not None:
+            record(state)
+    jax.block_until_ready(state)
+    return scene.with_state(state), steps, compile_s, realloc
 
 
 def simulate(scene: Scene, steps: int | None = None, *, chunk: int = 50, frames: int = 0, progress: bool = False,
@@ -209,247 +239,98 @@ def simulate(scene: Scene, steps: int | None = None, *, chunk: int = 50, frames:
 
     ``frames = F`` records fluid positions at F instants evenly spaced over the run, the first
     at t = 0 and the last at the end. The returned scene holds the final state and the
-    (possibly grown) configuration.
+    (possibly grown) configuration. A scene whose parameters need more diffusion sub-steps
+    than it was built with (:func:`~jaxpaint.timestep.diffusion_substeps_needed`) runs with them, and warns.
 
     ``adaptive_dt=True`` runs for the simulated time ``t_end`` (default ``steps * cfg.dt``)
-    with Δt chosen per chunk of at most ``chunk`` steps: ``dt_safety`` × the smallest bound of
-    :func:`dt_bounds` (the CFL bound at the chunk's starting speed plus what gravity adds
-    over the chunk), at most ``DT_GROWTH`` × the previous chunk's step and ``dt_max``. A
-    chunk whose largest speed broke the CFL bound of its step (Δt v > 0.4 d_p), whose density
-    error passed ``density_target`` (PCISPH did not hold incompressibility at that step) or
-    that broke a health limit, is re-run from its start at half the step (at most ``max_retries`` times
-    in a row, then the :class:`SimulationError` is raised). ``RunResult.dt_log`` holds, per
-    accepted chunk: ``t`` (start, s), ``steps``, ``dt``, ``limit`` (the bound that set Δt:
-    ``cfl``, ``viscous``, ``elastic``, ``diffusion``, ``growth``, ``dt_max``, ``retry`` or
-    ``landing``, the last when a chunk is shortened to end on a frame or ``t_end``),
-    ``bounds`` (the four §6 limits at the chunk's start, s), ``v_start`` and ``v_max`` (the
-    largest speed during the chunk, m/s), ``density_error`` (largest during the chunk),
-    ``retries``.
+    with Δt chosen per chunk of at most ``chunk`` steps by
+    :class:`~jaxpaint.timestep.AdaptiveStep` (``dt_safety`` × the smallest bound of
+    :func:`~jaxpaint.timestep.dt_bounds`, growth at most ``DT_GROWTH`` per chunk, ``dt_max``;
+    chunks re-run at half the step when they break the CFL bound of their own step, the
+    ``density_target`` or a health limit, at most ``max_retries`` times in a row).
+    ``RunResult.dt_log`` holds, per accepted chunk: ``t`` (start, s), ``steps``, ``dt``,
+    ``limit`` (the bound that set Δt: ``cfl``, ``viscous``, ``elastic``, ``diffusion``,
+    ``growth``, ``dt_max``, ``retry`` or ``landing``, the last when a chunk is shortened to end
+    on a frame or ``t_end``), ``bounds`` (the four §6 limits at the chunk's start, s),
+    ``v_start`` and ``v_max`` (the largest speed during the chunk, m/s), ``density_error``
+    (largest during the chunk), ``retries``.
     """
-    if adaptive_dt:
-        return _simulate_adaptive(scene, steps, t_end, chunk, frames, progress, max_reallocations, dt_safety,
-                                  dt_max, max_retries, density_target)
-    if t_end is not None:
-        raise ValueError("t_end is for adaptive_dt=True; a fixed step runs a number of steps")
-    if steps is None:
-        raise ValueError("give the number of steps")
-    if steps < 0:
-        raise ValueError(f"steps must be >= 0, got {steps}")
     if frames < 0 or frames == 1:
         raise ValueError(f"frames must be 0 or >= 2, got {frames}")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
-    need = diffusion_substeps_needed(scene)
-    if need > scene.cfg.diffusion_substeps:  # parameters changed since the scene was built
-        warnings.warn(f"{scene.name}: the diffusivity needs {need} diffusion sub-steps per step at dt = "
-                      f"{scene.cfg.dt:.3g} s (the scene had {scene.cfg.diffusion_substeps}); running with {need}",
-                      stacklevel=2)
-        scene = replace(scene, cfg=replace(scene.cfg, diffusion_substeps=need))
-    stops = set(range(0, steps, chunk)) | {steps}
-    frame_steps = []
-    if frames:
-        frame_steps = [int(round(i * steps / (frames - 1))) for i in range(frames)]
-        stops |= set(frame_steps)
-    stops = sorted(stops)
+    if adaptive_dt:
+        if t_end is None:
+            if steps is None:
+                raise ValueError("adaptive_dt needs t_end (s) or steps (run for steps * cfg.dt)")
+            if steps < 0:
+                raise ValueError(f"steps must be >= 0, got {steps}")
+            t_end = steps * scene.cfg.dt
+        if not (math.isfinite(t_end) and t_end >= 0):
+            raise ValueError(f"t_end must be a non-negative number of seconds, got {t_end}")
+        controller = AdaptiveStep(chunk=chunk, safety=dt_safety, dt_max=dt_max, max_retries=max_retries,
+                                  density_target=density_target)
+        total = t_end
+        stops = [t_end * i / (frames - 1) for i in range(1, frames)] if frames else [t_end]
+        stops[-1] = t_end
+    else:
+        if t_end is not None:
+            raise ValueError("t_end is for adaptive_dt=True; a fixed step runs a number of steps")
+        if steps is None:
+            raise ValueError("give the number of steps")
+        if steps < 0:
+            raise ValueError(f"steps must be >= 0, got {steps}")
+        need = diffusion_substeps_needed(scene.cfg, scene.params)
+        if need > scene.cfg.diffusion_substeps:  # parameters changed since the scene was built
+            warnings.warn(f"{scene.name}: the diffusivity needs {need} diffusion sub-steps per step at dt = "
+                          f"{scene.cfg.dt:.3g} s (the scene had {scene.cfg.diffusion_substeps}); running with {need}",
+                          stacklevel=2)
+            scene = replace(scene, cfg=replace(scene.cfg, diffusion_substeps=need))
+        controller = FixedStep(chunk=chunk)
+        total = steps
+        stops = [int(round(i * steps / (frames - 1))) for i in range(1, frames)] if frames else [steps]
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=steps, unit="step", desc=scene.name, dynamic_ncols=True)
+        fmt = None if controller.unit == "step" else \
+            "{l_bar}{bar}| {n:.3g}/{total:.3g} s [{elapsed}<{remaining}{postfix}]"
+        bar = tqdm(total=total, unit=controller.unit, desc=scene.name, dynamic_ncols=True, bar_format=fmt)
     fx, ft = [], []
-    compile_s = 0.0
-    realloc = 0
-    t0 = time.perf_counter()
-    state = scene.state
 
     def record(s: State):
         fx.append(np.asarray(s.fluid.x))
         ft.append(float(s.time))
 
-    if frames and frame_steps[0] == 0:
-        record(state)
-    done = 0
-    for target in stops[1:]:
-        n = target - done
-        while True:
-            fn, dc = compiled_chunk(scene.cfg, scene.params, state)
-            compile_s += dc
-            new = fn(scene.params, state, n)
-            if bool(new.fluid_nbrs.overflow) or bool(new.boundary_nbrs.overflow):
-                scene, realloc = _grow(scene, state, new, realloc, max_reallocations)
-                state = scene.state
-                continue
-            break
-        check_health(scene, new)
-        state = new
-        done = target
-        if frames and done in frame_steps:
-            record(state)
-        if bar is not None:
-            bar.update(n)
-            bar.set_postfix(t=f"{float(state.time):.3g}s", refresh=False)
-    if bar is not None:
-        bar.close()
-    jax.block_until_ready(state)
-    wall = time.perf_counter() - t0 - compile_s
-    scene = scene.with_state(state)
-    return RunResult(scene=scene, frames_t=np.asarray(ft) if frames else None,
-                     frames_x=np.stack(fx) if frames else None, wall_s=wall, compile_s=compile_s,
-                     reallocations=realloc, steps=steps)
-
-
-def _finite_or_inf(v: float):
-    return float(v) if math.isfinite(v) else None
-
-
-def _speed(state: State) -> float:
-    v = np.asarray(state.fluid.v, np.float64)
-    if v.size == 0:
-        return 0.0
-    s = np.linalg.norm(np.where(np.isfinite(v), v, 0.0), axis=-1)
-    return float(s.max())
-
-
-def _reset_maxima(state: State) -> State:
-    h = state.health
-    return eqx.tree_at(lambda s: (s.health.max_speed, s.health.max_density_error), state,
-                       (h.max_speed * 0, h.max_density_error * 0))
-
-
-def _simulate_adaptive(scene: Scene, steps, t_end, chunk, frames, progress, max_reallocations, safety, dt_max,
-                       max_retries, density_target) -> RunResult:
-    if t_end is None:
-        if steps is None:
-            raise ValueError("adaptive_dt needs t_end (s) or steps (run for steps * cfg.dt)")
-        if steps < 0:
-            raise ValueError(f"steps must be >= 0, got {steps}")
-        t_end = steps * scene.cfg.dt
-    if not (math.isfinite(t_end) and t_end >= 0):
-        raise ValueError(f"t_end must be a non-negative number of seconds, got {t_end}")
-    if frames < 0 or frames == 1:
-        raise ValueError(f"frames must be 0 or >= 2, got {frames}")
-    if chunk < 1:
-        raise ValueError(f"chunk must be >= 1, got {chunk}")
-    if not (0 < safety <= 1):
-        raise ValueError(f"dt_safety must be in (0, 1], got {safety}")
-    if dt_max is not None and not (dt_max > 0 and math.isfinite(dt_max)):
-        raise ValueError(f"dt_max must be a positive number of seconds, got {dt_max}")
-    stops = [t_end * i / (frames - 1) for i in range(frames)] if frames else [0.0, t_end]
-    stops[-1] = t_end
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=t_end, unit="s", desc=scene.name, dynamic_ncols=True,
-                   bar_format="{l_bar}{bar}| {n:.3g}/{total:.3g} s [{elapsed}<{remaining}{postfix}]")
-    fx, ft, log = [], [], []
-    compile_s, realloc, n_steps = 0.0, 0, 0
     t0 = time.perf_counter()
-    state = scene.state
     if frames:
-        fx.append(np.asarray(state.fluid.x))
-        ft.append(float(state.time))
-    dtype = state.fluid.x.dtype
-    c = 0.4 * scene.cfg.spacing
-    t, dt_prev = 0.0, None
-    run_v, run_rho = state.health.max_speed, state.health.max_density_error
-    for stop in stops[1:]:
-        while t < stop * (1 - 1e-12) and stop - t > 1e-15:
-            v0 = _speed(state)
-            bounds = dt_bounds(scene, v0)
-            bounds["cfl"] = _cfl_over_chunk(scene.cfg, v0, chunk)
-            cand = {k: safety * v for k, v in bounds.items()}
-            if dt_prev is not None:
-                cand["growth"] = DT_GROWTH * dt_prev
-            if dt_max is not None:
-                cand["dt_max"] = dt_max
-            limit = min(cand, key=cand.get)
-            dt = cand[limit]
-            if not math.isfinite(dt):
-                dt, limit = scene.cfg.dt, "dt_max"
-            retries = 0
-            while True:
-                n = max(1, min(chunk, int(math.ceil((stop - t) / dt * (1 - 1e-9)))))
-                if n * dt >= stop - t:  # land exactly on the frame / the end
-                    dt_run = (stop - t) / n
-                    lim = limit if dt_run >= 0.999 * dt else "landing"
-                else:
-                    dt_run, lim = dt, limit
-                start = _reset_maxima(state)
-                fn, dc = compiled_chunk_dt(scene.cfg, scene.params, start)
-                compile_s += dc
-                new = fn(scene.params, start, n, np.asarray(dt_run, dtype))
-                if bool(new.fluid_nbrs.overflow) or bool(new.boundary_nbrs.overflow):
-                    if int(new.health.bad_step) < 0:  # a healthy chunk that outgrew its lists: grow, re-run
-                        scene, realloc = _grow(scene, state, new, realloc, max_reallocations)
-                        state = scene.state
-                        continue
-                vmax = float(new.health.max_speed)
-                rho_err = float(new.health.max_density_error)
-                bad = int(new.health.bad_step) >= 0
-                if not bad and vmax * dt_run <= c and rho_err <= density_target:
-                    break
-                retries += 1
-                if retries > max_retries or dt_run < 1e-12:
-                    check_health(scene, new, dt_run)  # raises where a limit broke
-                    _give_up(scene, new, dt_run, vmax, rho_err, density_target, retries - 1)
-                dt = 0.5 * dt_run if bad or not math.isfinite(vmax) else min(0.5 * dt_run, safety * c / vmax)
-                limit = "retry"
-            run_v = jnp.maximum(run_v, new.health.max_speed)
-            run_rho = jnp.maximum(run_rho, new.health.max_density_error)
-            state = eqx.tree_at(lambda s: (s.health.max_speed, s.health.max_density_error), new, (run_v, run_rho))
-            log.append({"t": t, "steps": n, "dt": dt_run, "limit": lim,
-                        "bounds": {k: _finite_or_inf(v) for k, v in bounds.items()}, "v_start": v0,
-                        "v_max": vmax, "density_error": rho_err, "retries": retries})
-            t += n * dt_run
-            n_steps += n
-            dt_prev = dt_run if lim != "landing" else max(dt_run, dt_prev or 0.0)
-            if bar is not None:
-                bar.update(n * dt_run)
-                bar.set_postfix(dt=f"{dt_run:.3g}s", refresh=False)
-        t = stop
-        if frames:
-            fx.append(np.asarray(state.fluid.x))
-            ft.append(float(state.time))
-    if bar is not None:
-        bar.close()
-    jax.block_until_ready(state)
+        record(scene.state)
+    try:
+        scene, n_steps, compile_s, realloc = run(scene, controller, stops, record=record if frames else None,
+                                                 bar=bar, max_reallocations=max_reallocations)
+    finally:
+        if bar is not None:
+            bar.close()
     wall = time.perf_counter() - t0 - compile_s
-    scene = scene.with_state(state)
     return RunResult(scene=scene, frames_t=np.asarray(ft) if frames else None,
                      frames_x=np.stack(fx) if frames else None, wall_s=wall, compile_s=compile_s,
-                     reallocations=realloc, steps=n_steps, dt_log=log)
+                     reallocations=realloc, steps=n_steps, dt_log=controller.log if adaptive_dt else None)
 
 
-def _give_up(scene: Scene, new: State, dt: float, vmax: float, rho_err: float, target: float, tries: int):
+def give_up(scene: Scene, new: State, dt: float, vmax: float, rho_err: float, target: float, tries: int):
     """Raise the adaptive driver's :class:`SimulationError`: no step tried kept the chunk within
     the density target or the CFL limit (counts from the chunk's last state)."""
     f = new.fluid
-    c = 0.4 * scene.cfg.spacing
+    c = CFL_NUMBER * scene.cfg.spacing
     if rho_err > target:
         rho0 = np.asarray(scene.params.rest_density)[np.asarray(f.material)]
         comp = np.maximum(np.asarray(f.rho) - rho0, 0.0) / rho0 * (1.0 - np.asarray(f.absorbed))
         count = int(np.sum(comp > target))
         what = f"density error {rho_err:.3g} above the adaptive target {target:g}"
-        suggest = 0.5 * dt
+        suggest, failure = 0.5 * dt, Failure.COMPRESSION
     else:
         count = int(np.sum(np.linalg.norm(np.asarray(f.v), axis=-1) * dt > c))
         what = f"speed {vmax:.3g} m/s past the CFL limit 0.4 d_p / dt"
-        suggest = 0.5 * c / max(vmax, 1e-30)
+        suggest, failure = 0.5 * c / max(vmax, 1e-30), Failure.SPEED
     raise SimulationError(int(new.step), f"{what} at every step tried ({tries} smaller steps)", max(count, 1), dt,
-                          suggest)
-
-
-def dt_summary(log: list[dict], safety: float = DT_SAFETY) -> dict:
-    """The ``"adaptive_dt"`` entry of summary.json: min / max / time-weighted mean Δt, how
-    many chunks each bound limited, and the per-chunk log."""
-    if not log:
-        return {"chunks": 0, "steps": 0, "safety": safety, "log": []}
-    dts = np.array([r["dt"] for r in log])
-    n = np.array([r["steps"] for r in log])
-    limited: dict[str, int] = {}
-    for r in log:
-        limited[r["limit"]] = limited.get(r["limit"], 0) + 1
-    return {"chunks": len(log), "steps": int(n.sum()), "safety": safety, "dt_min": float(dts.min()),
-            "dt_max": float(dts.max()), "dt_mean": float((dts * n).sum() / n.sum()),
-            "limited_by": limited, "retries": int(sum(r["retries"] for r in log)), "log": log}
+                          suggest, failure=failure)

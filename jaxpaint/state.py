@@ -69,7 +69,7 @@ class Health(eqx.Module):
     """Solver diagnostics accumulated over a chunk, checked by the driver between chunks.
 
     ``bad_step`` is the first step (global count) at which a limit was broken, or -1;
-    ``bad_code`` says which (see ``step.FAILURES``) and ``bad_count`` how many particles.
+    ``bad_code`` says which (a :class:`jaxpaint.failure.Failure`) and ``bad_count`` how many particles.
     """
 
     bad_step: Int[Array, ""]

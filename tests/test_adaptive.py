@@ -14,7 +14,8 @@ import pytest
 import jaxpaint as jp
 from jaxpaint import driver
 from jaxpaint.config import free_fall_speed_limit
-from jaxpaint.driver import DENSITY_TARGET, dt_bounds, dt_summary, simulate
+from jaxpaint.driver import simulate
+from jaxpaint.timestep import DENSITY_TARGET, DT_SAFETY, cfl_over_chunk, dt_bounds, dt_summary
 
 T_END = 0.08
 
@@ -27,9 +28,9 @@ def big_dt_scene():
 
 @pytest.fixture(scope="module")
 def adaptive_run(big_dt_scene):
-    before = {k for k in driver._COMPILED if k[0] == "dt"}
+    before = set(driver._COMPILED)
     res = simulate(big_dt_scene, t_end=T_END, adaptive_dt=True, chunk=10, frames=3)
-    compiled = {k for k in driver._COMPILED if k[0] == "dt"} - before
+    compiled = set(driver._COMPILED) - before
     return res, compiled
 
 
@@ -65,7 +66,7 @@ def test_adaptive_dt_respects_the_bounds(adaptive_run, big_dt_scene):
         assert r["t"] == pytest.approx(t, rel=1e-9, abs=1e-12)
         t += r["steps"] * r["dt"]
         finite = [v for v in r["bounds"].values() if v is not None]
-        assert r["dt"] <= driver.DT_SAFETY * min(finite) * (1 + 1e-9), r
+        assert r["dt"] <= DT_SAFETY * min(finite) * (1 + 1e-9), r
         # CFL over the chunk's own speeds, not just its starting speed
         assert r["dt"] * r["v_max"] <= 0.4 * cfg.spacing * (1 + 1e-6), r
         assert r["density_error"] <= DENSITY_TARGET
@@ -99,7 +100,7 @@ def test_viscous_bound_limits_a_viscous_scene():
     for r in res.dt_log:
         assert r["bounds"]["viscous"] == pytest.approx(viscous, rel=1e-12)
         if r["limit"] == "viscous":
-            assert r["dt"] == pytest.approx(driver.DT_SAFETY * viscous, rel=1e-12)
+            assert r["dt"] == pytest.approx(DT_SAFETY * viscous, rel=1e-12)
 
 
 def test_bounds_match_model_section_6():
@@ -107,7 +108,7 @@ def test_bounds_match_model_section_6():
     cfg, p = sc.cfg, sc.params
     h, dp = cfg.support, cfg.spacing
     rho0 = float(np.min(np.asarray(p.rest_density)))
-    b = dt_bounds(sc, 2.0)
+    b = dt_bounds(sc.cfg, sc.params, 2.0)
     assert b["cfl"] == pytest.approx(0.4 * dp / 2.0)
     assert b["viscous"] == math.inf  # implicit viscosity has no viscous bound
     assert cfg.features.elastic and b["elastic"] == pytest.approx(
@@ -116,12 +117,12 @@ def test_bounds_match_model_section_6():
     assert cfg.features.diffusion and b["diffusion"] == pytest.approx(
         cfg.diffusion_substeps * 0.1 * h * h / (w * (1 + cfg.curvature_coeff * 3.0)))
     # gravity's share of the CFL speed over a chunk; the chunk rule solves Δt (v + g n Δt) = 0.4 d_p
-    assert dt_bounds(sc, 2.0, chunk_time=0.1)["cfl"] == pytest.approx(0.4 * dp / (2.0 + 9.81 * 0.1))
-    d = driver._cfl_over_chunk(cfg, 2.0, 10)
+    assert dt_bounds(sc.cfg, sc.params, 2.0, chunk_time=0.1)["cfl"] == pytest.approx(0.4 * dp / (2.0 + 9.81 * 0.1))
+    d = cfl_over_chunk(cfg, 2.0, 10)
     assert d * (2.0 + 9.81 * 10 * d) == pytest.approx(0.4 * dp)
     ex = jp.make_scene("dam_break", dim=2)
-    assert dt_bounds(ex, 0.0)["viscous"] == pytest.approx(0.125 * 1000.0 * ex.cfg.support ** 2 / 1e-3)
-    assert dt_bounds(ex, 0.0)["elastic"] == math.inf and dt_bounds(ex, 0.0)["diffusion"] == math.inf
+    assert dt_bounds(ex.cfg, ex.params, 0.0)["viscous"] == pytest.approx(0.125 * 1000.0 * ex.cfg.support ** 2 / 1e-3)
+    assert dt_bounds(ex.cfg, ex.params, 0.0)["elastic"] == math.inf and dt_bounds(ex.cfg, ex.params, 0.0)["diffusion"] == math.inf
 
 
 def test_adaptive_argument_errors(big_dt_scene):

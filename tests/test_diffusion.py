@@ -226,17 +226,17 @@ def test_simulate_raises_the_diffusion_substeps_for_a_diffusivity_set_after_the_
     import warnings
 
     import jaxpaint as jp
-    from jaxpaint.driver import diffusion_substeps_needed
+    from jaxpaint.timestep import diffusion_substeps_needed
 
     # every preset as built is within the bound (simulate warns about none); flower's Δt sits
     # exactly on it (40 sub-steps in 2D), where float32 parameters must not tip the count over
     for name, dim in [(n, 2) for n in ("watercolor_drop", "watercolor_stroke", "watercolor_wash", "pollock_pour",
                                        "flower", "logo_drop", "viscoelastic_compare")] + [("flower", 3)]:
         built = jp.make_scene(name, dim=dim)
-        assert diffusion_substeps_needed(built) <= built.cfg.diffusion_substeps, (name, dim)
+        assert diffusion_substeps_needed(built.cfg, built.params) <= built.cfg.diffusion_substeps, (name, dim)
     scene = jp.make_scene("watercolor_drop", dim=2)
     fast = scene.with_params(scene.params.set("binder.diffusivity_weight", 2e-4))
-    need = diffusion_substeps_needed(fast)
+    need = diffusion_substeps_needed(fast.cfg, fast.params)
     assert need > scene.cfg.diffusion_substeps
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

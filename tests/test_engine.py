@@ -12,9 +12,11 @@ import pytest
 
 import jaxpaint as jp
 from jaxpaint.config import Features, SimConfig
+from jaxpaint.inverse.fit import sized_for
 from jaxpaint.physics.boundary import box_walls
 from jaxpaint.scene import build_scene
-from jaxpaint.scenes import DAM_A, lattice_block
+from jaxpaint.scenes.engine import DAM_A
+from jaxpaint.scenes.geometry import lattice_block
 from jaxpaint.sph.kernels import Kernel, lattice_gradient_sums, lattice_volume
 
 
@@ -100,7 +102,7 @@ def _channel(solver: str, dt_factor: float, top_velocity: float, body_force: flo
     cfg = SimConfig(dim=2, spacing=dp, dt=dt_factor * dt_visc, gravity=(body_force, 0.0),
                     features=Features(viscosity=solver), periodic_length=(L, 0.0))
     scene = build_scene("channel", cfg, jp.Materials.create({"w": {"viscosity": mu}}), x, np.zeros(len(x), np.int32),
-                        boundary_x=walls, boundary_velocity=vb, info={"periodic_origin": (0.0, 0.0)})
+                        boundary_x=walls, boundary_velocity=vb, periodic_origin=(0.0, 0.0))
     steps = int(math.ceil(6 * H * H / (mu / rho) / cfg.dt))  # six viscous times: steady to e^-59
     out = jp.simulate(scene, steps, chunk=max(1, steps // 3)).state
     # no-slip sits on the first boundary layer, half a spacing outside the fluid
@@ -194,6 +196,7 @@ def test_gradient_through_fixed_count_pcisph_rollout_is_finite_and_matches_fd():
         walls = box_walls((0.0, 0.0), (0.06, 0.06), 0.01)
         params = jp.Materials.create({"water": {"viscosity": 0.05}}, dtype=jnp.float64)
         scene = build_scene("box", cfg, params, x, np.zeros(36, np.int32), boundary_x=walls, dtype=jnp.float64)
+        scene = sized_for(scene, 30)  # lists that hold the 30 steps (rollout raises on an overflow)
 
         def loss(mu):
             p = scene.params.set("water.viscosity", mu)

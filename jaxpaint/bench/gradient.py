@@ -10,8 +10,8 @@
   checkpointing (``"chunk"``) and none (every step's intermediates kept), and of the forward.
   Goal: far below linear growth.
 
-Scenes: the 2D recovery band (:func:`jaxpaint.inverse.synthetic.recovery_scene`, 52 particles)
-and, unless ``--quick``, the 3D wash (:func:`jaxpaint.inverse.synthetic.wash_scene`, 1060).
+Scenes: the 2D recovery band (:func:`jaxpaint.scenes.fitting.recovery_scene`, 52 particles)
+and, unless ``--quick``, the 3D wash (:func:`jaxpaint.scenes.fitting.wash_scene`, 1060).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def _problem(scene, steps: int, checkpoint: str | None, image_shape, layer: str)
                    layer=layer, size_lists=False)
 
     def observe(u, p=p):
-        state, _ = rollout(p.scene.cfg, p.params_at(u), p.scene.state, p.steps, checkpoint=checkpoint)
+        state, _ = rollout(p.scene.cfg, p.params_at(u), p.scene.state, p.steps, checkpoint=checkpoint, throw=False)
         return observe_state(state, p.extent, p.shape, p.radius, p.layer)
 
     def loss(u):
@@ -86,7 +86,7 @@ def measure(name: str, scene, steps: int, image_shape, layer: str, mem_steps, re
 
 def main(args) -> int:
     from ..inverse.fit import differentiable
-    from ..inverse.synthetic import recovery_scene, wash_scene
+    from ..scenes.fitting import recovery_scene, wash_scene
 
     quick = bool(getattr(args, "quick", False))
     steps = int(getattr(args, "steps", 0) or 100)

@@ -15,28 +15,26 @@ from dataclasses import replace
 import jax
 import numpy as np
 
-from ..driver import compiled_chunk, simulate
+from ..driver import compiled_chunk, run_chunk, simulate
 from ..scene import reallocate
 from ..scenes import make_scene
 from ..step import rebuild_neighbors
 
 
 def time_case(name: str, scene, steps: int) -> dict:
-    t = time.perf_counter()
+    """ms/step of ``scene`` over ``steps`` steps: warmed up through the driver (capacities grow
+    there, compilation excluded), then the same chunk timed again from the same start."""
     warm = simulate(scene, 10, chunk=10)  # warm-up through the driver: capacities grow if needed
     compile_s = warm.compile_s
-    scene = warm.scene
-    for _ in range(4):
-        cfg, params, state = scene.cfg, scene.params, scene.state
-        fn, _ = compiled_chunk(cfg, params, state)
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn(params, state, steps))
-        wall = time.perf_counter() - t
-        if not (bool(out.fluid_nbrs.overflow) or bool(out.boundary_nbrs.overflow)):
-            break
-        scene = reallocate(scene, state, out)  # grow and time again
-    else:
-        raise RuntimeError(f"{name}: neighbour lists keep overflowing")
+    done = run_chunk(warm.scene, warm.scene.state, steps)  # grows the lists if the timed chunk needs it
+    scene, state = done.scene, done.scene.state
+    cfg, params = scene.cfg, scene.params
+    compile_s += done.compile_s
+    fn, _ = compiled_chunk(cfg, params, state)
+    dt = np.asarray(cfg.dt, state.fluid.x.dtype)
+    t = time.perf_counter()
+    out = jax.block_until_ready(fn(params, state, steps, dt))
+    wall = time.perf_counter() - t
     rebuild = jax.jit(lambda x, b: rebuild_neighbors(cfg, x, b))
     jax.block_until_ready(rebuild(out.fluid.x, out.boundary))
     t = time.perf_counter()

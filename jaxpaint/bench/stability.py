@@ -41,7 +41,7 @@ perturbation
 
 For each (preset, solver, resolution, viscosity, elasticity) the summary gives the largest
 stable time step (over all perturbation variants) next to the bounds of MODEL.md §6 from
-``cfg.stable_dt_bounds`` (CFL with the largest speed observed in the stable runs, viscous,
+``jaxpaint.timestep.dt_bounds`` (CFL with the largest speed observed in the stable runs, viscous,
 elastic, and diffusion with ω_D (1 + c_κ κ̂_max)); the presets sub-step diffusion, so its bound
 limits the sub-step, not Δt.
 
@@ -76,7 +76,8 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from ..driver import SimulationError, check_health, compiled_chunk
+from ..driver import SimulationError, simulate
+from ..timestep import diffusion_substeps_needed, dt_bounds
 from ..scene import Scene, fresh_state, reallocate
 from ..scenes import make_scene
 
@@ -189,53 +190,17 @@ def _headroom(scene: Scene, factor: float = 1.5) -> Scene:
                                         scene.state.pigment_internal.shape[0], scene.state.fluid.x.dtype))
 
 
-def _diffusion_substeps(scene: Scene, dt: float) -> int:
-    """The preset's own diffusion sub-step count at ``dt`` (as :mod:`jaxpaint.paint_scenes` picks it)."""
-    cfg = scene.cfg
-    if not cfg.features.diffusion:
-        return 1
-    from ..paint_scenes import _diffusion_substeps as rule
-
-    w = np.asarray(scene.params.diffusivity_weight)
-    mats = {n: {"diffusivity_weight": float(v)} for n, v in zip(scene.params.names, w)}
-    return rule(dt, cfg.support, mats, cfg.curvature_coeff)
-
-
 # ------------------------------------------------------------------------------ one cell
 def _reset_max(state):
     z = state.health.max_density_error * 0
     return eqx.tree_at(lambda s: (s.health.max_density_error, s.health.max_speed), state, (z, z))
 
 
-def _advance(scene: Scene, steps: int, max_reallocations: int = 3):
-    """Run ``steps`` steps in one chunk; health failures raise before any re-allocation."""
-    compile_s = 0.0
-    state = scene.state
-    for _ in range(max_reallocations + 1):
-        fn, dc = compiled_chunk(scene.cfg, scene.params, state)
-        compile_s += dc
-        new = fn(scene.params, state, steps)
-        overflow = bool(new.fluid_nbrs.overflow) or bool(new.boundary_nbrs.overflow)
-        if not overflow or not _finite(new):
-            check_health(scene, new)  # raises SimulationError (before re-allocating when the state blew up)
-        if overflow:
-            scene = reallocate(scene, state, new)
-            state = scene.state
-            continue
-        return scene.with_state(new), compile_s
-    raise RuntimeError("neighbour lists keep overflowing after re-allocation (particles collapsing)")
-
-
 def _run(scene: Scene, steps: int):
-    """``steps`` steps in chunks (at most 16 per call): a blow-up stops the run at the next chunk end."""
-    chunk = max(16, int(math.ceil(steps / 16)))
-    done, compile_s = 0, 0.0
-    while done < steps:
-        n = min(chunk, steps - done)
-        scene, c = _advance(scene, n)
-        compile_s += c
-        done += n
-    return scene, compile_s
+    """``steps`` steps through the driver's run loop in chunks (at most 16 of them): a blow-up
+    stops the run at the next chunk end (SimulationError), lists grow at most 3 times."""
+    res = simulate(scene, steps, chunk=max(16, int(math.ceil(steps / 16))), max_reallocations=3)
+    return res.scene, res.compile_s
 
 
 def _finite(state) -> bool:
@@ -283,15 +248,16 @@ def run_cell(scene: Scene, sim_time: float) -> dict:
 
 
 # ------------------------------------------------------------------------------ the grid
-def _bounds(scene: Scene, vmax: float) -> tuple[dict, dict]:
+def bounds(scene: Scene, vmax: float) -> tuple[dict, dict]:
+    """The §6 bounds of :func:`jaxpaint.timestep.dt_bounds` at speed ``vmax`` (m/s), the diffusion
+    bound per sub-step (the presets sub-step diffusion: it limits the sub-step, not Δt), and
+    the largest viscosity, elasticity and diffusivity that set them."""
     cfg, p = scene.cfg, scene.params
-    mu = float(np.max(np.asarray(p.viscosity)))
+    b = dt_bounds(replace(cfg, diffusion_substeps=1), p, vmax)
     me = float(np.max(np.asarray(p.elasticity))) if cfg.features.elastic else 0.0
-    rho0 = float(np.min(np.asarray(p.rest_density)))
     wd = float(np.max(np.asarray(p.diffusivity_weight))) if cfg.features.diffusion else 0.0
-    diff = wd * (1.0 + cfg.curvature_coeff * 3.0)  # κ̂_max = 3 (MODEL.md Eq. 8)
-    b = cfg.stable_dt_bounds(mu, me, rho0, vmax, diff)
-    return b, {"max_viscosity": mu, "max_elasticity": me, "max_diffusivity": diff}
+    return b, {"max_viscosity": float(np.max(np.asarray(p.viscosity))), "max_elasticity": me,
+               "max_diffusivity": wd * (1.0 + cfg.curvature_coeff * cfg.curvature_max)}
 
 
 def _free_fall_speed(scene: Scene) -> float:
@@ -348,15 +314,14 @@ def _run_preset(preset, label, forced, sf, sim_time, grid, lo, hi, progress):
 
         def level(k):
             dt = dt0 * 2.0 ** k
-            cfg = replace(base.cfg, dt=dt, diffusion_substeps=_diffusion_substeps(base, dt), speed_limit=speed_limit,
+            cfg = replace(base.cfg, dt=dt, diffusion_substeps=diffusion_substeps_needed(base.cfg, base.params, dt), speed_limit=speed_limit,
                           features=replace(base.cfg.features, viscosity=solver))
             out = []
             for vf, ef, kind in params_cells:
                 b = holder["base"]
                 cfg = replace(cfg, fluid_neighbors=b.cfg.fluid_neighbors, boundary_neighbors=b.cfg.boundary_neighbors)
                 params = _scale_params(b.params, vf, ef, forced)
-                sc = Scene(name=preset, cfg=cfg, params=params, state=holder["states"][kind],
-                           default_steps=b.default_steps, info=b.info)
+                sc = replace(b, name=preset, cfg=cfg, params=params, state=holder["states"][kind])
                 r = run_cell(sc, sim_time)
                 grown = r.pop("grown", None)
                 if grown is not None:  # carry larger capacities forward: later cells start with them
@@ -406,16 +371,16 @@ def _run_preset(preset, label, forced, sf, sim_time, grid, lo, hi, progress):
             vmax = max(speeds) if speeds else _free_fall_speed(base)
             cfg = replace(base.cfg, features=replace(base.cfg.features, viscosity=solver))
             params = _scale_params(base.params, vf, ef, forced)
-            bounds, maxima = _bounds(Scene(name=preset, cfg=cfg, params=params, state=base.state), vmax)
-            finite = [v for v in bounds.values() if math.isfinite(v)]
+            bounds_, maxima = bounds(Scene(name=preset, cfg=cfg, params=params, state=base.state), vmax)
+            finite = [v for v in bounds_.values() if math.isfinite(v)]
             summary.append({
                 "preset": label, "dim": 2, "solver": solver, "preset_solver": own_solver, "spacing": dp,
                 "viscosity_factor": vf, "elasticity_factor": ef, "default_dt": dt0, "largest_stable_dt": best,
                 "lower_bound": best is not None and best == max(tested),
                 "smallest_unstable_dt": min(unstable) if unstable else None,
-                "tested_dts": tested, "bounds": {k2: (v if math.isfinite(v) else None) for k2, v in bounds.items()},
+                "tested_dts": tested, "bounds": {k2: (v if math.isfinite(v) else None) for k2, v in bounds_.items()},
                 "min_bound": min(finite) if finite else None, "vmax": vmax, "vmax_observed": bool(speeds),
-                "diffusion_substeps": _diffusion_substeps(base, best or dt0), "speed_limit": speed_limit,
+                "diffusion_substeps": diffusion_substeps_needed(base.cfg, base.params, best or dt0), "speed_limit": speed_limit,
                 **maxima})
     return cells, summary
 

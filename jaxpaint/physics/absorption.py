@@ -17,11 +17,13 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from ..sph.operators import Pairs, gather
+from .base import Stage, StepContext, StepUpdate
 
 
 def washburn_coefficient(capillary_radius: Float[Array, " n"], surface_tension: Float[Array, " n"],
@@ -173,3 +175,32 @@ def deposit(fb: Pairs, paper_mask: Bool[Array, " m"], delta_a: Float[Array, " n"
     paper_mass = jax.ops.segment_sum(mass_pairs, ids, num_segments=m)
     unplaced = jnp.sum(jnp.where(any_paper, 0.0, liquid))
     return Deposit(paper_pigment, paper_mass, internal, unplaced)
+
+
+class Absorption(Stage):
+    """Lucas–Washburn uptake into the paper (§5, §7): K from Eqs. (9)–(10) with the PCISPH pressure
+    of this step as p_h, the penetration length, the soft absorbed fraction, and this step's
+    liquid and pigment moved into the paper (:func:`deposit`). Compiled where the scene has
+    paper and a material with r_c > 0 (or a fitted r_c)."""
+
+    phase = "transport"
+    name = "absorption"
+
+    @classmethod
+    def needed(cls, cfg) -> bool:
+        return cfg.features.absorption
+
+    def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
+        cfg, f, b, new = ctx.cfg, ctx.fluid, ctx.boundary, update.fluid
+        K = washburn_coefficient(ctx.per_particle("capillary_radius"), ctx.per_particle("surface_tension"),
+                                 ctx.per_particle("contact_angle"), ctx.viscosity, jnp.maximum(new.pressure, 0.0))
+        chi = contact_fraction(ctx.fb, b.paper, cfg.contact_distance, 0.1 * cfg.spacing)
+        penetration = penetration_update(f.penetration, K, chi, ctx.dt)
+        absorbed = jnp.maximum(absorbed_fraction(penetration, cfg.absorb_length, cfg.absorb_width), f.absorbed)
+        dep = deposit(ctx.fb, b.paper, absorbed - f.absorbed, f.mass, new.pigment, cfg.deposit_fraction)
+        paper = update.boundary
+        paper = eqx.tree_at(lambda q: (q.pigment, q.absorbed_mass), paper,
+                            (paper.pigment + dep.paper_pigment, paper.absorbed_mass + dep.paper_mass))
+        new = eqx.tree_at(lambda q: (q.absorbed, q.penetration), new, (absorbed, penetration))
+        return eqx.tree_at(lambda u: (u.fluid, u.boundary, u.pigment_internal), update,
+                           (new, paper, update.pigment_internal + dep.internal_pigment))

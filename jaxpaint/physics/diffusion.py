@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,6 +33,7 @@ from jaxtyping import Array, Float, Int
 
 from ..sph.kernels import Kernel, lattice_offsets, lattice_volume
 from ..sph.operators import Pairs, gather
+from .base import Stage, StepContext, StepUpdate, largest, limit
 
 
 def _safe_positive(x: Array) -> Array:
@@ -175,3 +177,42 @@ def laplacian_lattice_scale(kernel: Kernel, spacing: float, reg: float = 0.01) -
     if not (moment > 0 and math.isfinite(moment)):
         raise ValueError(f"lattice moment {moment} is not positive: spacing {spacing} vs h {kernel.h}")
     return float(1.0 / moment)
+
+
+def substep_bound(support: float, diffusivity_weight: float, curvature_coeff: float, curvature_max: float) -> float:
+    """Largest explicit sub-step of Eq. (7) (s): 0.1 h² / (ω_D (1 + c_κ κ̂_max)) (§4, §6), with the
+    largest diffusivity Eq. (8) can give; ``inf`` for ω_D = 0."""
+    return limit(0.1 * support * support, diffusivity_weight * (1.0 + curvature_coeff * curvature_max))
+
+
+def substeps_for(dt: float, bound: float) -> int:
+    """Sub-steps n ≥ 1 with Δt/n within ``bound`` (forgiving float32 rounding of the parameters)."""
+    if not math.isfinite(bound):
+        return 1
+    return max(1, int(math.ceil(dt / bound * (1 - 1e-6))))
+
+
+class Diffusion(Stage):
+    """Pigment diffusion (§4): D at step n by Eq. (8), then ``cfg.diffusion_substeps`` explicit
+    sub-steps of Eq. (7). Compiled where a material has ω_D > 0 (or a fitted ω_D) and pigment."""
+
+    phase = "transport"
+    name = "diffusion"
+
+    @classmethod
+    def needed(cls, cfg) -> bool:
+        return cfg.features.diffusion and cfg.features.n_pigments > 0
+
+    def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
+        cfg, f = ctx.cfg, ctx.fluid
+        h = ctx.kernel.h
+        D = diffusivity(ctx.ff, f.pigment, ctx.mass, ctx.rho, h, ctx.per_particle("diffusivity_weight"),
+                        cfg.curvature_coeff, cfg.curvature_max)
+        pigment = diffuse(ctx.ff, f.pigment, D, ctx.mass, ctx.rho, h, ctx.dt, cfg.diffusion_substeps,
+                          harmonic=cfg.diffusion_harmonic)
+        return eqx.tree_at(lambda u: u.fluid.pigment, update, pigment)
+
+    def dt_bounds(self, cfg, params) -> dict[str, float]:
+        """The sub-step bound of :func:`substep_bound` times ``cfg.diffusion_substeps``: a limit on Δt."""
+        one = substep_bound(cfg.support, largest(params.diffusivity_weight), cfg.curvature_coeff, cfg.curvature_max)
+        return {"diffusion": one * cfg.diffusion_substeps}

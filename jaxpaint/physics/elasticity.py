@@ -19,11 +19,13 @@ All functions are pure, jittable and differentiable; neighbour padding contribut
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from ..sph.operators import Pairs, gather
+from .base import Stage, StepContext, StepUpdate, largest, limit
 
 
 def _safe_positive(x: Array) -> Array:
@@ -140,3 +142,31 @@ def elastic_accel(ff: Pairs, strain_new: Float[Array, "n dim dim"], elasticity: 
     m_j = gather(mass_eff, ff.j) * ff.mask
     s = q[:, None, :, :] + q_j  # [n,k,d,d]
     return jnp.einsum("nk,nkab,nkb->na", m_j, s, ff.grad_w)
+
+
+class Elasticity(Stage):
+    """Viscoelastic binder (§3, §3.1): ε^{n+1} by A.7 from ∇v at step n (A.4), then the elastic
+    acceleration of Eq. (5) with ε^{n+1}. Compiled where a material has μ_e > 0 (or is fitted)."""
+
+    phase = "force"
+    name = "elasticity"
+
+    @classmethod
+    def needed(cls, cfg) -> bool:
+        return cfg.features.elastic
+
+    def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
+        f = ctx.fluid
+        grad_v = velocity_gradient(ctx.ff, f.v, ctx.mass, ctx.rho)
+        mu_e = ctx.per_particle("elasticity")
+        strain = update_strain(f.strain, grad_v, ctx.dt, ctx.per_particle("plastic_decay"),
+                               ctx.per_particle("yield_point"), mu_e > 0, ctx.cfg.plastic_smooth)
+        accel = update.accel + elastic_accel(ctx.ff, strain, mu_e, ctx.mass, ctx.rho)
+        fluid = eqx.tree_at(lambda q: q.strain, update.fluid, strain)
+        return eqx.tree_at(lambda u: (u.accel, u.fluid), update, (accel, fluid))
+
+    def dt_bounds(self, cfg, params) -> dict[str, float]:
+        """Elastic wave bound 0.4 h / √(μ_e/ρ0) (§6), at the stiffest material and lightest rest density."""
+        me = largest(params.elasticity)
+        rho0 = float(jnp.min(params.rest_density))
+        return {"elastic": limit(0.4 * cfg.support, (me / rho0) ** 0.5 if me > 0 else 0.0)}

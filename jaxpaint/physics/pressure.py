@@ -17,6 +17,7 @@ from jaxtyping import Array, Float, Int
 
 from ..sph.kernels import Kernel
 from ..sph.operators import Box, Pairs, gather
+from .base import Stage, StepContext, StepUpdate
 from .density import density_at
 
 
@@ -84,3 +85,24 @@ def pcisph(kernel: Kernel, box: Box, delta: float, dt: float, ff: Pairs, fb: Pai
 
         p, a_p, res, it = jax.lax.while_loop(cond, body, init)
     return PressureResult(pressure=p, accel=a_p, residual=res, iterations=it)
+
+
+class PCISPH(Stage):
+    """The pressure solve of §3.2 on the non-pressure acceleration of the stages before it."""
+
+    phase = "pressure"
+    name = "pressure"
+
+    @classmethod
+    def needed(cls, cfg) -> bool:
+        return True
+
+    def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
+        cfg, f, b = ctx.cfg, ctx.fluid, ctx.boundary
+        res = pcisph(ctx.kernel, ctx.box, ctx.pcisph_delta, ctx.dt, ctx.ff, ctx.fb, f.x, f.v, update.accel, ctx.mass,
+                     ctx.rest_density, ctx.weight, b.x, b.volume, iterations=cfg.pci_iterations,
+                     min_iterations=cfg.pci_min_iterations, tol=cfg.pci_tol, fixed=cfg.pci_fixed,
+                     relaxation=cfg.pci_relaxation, self_mass=ctx.own_mass)
+        fluid = eqx.tree_at(lambda q: q.pressure, update.fluid, res.pressure)
+        return eqx.tree_at(lambda u: (u.pressure_accel, u.fluid, u.pressure_residual, u.pressure_iterations), update,
+                           (res.accel, fluid, res.residual, res.iterations))

@@ -15,12 +15,14 @@ implicitly, not by unrolling the iterations. This removes the viscous Δt limit
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..sph.kernels import Kernel
 from ..sph.operators import Pairs, gather
+from .base import Stage, StepContext, StepUpdate, largest, limit
 
 
 def _pair_coefficients(kernel: Kernel, ff: Pairs, fb: Pairs, mass_eff, rho, mu, boundary_volume, friction: bool):
@@ -73,3 +75,47 @@ def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: 
     residual = jnp.linalg.norm(matvec(fixed) - jax.lax.stop_gradient(rhs)) / \
         (jnp.linalg.norm(jax.lax.stop_gradient(rhs)) + 1e-30)
     return v_new, residual
+
+
+class ExplicitViscosity(Stage):
+    """Eq. (4) evaluated at step n and added to the non-pressure acceleration; limited by the
+    viscous bound 0.125 ρ0 h²/μ of §6."""
+
+    phase = "force"
+    name = "viscosity"
+
+    @classmethod
+    def needed(cls, cfg) -> bool:
+        return cfg.features.viscosity == "explicit"
+
+    def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
+        b = ctx.boundary
+        a = viscous_accel(ctx.kernel, ctx.ff, ctx.fb, ctx.fluid.v, b.velocity, ctx.mass, ctx.rho, ctx.viscosity,
+                          b.volume, ctx.cfg.boundary_friction)
+        return eqx.tree_at(lambda u: u.accel, update, update.accel + a)
+
+    def dt_bounds(self, cfg, params) -> dict[str, float]:
+        """0.125 ρ0 h² / μ (§6) at the most viscous material and lightest rest density."""
+        rho0 = float(jnp.min(params.rest_density))
+        return {"viscous": limit(0.125 * rho0 * cfg.support ** 2, largest(params.viscosity))}
+
+
+class ImplicitViscosity(Stage):
+    """Backward Euler of Eq. (4) on the velocity predicted from every explicit force
+    (:func:`implicit_viscosity`); replaces the non-pressure acceleration by (v' − v)/Δt. No Δt bound."""
+
+    phase = "implicit"
+    name = "viscosity"
+
+    @classmethod
+    def needed(cls, cfg) -> bool:
+        return cfg.features.viscosity == "implicit"
+
+    def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
+        b, cfg, v = ctx.boundary, ctx.cfg, ctx.fluid.v
+        v_star = v + ctx.dt * update.accel
+        v_visc, residual = implicit_viscosity(ctx.kernel, ctx.dt, ctx.ff, ctx.fb, v_star, b.velocity, ctx.mass,
+                                              ctx.rho, ctx.viscosity, b.volume, cfg.boundary_friction, cfg.cg_tol,
+                                              cfg.cg_max_iterations)
+        return eqx.tree_at(lambda u: (u.accel, u.solver_residual), update,
+                           ((v_visc - v) / ctx.dt, jnp.maximum(update.solver_residual, residual)))
