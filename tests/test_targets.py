@@ -316,6 +316,54 @@ def test_load_target_from_arrays_and_files(tmp_path):
         T.load_target(tmp_path / "junk.npy", pixel_size=1e-4)
 
 
+def test_simulate_output_is_a_target_with_the_summary_extent(tmp_path):
+    """`jaxpaint simulate`'s density.npy loads as a fit target (``kind = "density"``, no scale
+    given) on the extent that its summary.json records; the pigment mass it shows is the run's."""
+    import json
+
+    from jaxpaint.cli import main
+
+    out = tmp_path / "run"
+    assert main(["simulate", "watercolor_wash", "--dim", "2", "--steps", "1", "--drying", "off",
+                 "--out", str(out), "--quiet"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    t = T.load_target({"image": "run/density.npy", "kind": "density"}, base_dir=tmp_path)
+    assert t.extent == pytest.approx(summary["image"]["extent"], rel=1e-12)
+    assert list(t.shape) == summary["image"]["shape"] and t.kind == "density"
+    assert t.meta["extent_from"] == str(out / "summary.json")
+    pigment = sum(summary["conservation"]["final"]["pigment_total_kg"])
+    assert pigment > 0 and t.total() == pytest.approx(pigment, rel=1e-5)  # kg (per metre in 2D)
+    given = T.load_target(out / "density.npy", extent=[0.0, 0.04, 0.0, 1.0])  # a given scale wins
+    assert given.extent == (0.0, 0.04, 0.0, 1.0) and "extent_from" not in given.meta
+
+
+def test_density_next_to_a_summary_without_extent_is_the_named_error(tmp_path):
+    import json
+
+    d = np.zeros((6, 8, 2))
+    d[2:4, 3:6] = [0.01, 0.02]
+    np.save(tmp_path / "density.npy", d)
+    with pytest.raises(ValueError, match="has no physical scale: give pixel_size .m. or extent$"):
+        T.load_target(tmp_path / "density.npy")  # no summary.json
+    summary = tmp_path / "summary.json"
+    for bad, why in [({"scene": "x"}, "no image extent"), ({"image": {"shape": [6, 8]}}, "no image extent"),
+                     ({"image": {"extent": [1.0, 0.0, 0.0, 1.0]}}, "x1 > x0"), ([1, 2], "no image extent")]:
+        summary.write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="has no physical scale") as e:
+            T.load_target({"image": "density.npy", "kind": "density"}, base_dir=tmp_path)
+        assert "summary.json" in str(e.value) and why in str(e.value), str(e.value)
+    summary.write_text("{not json")
+    with pytest.raises(ValueError, match="has no physical scale.*not readable JSON"):
+        T.load_target(tmp_path / "density.npy")
+    summary.write_text(json.dumps({"image": {"extent": [-4e-3, 4e-3, -3e-3, 3e-3], "shape": [6, 9]}}))
+    with pytest.raises(ValueError, match=r"shape \[6, 9\].*shape \[6, 8\]"):
+        T.load_target(tmp_path / "density.npy")
+    summary.write_text(json.dumps({"image": {"extent": [-4e-3, 4e-3, -3e-3, 3e-3], "shape": [6, 8]}}))
+    t = T.load_target(tmp_path / "density.npy")
+    assert t.extent == (-4e-3, 4e-3, -3e-3, 3e-3) and t.pixel_size == pytest.approx(1e-3)
+    assert t.layers.shape == (6, 8, 2) and t.total() == pytest.approx(6 * 0.03 * 1e-6)
+
+
 def test_load_target_from_photo_crops_and_scales(tmp_path):
     paper = 0.85
     lin = np.full((120, 200), paper)

@@ -7,6 +7,7 @@ sheet; :func:`save_target` writes a target as ``.npz``.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import warnings
@@ -24,7 +25,7 @@ from .segmentation import check_box, crop_box, largest_dark_region
 from .sheet import grid_cells, remove_cell_label, resolve_scale, scale_from_bar
 
 __all__ = ["Target", "load_target", "save_target", "TARGET_KEYS", "stroke_from_sheet",
-           "strokes_from_sheet"]
+           "strokes_from_sheet", "summary_extent"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -189,7 +190,7 @@ def save_target(target: Target, path: str | os.PathLike) -> Path:
 
 
 def _density_target(arr, name: str, pixel_size, extent, kind="density", layers_in=None,
-                    **extra) -> Target:
+                    hint: str = "", **extra) -> Target:
     dens, layers = _validate_density(arr, name)
     if layers_in is not None:
         layers = _validate_density(layers_in, f"{name} layers")[1]
@@ -205,8 +206,43 @@ def _density_target(arr, name: str, pixel_size, extent, kind="density", layers_i
             raise ValueError(f"pixel_size must be positive and finite (m), got {pixel_size!r}")
         ext = image_extent(dens.shape, px)
     else:
-        raise ValueError(f"density {name} has no physical scale: give pixel_size (m) or extent")
+        raise ValueError(f"density {name} has no physical scale: give pixel_size (m) or extent{hint}")
     return Target(density=dens, extent=ext, pixel_size=px, source=name, kind=kind, layers=layers, **extra)
+
+
+def summary_extent(path: str | os.PathLike, shape: Sequence[int]) -> tuple[Extent | None, str]:
+    """The extent (m) of an image that ``jaxpaint simulate`` wrote (``density.npy``,
+    ``height.npy``), from the ``summary.json`` next to it: its ``"image"`` entry holds
+    ``"extent": [x0, x1, y0, y1]`` (m) and ``"shape": [H, W]`` (px) of the rendered images.
+
+    Returns ``(extent, "")``, or ``(None, why)`` when there is no ``summary.json`` (``why`` is
+    then empty) or it has no usable image extent (``why`` says what is missing, for the caller's
+    error). An image whose ``[H, W]`` differs from the recorded ``"shape"`` is a ``ValueError``:
+    the summary describes another image.
+    """
+    p = Path(path)
+    s = p.parent / "summary.json"
+    if not s.is_file():
+        return None, ""
+    try:
+        summary = json.loads(s.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        return None, f" ({str(s)!r} next to it is not readable JSON: {e})"
+    image = summary.get("image") if isinstance(summary, dict) else None
+    if not isinstance(image, dict) or image.get("extent") is None:
+        return None, f" ({str(s)!r} next to it has no image extent, \"image\": {{\"extent\": [...]}})"
+    try:
+        ext = check_extent(image["extent"], f"{s} image extent")
+    except ValueError as e:
+        return None, f" ({e})"
+    try:
+        rec = [int(v) for v in image["shape"]][:2] if image.get("shape") is not None else None
+    except (TypeError, ValueError):
+        rec = None  # a shape that is not a list of integers: the extent alone
+    if rec is not None and rec != [int(v) for v in shape[:2]]:
+        raise ValueError(f"{str(s)!r} records images of shape {rec} but {str(p)!r} has shape "
+                         f"{[int(v) for v in shape[:2]]}: give pixel_size (m) or extent")
+    return ext, ""
 
 
 def load_target(spec, base_dir: str | os.PathLike | None = None, **options) -> Target:
@@ -221,8 +257,9 @@ def load_target(spec, base_dir: str | os.PathLike | None = None, **options) -> T
 
     Options (keywords, or keys of the mapping; :data:`TARGET_KEYS`):
     ``kind`` ``"photo"`` | ``"density"`` (default: from the file suffix);
-    ``pixel_size`` (m) or ``extent`` (m) — required for a bare density, and for a photo they
-    override the metadata; ``dpi`` (a photo's resolution when the file has none);
+    ``pixel_size`` (m) or ``extent`` (m) — required for a bare density (except a ``.npy`` that
+    ``jaxpaint simulate`` wrote, whose extent is read from the ``summary.json`` next to it,
+    :func:`summary_extent`), and for a photo they override the metadata; ``dpi`` (a photo's resolution when the file has none);
     ``scale`` ``"dpi"`` (default) | ``"bar"`` (:func:`scale_from_bar` over the whole image);
     ``measure`` ``"od"`` (default) | ``"km"``; ``band`` (see :func:`optical_density`);
     ``white`` (paper linear RGB or a scalar; default :func:`paper_white`);
@@ -280,7 +317,12 @@ def load_target(spec, base_dir: str | os.PathLike | None = None, **options) -> T
         try:
             if suffix == ".npy":
                 arr = np.load(p, allow_pickle=False)
-                t = _density_target(arr, str(p), pixel_size, extent)
+                extra, hint = {}, ""
+                if pixel_size is None and extent is None:
+                    extent, hint = summary_extent(p, np.shape(arr)[:2])
+                    if extent is not None:
+                        extra["meta"] = {"extent_from": str(p.parent / "summary.json")}
+                t = _density_target(arr, str(p), pixel_size, extent, hint=hint, **extra)
             else:
                 with np.load(p, allow_pickle=False) as z:
                     if "density" not in z:
