@@ -70,7 +70,7 @@ def step(cfg: SimConfig, params: Materials, state: State, dt=None) -> State:
     """Advance one time step Δt = ``cfg.dt`` (docs/model.md §6, steps 1–9).
 
     Builds the step's :class:`~jaxpaint.physics.StepContext` (pairs, effective masses, densities
-    of Eq. 2, per-particle parameters), walks the configured stages (:func:`jaxpaint.physics.stages_for`),
+    of §2, per-particle parameters), walks the configured stages (:func:`jaxpaint.physics.stages_for`),
     integrates by symplectic Euler (fully absorbed particles are frozen) and records the health.
     ``dt`` (a scalar, may be traced) overrides ``cfg.dt`` without recompiling: the driver passes
     each chunk's step as data. PCISPH's δ ∝ 1/Δt² is rescaled from ``cfg.dt``.
@@ -88,7 +88,7 @@ def step(cfg: SimConfig, params: Materials, state: State, dt=None) -> State:
 
 def step_context(cfg: SimConfig, params: Materials, state: State, dt=None) -> StepContext:
     """The per-step context every stage reads (docs/model.md §6 steps 1–2): pairs and kernel values
-    over the current lists, effective masses m (1 − a), densities of Eq. (2), ρ0 and μ per particle."""
+    over the current lists, effective masses m (1 − a), densities of §2, ρ0 and μ per particle."""
     kern = cfg.kern
     box = box_of(cfg)
     f, b = state.fluid, state.boundary
@@ -129,7 +129,7 @@ def integrate(ctx: StepContext, update: StepUpdate, state: State) -> State:
 
 def _check_health(cfg: SimConfig, h: Health, step_index, fluid: Fluid, rho, rho0, weight,
                   update: StepUpdate) -> Health:
-    """Record the first broken limit as data (docs/model.md decision 6: failure is loud), with its
+    """Record the first broken limit as data (docs/design.md decision 6: failure is loud), with its
     :class:`~jaxpaint.failure.Failure` code and the number of particles that broke it."""
     speed2 = jnp.sum(fluid.v * fluid.v, -1)
     finite = jnp.isfinite(fluid.x).all(-1) & jnp.isfinite(fluid.v).all(-1)

@@ -47,7 +47,7 @@ class StepContext(eqx.Module):
     ``fluid`` and ``boundary`` are the state at the start of the step; ``mass`` is the effective
     mass m_i (1 − a_i) (kg), ``own_mass`` the mass of a particle's own density term (the full mass
     when absorption is compiled, else ``None``: see :func:`jaxpaint.physics.density.density`),
-    ``weight`` = 1 − a_i, ``rho`` the summed density ρ_i (kg/m³, Eq. 2), ``rest_density`` ρ0_i and
+    ``weight`` = 1 − a_i, ``rho`` the summed density ρ_i (kg/m³, §2), ``rest_density`` ρ0_i and
     ``viscosity`` μ_i (Pa·s) per particle. ``pcisph_delta`` is δ of §3.2 at this step's Δt.
     """
 

@@ -32,7 +32,7 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ..sph.kernels import Kernel, lattice_offsets, lattice_volume
-from ..sph.operators import Pairs, gather
+from ..sph.operators import Pairs, difference_sum, gather
 from .base import Stage, StepContext, StepUpdate, largest, limit
 
 
@@ -96,10 +96,6 @@ def pair_coefficients(ff: Pairs, D: Float[Array, "n p"], mass_eff: Float[Array, 
     return geo[..., None] * k_ij
 
 
-def _apply(c: Float[Array, "n k p"], j, pigment: Float[Array, "n p"]) -> Float[Array, "n p"]:
-    return jnp.sum(c * (gather(pigment, j) - pigment[:, None, :]), axis=1)
-
-
 def pigment_rate(ff: Pairs, pigment: Float[Array, "n p"], D: Float[Array, "n p"], mass_eff: Float[Array, " n"],
                  rho: Float[Array, " n"], h: float, harmonic: bool = True, eps_D: float = 1e-20,
                  reg: float = 0.01, laplacian_scale: float = 1.0) -> Float[Array, "n p"]:
@@ -111,7 +107,7 @@ def pigment_rate(ff: Pairs, pigment: Float[Array, "n p"], D: Float[Array, "n p"]
     Σ_i m_i dC_i/dt = 0 to round-off on a symmetric neighbour list (``m`` = ``mass_eff``).
     """
     c = pair_coefficients(ff, D, mass_eff, rho, h, harmonic, eps_D, reg, laplacian_scale)
-    return _apply(c, ff.j, pigment)
+    return difference_sum(c, ff.j, pigment)
 
 
 def diffusion_number(ff: Pairs, D: Float[Array, "n p"], mass_eff: Float[Array, " n"], rho: Float[Array, " n"],
@@ -150,7 +146,7 @@ def diffuse(ff: Pairs, pigment: Float[Array, "n p"], D: Float[Array, "n p"], mas
     h_dt = dt / substeps
 
     def body(_, cc):
-        return cc + h_dt * _apply(c, ff.j, cc)
+        return cc + h_dt * difference_sum(c, ff.j, cc)
 
     if substeps == 1:
         return body(0, pigment)

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from ..sph.kernels import Kernel
-from ..sph.operators import Box, Pairs, gather
+from ..sph.operators import Box, Pairs, gradient_sum
 from .base import Stage, StepContext, StepUpdate
 from .density import density_at
 
@@ -34,8 +34,7 @@ def pressure_accel(ff: Pairs, self_sum: Float[Array, "n dim"], q: Float[Array, "
                    mass_eff: Float[Array, " n"]) -> Float[Array, "n dim"]:
     """Eq. (3) with q = p/ρ0²: a_i = -q_i S_i - Σ_j m_j q_j ∇W_ij (m/s²), where
     S_i = Σ_j m_j ∇W_ij + Σ_b ρ0_i V_b ∇W_ib already holds the boundary term."""
-    mq = gather(mass_eff * q, ff.j)
-    return -q[:, None] * self_sum - jnp.einsum("nk,nkd->nd", mq, ff.grad_w)
+    return -q[:, None] * self_sum - gradient_sum(ff, mass_eff * q)
 
 
 def pcisph(kernel: Kernel, box: Box, delta: float, dt: float, ff: Pairs, fb: Pairs,
@@ -59,8 +58,7 @@ def pcisph(kernel: Kernel, box: Box, delta: float, dt: float, ff: Pairs, fb: Pai
     """
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
     # S_i = Σ_j m_j ∇W_ij + Σ_b ρ0_i V_b ∇W_ib, fixed for the step (Akinci boundary term)
-    self_sum = jnp.einsum("nk,nkd->nd", gather(mass_eff, ff.j), ff.grad_w) + \
-        rest_density[:, None] * jnp.einsum("nk,nkd->nd", gather(boundary_volume, fb.j), fb.grad_w)
+    self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
 
     def body(carry):
         p, a_p, _, it = carry

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..sph.kernels import Kernel
-from ..sph.operators import Pairs, gather
+from ..sph.operators import Pairs, difference_sum, gather
 from .base import Stage, StepContext, StepUpdate, largest, limit
 
 
@@ -43,9 +43,8 @@ def viscous_accel(kernel: Kernel, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"]
                   boundary_volume: Float[Array, " m"], friction: bool = True) -> Float[Array, "n dim"]:
     """Explicit Eq. (4) acceleration (m/s²)."""
     c_ff, c_fb = _pair_coefficients(kernel, ff, fb, mass_eff, rho, mu, boundary_volume, friction)
-    a = jnp.einsum("nk,nkd->nd", c_ff, gather(v, ff.j) - v[:, None, :])
-    a = a + jnp.einsum("nk,nkd->nd", c_fb, gather(v_b, fb.j) - v[:, None, :])
-    return a
+    a = difference_sum(c_ff, ff.j, v)
+    return a + jnp.einsum("nk,nkd->nd", c_fb, gather(v_b, fb.j) - v[:, None, :])
 
 
 def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: Float[Array, "n dim"],
@@ -63,7 +62,7 @@ def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: 
     diag = m * (1.0 + dt * (jnp.sum(c_ff, 1) + jnp.sum(c_fb, 1)))
 
     def matvec(u):
-        lap = jnp.einsum("nk,nkd->nd", c_ff, gather(u, ff.j) - u[:, None, :])
+        lap = difference_sum(c_ff, ff.j, u)
         return m[:, None] * (u - dt * lap) + (dt * m * jnp.sum(c_fb, 1))[:, None] * u
 
     wall = jnp.einsum("nk,nkd->nd", c_fb, gather(v_b, fb.j))

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .kernels import Kernel, safe_norm
@@ -72,14 +71,17 @@ def make_pairs(kernel: Kernel, box: Box, x_t: Float[Array, "n dim"], x_src: Floa
     return Pairs(j=idx, mask=mask, rij=rij, r=r, w=w, grad_w=gw)
 
 
-def pair_sum(values: Float[Array, "n k *rest"]) -> Float[Array, "n *rest"]:
-    """Σ over the neighbour axis."""
-    return jnp.sum(values, axis=1)
+def gradient_sum(pairs: Pairs, source_weight: Float[Array, " m"]) -> Float[Array, "n dim"]:
+    """Σ_j s_j ∇_i W_ij over the listed pairs (``source_weight`` s is per source particle)."""
+    return jnp.einsum("nk,nkd->nd", gather(source_weight, pairs.j), pairs.grad_w)
 
 
-def lattice_density_check(kernel: Kernel, spacing: float, volume: float) -> float:
-    """ρ/ρ0 of an interior particle of a cubic lattice with particle volume ``volume``."""
-    from .kernels import lattice_offsets
-
-    pts = lattice_offsets(kernel.dim, spacing, kernel.h, include_self=True)
-    return float(volume * np.sum(np.asarray(kernel.w(jnp.asarray(np.sum(pts**2, -1))))))
+def difference_sum(coeff: Float[Array, "n k *c"], j: Int[Array, "n k"], field: Float[Array, "n *rest"]
+                   ) -> Float[Array, "n *rest"]:
+    """Σ_j c_ij (f_j − f_i): the symmetric pair sum of the viscosity, diffusion and implicit
+    operators. ``coeff`` is [n, k] (one coefficient for every component of ``field``) or has
+    ``field``'s trailing shape (one per component)."""
+    diff = gather(field, j) - field[:, None]
+    if coeff.ndim == diff.ndim:
+        return jnp.sum(coeff * diff, axis=1)
+    return jnp.einsum("nk,nk...->n...", coeff, diff)
