@@ -31,10 +31,10 @@ def main(names=None) -> int:
         res = jp.simulate(scene, scene.default_steps)
         st = res.state
         if name in TOP:
-            drying = render.drying_for(scene.info, params=scene.params)
+            drying = render.drying_for(scene, params=scene.params)
             img = render.render_state(st, resolution=8.0 / scene.cfg.spacing, rest_density=res.scene.params.rest_density,
                                       drying=drying and drying[0], volatile=drying and drying[1],
-                                      relief=scene.info.get("relief", 0.0))
+                                      relief=scene.view.relief)
             figures.colour_figure(img["srgb"], img["extent"], OUT / f"gallery_{name}.png",
                                   title=f"{name}, dried" if drying else name)
             if drying:

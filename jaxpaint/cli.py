@@ -11,76 +11,153 @@ from pathlib import Path
 from . import __version__
 
 
-def _parse_set(items: list[str]) -> dict[str, float]:
+def _parse_set(items: list[str] | None) -> dict[str, float]:
+    """``--set MATERIAL.PARAM=VALUE`` items as ``{key: value}`` (a malformed item: ValueError)."""
     out = {}
     for item in items or []:
         if "=" not in item:
-            raise SystemExit(f"error: --set expects MATERIAL.PARAM=VALUE, got {item!r}")
+            raise ValueError(f"--set expects MATERIAL.PARAM=VALUE, got {item!r}")
         key, value = item.split("=", 1)
         try:
             out[key.strip()] = float(value)
         except ValueError:
-            raise SystemExit(f"error: --set {key}: value {value!r} is not a number") from None
+            raise ValueError(f"--set {key}: value {value!r} is not a number") from None
     return out
 
 
+def _parse_dry_set(items: list[str] | None) -> dict[str, float]:
+    """``--dry-set NAME=VALUE`` items as ``{name: value}`` (whole numbers for Drying's integer
+    settings; a malformed item: ValueError)."""
+    from .scene import DRYING_WHOLE_NUMBERS
+
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--dry-set expects NAME=VALUE, got {item!r}")
+        key = key.strip()
+        whole = key in DRYING_WHOLE_NUMBERS
+        try:
+            out[key] = int(value) if whole else float(value)
+        except ValueError:
+            raise ValueError(f"--dry-set {key}: {value!r} is not a {'whole ' if whole else ''}number") from None
+    return out
+
+
+def _check_simulate(args):
+    """Every `simulate` argument checked before anything is built: returns the scene's registry
+    entry, the ``--set`` values and the ``--dry-set`` values (a bad one: ValueError naming it)."""
+    from .params import Materials, split_key
+    from .scenes.registry import check_build_args, get_preset, is_scene_file
+
+    preset = get_preset(args.scene)  # an unknown name, or a scene file that does not read
+    check_build_args(args.dim, args.spacing, args.dt)
+    if is_scene_file(args.scene):
+        if args.full:
+            raise ValueError("--full applies to the presets; a scene file has the size it describes")
+        if args.dim is not None and args.dim != preset.default_dim:
+            raise ValueError(f"--dim {args.dim}: {args.scene} describes a {preset.default_dim}D scene")
+    sets = _parse_set(args.set)
+    for key, value in sets.items():
+        mat, param = split_key(key)
+        if mat not in preset.materials:
+            raise ValueError(f"--set {key}: unknown material {mat!r}; {args.scene} has {', '.join(preset.materials)}")
+        Materials.create({mat: {param: value}})  # the value's range, named
+    if args.relief is not None and not (math.isfinite(args.relief) and args.relief >= 0):
+        raise ValueError(f"--relief must be a finite number >= 0, got {args.relief}")
+    if args.steps is not None and args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}")
+    if args.time is not None and not (args.time > 0 and math.isfinite(args.time)):
+        raise ValueError(f"--time must be a positive number of seconds, got {args.time}")
+    if args.frames and args.frames < 2:
+        raise ValueError("--frames must be at least 2 (the first frame is t = 0)")
+    if args.chunk < 1:
+        raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
+    if args.resolution is not None and not (args.resolution > 0 and math.isfinite(args.resolution)):
+        raise ValueError(f"--resolution must be a positive number of pixels per metre, got {args.resolution}")
+    if args.frames and args.animation == "mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            raise ValueError("--animation mp4 needs the optional package imageio-ffmpeg "
+                             "(pip install 'jaxpaint[video]'); or use the default GIF") from None
+    dry = _parse_dry_set(args.dry_set)
+    spec = _drying_spec(preset.drying, args, dry, args.scene)
+    if spec is not None:
+        spec.resolve(preset.materials, **dry)  # names and ranges of the settings, before the build
+    return preset, sets, dry
+
+
+def _drying_spec(spec, args, overrides: dict, name: str):
+    """The :class:`~jaxpaint.scene.DryingSpec` that --drying asks for given the scene's own
+    ``spec`` (None: no drying); --dry-set without drying is an error."""
+    from .scene import DryingSpec
+
+    if args.drying == "off":
+        if overrides:
+            raise ValueError("--dry-set has no effect with --drying off")
+        return None
+    if spec is None:
+        if args.drying == "auto":
+            if overrides:
+                raise ValueError(f"--dry-set: the {name} scene does not dry; add --drying on")
+            return None
+        spec = DryingSpec()
+    return spec
+
+
+def _process_age() -> float | None:
+    """Seconds since this process started (from /proc on Linux; None where that is unknown)."""
+    import os
+
+    try:
+        with open("/proc/self/stat") as f:
+            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        return max(0.0, uptime - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def cmd_simulate(args) -> int:
-    """`jaxpaint simulate`: run a preset and write DIR/ (summary.json, states, images); returns the exit code (0 ok, 2 bad input, 3 unstable)."""
+    """`jaxpaint simulate`: run a preset or scene file and write DIR/ (summary.json, states,
+    images); returns the exit code (0 ok, 2 bad input, 3 unstable). Every argument is checked
+    before the scene is built."""
+    import time
+
+    t0 = time.perf_counter()
+    # the whole command's time counts from the process start when run as the command, else from here
+    startup = (_process_age() if getattr(args, "as_command", False) else None) or 0.0
     import numpy as np
 
     from .driver import SimulationError, simulate
     from .io import conservation, state_arrays, write_json, write_npz
-    from .scenes import PRESETS, make_scene
+    from .scenes import make_scene
 
-    if args.scene not in PRESETS:
-        print(f"error: unknown scene {args.scene!r}; presets: {', '.join(sorted(PRESETS))}", file=sys.stderr)
-        return 2
     try:
+        _, sets, dry = _check_simulate(args)
         scene = make_scene(args.scene, dim=args.dim, spacing=args.spacing, dt=args.dt, full=args.full)
-        for key, value in _parse_set(args.set).items():
+        for key, value in sets.items():
             scene = scene.with_params(scene.params.set(key, value))
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    if args.relief is not None and not (math.isfinite(args.relief) and args.relief >= 0):
-        print(f"error: --relief must be a finite number >= 0, got {args.relief}", file=sys.stderr)
-        return 2
-    try:
-        drying = _drying(scene, args)  # bad drying settings fail before the run, not after it
+        spec = _drying_spec(scene.drying, args, dry, scene.name)
+        drying = None if spec is None else spec.resolve(scene.materials, params=scene.params, **dry)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     dt = scene.cfg.dt
-    if args.steps is not None and args.time is not None:
-        print("error: give --steps or --time, not both", file=sys.stderr)
-        return 2
     if args.steps is not None:
-        if args.steps < 0:
-            print(f"error: --steps must be >= 0, got {args.steps}", file=sys.stderr)
-            return 2
         steps = args.steps
     elif args.time is not None:
-        if not (args.time >= 0 and math.isfinite(args.time)):
-            print(f"error: --time must be a non-negative number of seconds, got {args.time}", file=sys.stderr)
-            return 2
         steps = int(math.ceil(args.time / dt - 1e-9))
     else:
         steps = scene.default_steps
-    if args.frames and args.frames < 2:
-        print("error: --frames must be at least 2 (the first frame is t = 0)", file=sys.stderr)
-        return 2
-    if args.frames and args.animation == "mp4":
-        try:
-            import imageio_ffmpeg  # noqa: F401  (checked before the run, not after it)
-        except ImportError:
-            print("error: --animation mp4 needs the optional package imageio-ffmpeg "
-                  "(pip install 'jaxpaint[video]'); or use the default GIF", file=sys.stderr)
-            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_npz(out / "state0.npz", **state_arrays(scene.state))
     print(f"{scene.name}: {scene.n_fluid} fluid + {scene.n_boundary} boundary particles, dim {scene.cfg.dim}, "
           f"dt = {dt:.3g} s, {steps} steps ({steps * dt:.3g} s)", file=sys.stderr)
+    t_built = time.perf_counter()
     try:
         if getattr(args, "adaptive_dt", False):  # the run covers steps * dt seconds, dt picked per chunk
             t_end = args.time if args.time is not None else steps * dt
@@ -91,16 +168,25 @@ def cmd_simulate(args) -> int:
     except SimulationError as e:
         print(f"error: {e}", file=sys.stderr)
         return 3
+    t_run = time.perf_counter()
     st = res.state
     write_npz(out / "state.npz", **state_arrays(st))
     if args.frames:
         write_npz(out / "frames.npz", t=res.frames_t, x=res.frames_x)
     image = _write_images(out, res, args, drying)
+    t_out = time.perf_counter()
     h = st.health
     summary = {
         "scene": scene.name, "dim": scene.cfg.dim, "n_fluid": scene.n_fluid, "n_boundary": scene.n_boundary,
         "n_paper": int(np.asarray(st.boundary.paper).sum()), "dt": dt, "steps": res.steps,
-        "simulated_time": float(st.time), "wall_time": res.wall_s, "compile_time": res.compile_s,
+        "simulated_time": float(st.time),
+        # seconds: the simulation (its compilation included, which compile_time is) and the whole
+        # command (from the process start when run as `jaxpaint`), split into its parts
+        "simulation_wall_time": t_run - t_built, "compile_time": res.compile_s,
+        "command_wall_time": startup + (t_out - t0),
+        "command_wall_time_parts": {"startup": startup, "checks_and_build": t_built - t0,
+                                    "simulation": t_run - t_built,
+                                    "states_images_drying_animation": t_out - t_run},
         "kernel": scene.cfg.kernel, "spacing": scene.cfg.spacing, "support": scene.cfg.support,
         "viscosity_solver": scene.cfg.features.viscosity,
         "params": res.scene.params.as_dict(),
@@ -117,7 +203,9 @@ def cmd_simulate(args) -> int:
         "jaxpaint_version": __version__,
     }
     write_json(out / "summary.json", summary)
-    print(f"wrote {out}/summary.json ({res.wall_s:.2f} s wall, {res.compile_s:.2f} s compile)", file=sys.stderr)
+    print(f"wrote {out}/summary.json (simulation {summary['simulation_wall_time']:.2f} s wall, incl. "
+          f"{res.compile_s:.2f} s compile; "
+          f"whole command {summary['command_wall_time']:.2f} s)", file=sys.stderr)
     return 0
 
 
@@ -129,34 +217,6 @@ def _adaptive_summary(res):
     from .driver import dt_summary
 
     return dt_summary(res.dt_log)
-
-
-def _drying(scene, args):
-    """``(Drying, volatile)`` for --drying/--dry-set, or None (validated before the run)."""
-    from .render import drying_for
-
-    overrides = {}
-    for item in args.dry_set or []:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--dry-set expects NAME=VALUE, got {item!r}")
-        whole = key.strip() in ("steps", "solver_iterations", "granulation_steps", "paper_seed")
-        try:
-            overrides[key.strip()] = int(value) if whole else float(value)
-        except ValueError:
-            raise ValueError(f"--dry-set {key.strip()}: {value!r} is not a {'whole ' if whole else ''}number") from None
-    if args.drying == "off":
-        if overrides:
-            raise ValueError("--dry-set has no effect with --drying off")
-        return None
-    info = dict(scene.info)
-    if args.drying == "on" and not info.get("drying"):
-        info["drying"] = {}
-    if args.drying == "auto" and not info.get("drying"):
-        if overrides:
-            raise ValueError(f"--dry-set: the {scene.name} preset does not dry; add --drying on")
-        return None
-    return drying_for(info, params=scene.params, **overrides)
 
 
 def _write_images(out: Path, res, args, drying) -> dict:
@@ -171,7 +231,7 @@ def _write_images(out: Path, res, args, drying) -> dict:
 
     st = res.state
     no_pigment = st.fluid.pigment.shape[-1] == 0 or float(np.asarray(st.fluid.pigment).max(initial=0.0)) == 0.0
-    relief = args.relief if args.relief is not None else (1.0 if no_pigment else res.scene.info.get("relief", 0.0))
+    relief = args.relief if args.relief is not None else (1.0 if no_pigment else res.scene.view.relief)
     img = render_state(st, resolution=args.resolution, rest_density=res.scene.params.rest_density,
                        relief=relief, drying=None if drying is None else drying[0],
                        volatile=None if drying is None else drying[1])
@@ -243,11 +303,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"jaxpaint {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
-    s = sub.add_parser("simulate", help="run a named preset scene and write its results",
-                       description="Run a named preset and write summary.json, state0.npz, state.npz "
-                                   "(and frames.npz with --frames) to --out.")
-    s.add_argument("scene", help="preset name (hydrostatic, dam_break, db3d, ...)")
-    s.add_argument("--dim", type=int, choices=(2, 3), default=2, help="2 (x-z slice) or 3")
+    from .scenes import preset_names
+
+    s = sub.add_parser("simulate", help="run a named preset scene or a scene file and write its results",
+                       description="Run a named preset (or a TOML scene file) and write summary.json, state0.npz, "
+                                   "state.npz (and frames.npz with --frames) to --out.")
+    s.add_argument("scene", help=f"a scene name ({', '.join(preset_names())}) or a scene file NAME.toml "
+                                 "(README: Scenes from a file)")
+    s.add_argument("--dim", type=int, choices=(2, 3), help="2 (x-z slice) or 3 (default: the scene's; 2 for presets)")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--steps", type=int, help="number of time steps")
     g.add_argument("--time", type=float, help="simulated time in seconds")
@@ -312,6 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     """Entry point of the `jaxpaint` command; ``argv`` defaults to ``sys.argv[1:]``. Returns the exit code."""
     args = build_parser().parse_args(argv)
+    args.as_command = argv is None  # run as the `jaxpaint` command: its wall time counts from the process start
     return args.func(args)
 
 

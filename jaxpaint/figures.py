@@ -220,15 +220,25 @@ def _save_mp4(frames: list[np.ndarray], path: Path, fps: float) -> Path:
     except ImportError:
         raise ValueError(f"writing {path.name!r} needs the optional package imageio-ffmpeg "
                          "(pip install 'jaxpaint[video]'), or write a .gif") from None
+    import subprocess
+    from fractions import Fraction
+
     h, w = frames[0].shape[:2]
     H, W = h + h % 2, w + w % 2  # yuv420p needs even sizes: pad with the last row/column
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    writer = imageio_ffmpeg.write_frames(str(tmp), (W, H), fps=float(fps), codec="libx264", pix_fmt_out="yuv420p",
-                                         macro_block_size=1, quality=8)
-    writer.send(None)
-    for f in frames:
-        writer.send(np.ascontiguousarray(np.pad(f, ((0, H - h), (0, W - w), (0, 0)), mode="edge")))
-    writer.close()
+    # ffmpeg reads raw RGB frames on its stdin. It is started here rather than through
+    # imageio_ffmpeg.write_frames, whose preexec_fn (os.setpgrp, to keep Ctrl-C from the child)
+    # makes the child start by a plain fork() with Python's fork handlers, which JAX answers with
+    # a deadlock warning; process_group=0 puts the child in its own group without them.
+    cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error", "-f", "rawvideo", "-vcodec", "rawvideo",
+           "-s", f"{W}x{H}", "-pix_fmt", "rgb24", "-r", str(Fraction(float(fps)).limit_denominator()), "-i", "-",
+           "-an", "-vcodec", "libx264", "-pix_fmt", "yuv420p", "-crf", "10", str(tmp)]  # crf 10: imageio's quality 8
+    data = b"".join(np.ascontiguousarray(np.pad(f, ((0, H - h), (0, W - w), (0, 0)), mode="edge")).tobytes()
+                    for f in frames)
+    proc = subprocess.run(cmd, input=data, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, process_group=0)
+    if proc.returncode != 0:
+        tmp.unlink(missing_ok=True)
+        raise RuntimeError(f"ffmpeg could not write {path.name}: {proc.stderr.decode(errors='replace')[-500:]}")
     tmp.replace(path)
     return path
 

@@ -60,6 +60,7 @@ from jaxtyping import Array, Float
 
 from . import colour as km
 from .physics.drying import Drying, dry
+from .scene import DryingSpec
 from .state import State
 
 Extent = tuple[float, float, float, float]
@@ -294,30 +295,17 @@ def height_map(state: State, extent: Extent, shape: tuple[int, int], radius: flo
 # Drying (jaxpaint.physics.drying): the picture once the volatile liquid has evaporated
 # ---------------------------------------------------------------------------------------------
 
-def drying_for(scene_info: dict | None, materials: Sequence[str] | None = None, params=None, **overrides
-               ) -> tuple[Drying, tuple[float, ...]] | None:
-    """The drying settings a scene asks for (``scene.info["drying"]``: ``volatile`` material names
-    plus :class:`~jaxpaint.physics.drying.Drying` fields), as ``(Drying, volatile per material)``;
-    ``None`` if the scene does not dry. ``overrides`` replace fields (a bad name is an error).
-    With ``params`` (the scene's :class:`~jaxpaint.params.Materials`) the quasi-static check uses
-    the largest viscosity and the smallest surface tension of the volatile materials."""
-    if (scene_info or {}).get("drying") is None and not overrides:
+def drying_for(scene, params=None, **overrides) -> tuple[Drying, tuple[float, ...]] | None:
+    """The drying settings a scene asks for (its :class:`~jaxpaint.scene.DryingSpec`,
+    ``scene.drying``: the volatile materials and :class:`~jaxpaint.physics.drying.Drying` fields),
+    as ``(Drying, volatile fraction per material)``; ``None`` if the scene does not dry and no
+    ``overrides`` are given. ``overrides`` replace fields (a bad name is an error). With
+    ``params`` (the scene's :class:`~jaxpaint.params.Materials`) the quasi-static check uses the
+    largest viscosity and the smallest surface tension of the volatile materials. ``scene`` is
+    anything with ``drying`` and ``materials`` (names, in index order)."""
+    if scene.drying is None and not overrides:
         return None
-    spec = dict((scene_info or {}).get("drying") or {})
-    names = list(materials if materials is not None else (scene_info or {}).get("materials", []))
-    volatile_names = spec.pop("volatile", names)
-    unknown = [v for v in volatile_names if v not in names]
-    if unknown:
-        raise ValueError(f"drying: volatile material(s) {unknown} are not in the scene's materials {names}")
-    spec.update(overrides)
-    if params is not None and volatile_names:
-        spec.setdefault("viscosity", max(float(params.get(f"{n}.viscosity")) for n in volatile_names))
-        spec.setdefault("surface_tension", min(float(params.get(f"{n}.surface_tension")) for n in volatile_names))
-    fields = set(Drying.__dataclass_fields__)
-    bad = sorted(set(spec) - fields)
-    if bad:
-        raise ValueError(f"drying: unknown setting(s) {bad}; known: {sorted(fields)}")
-    return Drying(**spec), tuple(1.0 if n in volatile_names else 0.0 for n in names)
+    return (scene.drying or DryingSpec()).resolve(scene.materials, params, **overrides)
 
 
 def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: Drying, volatile=None,

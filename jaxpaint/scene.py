@@ -1,12 +1,14 @@
 """A :class:`Scene` bundles static configuration, parameters and initial state, and
-:func:`build_scene` makes one from particle positions (host side, outside ``jit``)."""
+:func:`build_scene` makes one from particle positions (host side, outside ``jit``). Its
+settings beyond the simulation are typed: :class:`DryingSpec` (how it dries after the SPH
+phase) and :class:`View` (how it is pictured)."""
 
 from __future__ import annotations
 
 import functools
 
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -15,21 +17,88 @@ import numpy as np
 from .config import SimConfig
 from .params import Materials
 from .physics.boundary import akinci_volume
+from .physics.drying import Drying
 from .sph.neighbors import NeighborSpec, allocate, build_cells, make_grid
 from .state import Boundary, Fluid, Health, State
 from .step import rebuild_neighbors
 
 
+DRYING_WHOLE_NUMBERS = ("steps", "solver_iterations", "granulation_steps", "paper_seed")  # Drying's int fields
+
+
+@dataclass(frozen=True)
+class DryingSpec:
+    """How a scene dries after its SPH phase (:mod:`jaxpaint.physics.drying`): the names of the
+    materials that evaporate (``volatile``; None = every material) and the
+    :class:`~jaxpaint.physics.drying.Drying` fields that differ from its defaults
+    (``settings``, ``(name, value)`` pairs; build with :meth:`of`)."""
+
+    volatile: tuple[str, ...] | None = None
+    settings: tuple[tuple[str, float], ...] = ()
+
+    def __post_init__(self):
+        bad = sorted({k for k, _ in self.settings} - set(Drying.__dataclass_fields__))
+        if bad:
+            raise ValueError(f"drying: unknown setting(s) {bad}; known: {sorted(Drying.__dataclass_fields__)}")
+
+    @classmethod
+    def of(cls, volatile: Sequence[str] | None = None, **settings) -> "DryingSpec":
+        """``DryingSpec.of(volatile=("binder", "solvent"), settling_velocity=2e-7)``."""
+        return cls(volatile=None if volatile is None else tuple(volatile), settings=tuple(settings.items()))
+
+    def resolve(self, materials: Sequence[str], params: Materials | None = None, **overrides
+                ) -> tuple[Drying, tuple[float, ...]]:
+        """``(Drying, volatile fraction per material)`` for a scene of ``materials`` (names, in
+        order): these settings with ``overrides`` replacing fields (a bad name is an error).
+        With ``params`` the quasi-static check uses the largest viscosity and the smallest
+        surface tension of the volatile materials unless a setting gives them."""
+        names = list(materials)
+        volatile = list(names if self.volatile is None else self.volatile)
+        unknown = [v for v in volatile if v not in names]
+        if unknown:
+            raise ValueError(f"drying: volatile material(s) {unknown} are not in the scene's materials {names}")
+        spec = dict(self.settings)
+        spec.update(overrides)
+        if params is not None and volatile:
+            spec.setdefault("viscosity", max(float(params.get(f"{n}.viscosity")) for n in volatile))
+            spec.setdefault("surface_tension", min(float(params.get(f"{n}.surface_tension")) for n in volatile))
+        fields = set(Drying.__dataclass_fields__)
+        bad = sorted(set(spec) - fields)
+        if bad:
+            raise ValueError(f"drying: unknown setting(s) {bad}; known: {sorted(fields)}")
+        return Drying(**spec), tuple(1.0 if n in volatile else 0.0 for n in names)
+
+
+@dataclass(frozen=True)
+class View:
+    """How a scene is pictured: ``extent`` (x0, x1[, y0, y1], m) the painted region an image of
+    it covers (None: the fluid's own extent), ``relief`` the impasto shading of its top view
+    (times exaggerated; 0 = flat colour; :func:`jaxpaint.render.render_state`)."""
+
+    extent: tuple[float, ...] | None = None
+    relief: float = 0.0
+
+
 @dataclass
 class Scene:
-    """What a run needs: ``cfg`` (static), ``params`` (differentiable), ``state`` (evolving)."""
+    """What a run needs: ``cfg`` (static), ``params`` (differentiable), ``state`` (evolving),
+    plus ``default_steps``, how it dries (``drying``, None if it does not), how it is pictured
+    (``view``) and ``lists_sized_for``: the rollout length (steps) its neighbour capacities were
+    sized for by :func:`jaxpaint.inverse.fit.sized_for` (0: not sized)."""
 
     name: str
     cfg: SimConfig
     params: Materials
     state: State
     default_steps: int = 100
-    info: dict[str, Any] = field(default_factory=dict)
+    drying: DryingSpec | None = None
+    view: View = field(default_factory=View)
+    lists_sized_for: int = 0
+
+    @property
+    def materials(self) -> tuple[str, ...]:
+        """The material names, in index order."""
+        return self.params.names
 
     @property
     def n_fluid(self) -> int:
@@ -56,13 +125,16 @@ def _as_float(a, dtype):
 
 def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, boundary_x=None,
                 boundary_volume: str | np.ndarray = "lattice", paper=None, v=None, boundary_velocity=None,
-                pigment=None, bounds=None, default_steps: int = 100, info=None, dtype=None) -> Scene:
+                pigment=None, bounds=None, default_steps: int = 100, drying: DryingSpec | None = None,
+                view: View | None = None, periodic_origin=None, dtype=None) -> Scene:
     """Assemble a scene: masses from the lattice volume, neighbour capacities, initial lists.
 
     ``boundary_volume`` is ``"lattice"`` (walls that continue the fluid lattice), ``"akinci"``
     (single layers and irregular boundaries) or an array of volumes. ``bounds`` ((lower,
     upper) in metres) is the region the neighbour grid covers; it defaults to the bounding box
-    of all particles plus two search radii.
+    of all particles plus two search radii. ``periodic_origin`` (m, per axis) is where the
+    periodic axes of ``cfg.periodic_length`` start (default: the region's lower corner).
+    ``drying`` and ``view`` are the scene's :class:`DryingSpec` and :class:`View`.
     """
     dtype = dtype or jnp.zeros(()).dtype
     x = np.asarray(x, np.float64)
@@ -104,7 +176,7 @@ def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, bo
         lower, upper = (np.asarray(b, np.float64) for b in bounds)
     plen = np.asarray(cfg.periodic_length, np.float64)
     if np.any(plen > 0):
-        lower = np.where(plen > 0, np.asarray(info.get("periodic_origin", lower) if info else lower), lower)
+        lower = np.where(plen > 0, np.asarray(lower if periodic_origin is None else periodic_origin), lower)
     grid = make_grid(lower, upper, cfg.search_radius, margin_cells=1, periodic_length=plen if np.any(plen > 0) else None)
     x32 = x.astype(np.float32)
     ff_spec = cfg.fluid_neighbors or allocate(x32, x32, cfg.search_radius, grid, exclude_self=True)
@@ -138,7 +210,8 @@ def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, bo
         strain=jnp.zeros((n, dim, dim), dtype) if cfg.features.elastic else None,
     )
     state = fresh_state(cfg, fluid, boundary, n_pig, dtype)
-    return Scene(name=name, cfg=cfg, params=params, state=state, default_steps=default_steps, info=dict(info or {}))
+    return Scene(name=name, cfg=cfg, params=params, state=state, default_steps=default_steps, drying=drying,
+                 view=view or View())
 
 
 @functools.partial(jax.jit, static_argnums=0)

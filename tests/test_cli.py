@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +17,23 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_simulate_writes_the_documented_files(tmp_path):
     out = tmp_path / "run"
-    rc = main(["simulate", "dam_break", "--dim", "2", "--spacing", "0.0057", "--steps", "30", "--frames", "3",
-               "--set", "water.viscosity=0.002", "--out", str(out), "--quiet"])
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        rc = main(["simulate", "dam_break", "--dim", "2", "--spacing", "0.0057", "--steps", "30", "--frames", "3",
+                   "--animation", "mp4", "--set", "water.viscosity=0.002", "--out", str(out), "--quiet"])
     assert rc == 0
+    # the MP4 is written without a fork() that JAX warns would deadlock
+    assert not [w for w in caught if "fork" in str(w.message)], [str(w.message) for w in caught]
+    assert (out / "rollout.mp4").read_bytes()[4:8] == b"ftyp"
     summary = json.loads((out / "summary.json").read_text())
-    for key in ("scene", "dim", "n_fluid", "n_boundary", "dt", "steps", "simulated_time", "wall_time",
-                "compile_time", "params", "conservation"):
+    for key in ("scene", "dim", "n_fluid", "n_boundary", "dt", "steps", "simulated_time", "simulation_wall_time",
+                "compile_time", "command_wall_time", "params", "conservation"):
         assert key in summary, key
+    # the whole command's time is the sum of its parts and holds the simulation's, which holds its compilation
+    parts = summary["command_wall_time_parts"]
+    assert summary["command_wall_time"] == pytest.approx(sum(parts.values()), rel=1e-9)
+    assert parts["simulation"] == summary["simulation_wall_time"] >= summary["compile_time"] > 0
+    assert summary["command_wall_time"] > summary["simulation_wall_time"]
     assert summary["steps"] == 30 and summary["dim"] == 2
     assert summary["params"]["water.viscosity"] == pytest.approx(0.002)
     assert summary["simulated_time"] == pytest.approx(30 * summary["dt"], rel=1e-5)

@@ -216,7 +216,12 @@ def test_physical_helpers():
 def test_drying_settings_from_a_scene_name_their_errors():
     from jaxpaint.render import drying_for
 
-    info = {"materials": ["binder", "solvent"], "drying": {"volatile": ["solvent"], "settling_velocity": 1e-7}}
+    from types import SimpleNamespace
+
+    from jaxpaint.scene import DryingSpec
+
+    info = SimpleNamespace(materials=("binder", "solvent"),
+                           drying=DryingSpec.of(volatile=["solvent"], settling_velocity=1e-7))
     d, volatile = drying_for(info)
     assert volatile == (0.0, 1.0) and float(d.settling_velocity) == 1e-7
     from jaxpaint.params import Materials
@@ -224,11 +229,11 @@ def test_drying_settings_from_a_scene_name_their_errors():
     params = Materials.create({"binder": {"viscosity": 2.0}, "solvent": {"viscosity": 1e-3, "surface_tension": 0.07}})
     d, _ = drying_for(info, params=params)  # the quasi-static check takes the volatile liquid's values
     assert float(d.viscosity) == pytest.approx(1e-3) and float(d.surface_tension) == pytest.approx(0.07)
-    assert drying_for({"materials": ["water"]}) is None  # a scene that does not dry
+    assert drying_for(SimpleNamespace(materials=("water",), drying=None)) is None  # a scene that does not dry
     with pytest.raises(ValueError, match="settling_velocty"):
         drying_for(info, settling_velocty=1.0)
     with pytest.raises(ValueError, match="ink"):
-        drying_for({"materials": ["water"], "drying": {"volatile": ["ink"]}})
+        drying_for(SimpleNamespace(materials=("water",), drying=DryingSpec.of(volatile=["ink"])))
 
 
 @pytest.fixture(scope="module")
@@ -243,7 +248,7 @@ def test_watercolor_wash_dries_darker_at_its_pinned_edges(wash_2d):
     from jaxpaint.render import drying_for, render_state
 
     scene, res = wash_2d
-    drying, volatile = drying_for(scene.info)
+    drying, volatile = drying_for(scene)
     img = render_state(res.state, rest_density=scene.params.rest_density, drying=drying, volatile=volatile)
     before = np.asarray(img["before_drying"]["density"])[0, :, 0]
     after = np.asarray(img["density"])[0, :, 0]

@@ -12,8 +12,9 @@ import pytest
 
 import jaxpaint as jp
 from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable, run_fit, sized_for
-from jaxpaint.inverse.synthetic import TRUTH as RECOVERY_TRUTH
-from jaxpaint.inverse.synthetic import recovery_problem, recovery_scene
+from jaxpaint.inverse.synthetic import recovery_problem
+from jaxpaint.scenes.fitting import TRUTH as RECOVERY_TRUTH
+from jaxpaint.scenes.fitting import recovery_scene
 from jaxpaint.inverse.losses import image_loss, multiscale_l2, sinkhorn
 
 
@@ -34,7 +35,7 @@ INIT = {k: START[k] * RECOVERY_TRUTH[k] for k in KEYS}
 
 @pytest.fixture(scope="module")
 def recovery(x64):
-    """The recovery scene (jaxpaint.inverse.synthetic) at 100 steps, lists sized once."""
+    """The recovery scene (jaxpaint.scenes.fitting) at 100 steps, lists sized once."""
     return sized_for(differentiable(recovery_scene()), 100)
 
 

@@ -12,7 +12,7 @@ from jaxpaint.config import Features, SimConfig
 from jaxpaint.io import conservation
 from jaxpaint.physics.boundary import plane
 from jaxpaint.scene import build_scene
-from jaxpaint.scenes import lattice_block
+from jaxpaint.scenes.geometry import lattice_block
 
 DP = 1e-3
 

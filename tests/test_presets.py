@@ -34,7 +34,7 @@ def test_every_preset_runs_its_default_size_without_nan(name, dim, tmp_path):
     from jaxpaint.figures import save_image
     from jaxpaint.render import drying_for, render_state
 
-    drying = drying_for(scene.info, params=scene.params)  # as `simulate` does: the watercolour presets dry
+    drying = drying_for(scene, params=scene.params)  # as `simulate` does: the watercolour presets dry
     img = render_state(res.state, rest_density=res.scene.params.rest_density,
                        drying=drying and drying[0], volatile=drying and drying[1])
     if drying:
@@ -100,7 +100,7 @@ def compare_3d():
 
 def test_viscoelastic_blob_rebounds_and_viscous_blob_does_not(compare_3d):
     scene, heights = compare_3d
-    diameter = 2 * scene.info["blob_radius"]
+    diameter = 2 * 5 * scene.cfg.spacing  # the blobs' radius is 5 d_p (viscoelastic_compare)
 
     def rebound(h):
         k = int(np.argmin(h[: len(h) * 2 // 3]))  # deepest point of the impact

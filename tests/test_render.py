@@ -15,7 +15,7 @@ import jaxpaint as jp
 from jaxpaint import colour as km
 from jaxpaint import figures, render, surface
 from jaxpaint.physics.boundary import plane
-from jaxpaint.scenes import lattice_block
+from jaxpaint.scenes.geometry import lattice_block
 
 DP = 1e-3  # particle spacing, m
 P = 2

@@ -89,7 +89,9 @@ from ..params import Materials
 from ..physics import absorption, diffusion, elasticity
 from ..physics.boundary import box_walls, plane
 from ..scene import build_scene
-from ..scenes import DAM_A, lattice_block, make_scene
+from ..scenes import make_scene
+from ..scenes.engine import DAM_A
+from ..scenes.geometry import lattice_block
 from ..sph.neighbors import allocate, make_grid, update
 from ..sph.operators import Box, make_pairs
 
@@ -474,7 +476,7 @@ def _poiseuille(solver: str, n: int, dt_factor: float, kernel: str, x64: bool):
         cfg = SimConfig(dim=2, spacing=dp, dt=dt_factor * dt_visc, gravity=(g, 0.0), kernel=kernel,
                         features=Features(viscosity=solver), periodic_length=(L, 0.0))
         scene = build_scene("channel", cfg, Materials.create({"w": {"viscosity": mu}}), x, np.zeros(len(x), np.int32),
-                            boundary_x=walls, info={"periodic_origin": (0.0, 0.0)})
+                            boundary_x=walls, periodic_origin=(0.0, 0.0))
         steps = int(math.ceil(VISCOUS_TIMES * H * H / (mu / rho) / cfg.dt))
         r = simulate(scene, steps, chunk=steps)
         st = r.state

@@ -129,10 +129,10 @@ class FitProblem:
             from ..physics.drying import Drying
             from ..render import drying_for
 
-            self.drying = drying_for(self.scene.info, params=self.scene.params) or (Drying(), None)
+            self.drying = drying_for(self.scene, params=self.scene.params) or (Drying(), None)
         if self.radius is None:
             self.radius = 2.0 * self.scene.cfg.spacing  # splat radius r_g = h (MODEL.md §8)
-        if self.size_lists and self.scene.info.get("sized_for_steps", -1) < self.steps:
+        if self.size_lists and self.scene.lists_sized_for < self.steps:
             self.scene = sized_for(self.scene, self.steps)  # (skipped for a scene already sized: replace())
 
     @property
@@ -243,7 +243,7 @@ def sized_for(scene: Scene, steps: int, slack: float = 1.5, params=None) -> Scen
         need_fb = int(math.ceil(int(fb.max_count) * slack))
         if (not bool(ff.overflow) and not bool(fb.overflow) and need_ff <= cfg.fluid_neighbors.capacity
                 and need_fb <= cfg.boundary_neighbors.capacity):
-            return replace(scene, info={**scene.info, "sized_for_steps": int(steps)})
+            return replace(scene, lists_sized_for=int(steps))
         grown = replace(cfg, fluid_neighbors=cfg.fluid_neighbors.grown(need_ff, int(ff.max_row) + 1, factor=1.0),
                         boundary_neighbors=cfg.boundary_neighbors.grown(need_fb, int(fb.max_row) + 1, factor=1.0))
         scene = reallocate(replace(scene, cfg=grown), scene.state)

@@ -32,10 +32,10 @@
 
 A loss of statistics only (``loss = { spectrum = 1.0, edge = 1.0 }``, for targets such as the
 tiling washes that share texture, not shape, with the simulation) needs a 3D scene: the simulated
-image covers the scene's square (``scene.info["extent"]``) at ``pixels`` columns, the whole
+image covers the scene's square (``scene.view.extent``) at ``pixels`` columns, the whole
 target (``crop = "none"``, with its ``pixel_size``) is resampled to the same pixel size and its
 statistics are averaged over tiles of the simulated image's size. ``preset`` may also name a
-fitting scene of :data:`jaxpaint.inverse.synthetic.FIT_SCENES` (``mottled_wash``,
+fitting scene of :mod:`jaxpaint.scenes.fitting` (``mottled_wash``,
 ``recovery_band``).
 
 Results: ``params.json`` (value and std per parameter, correlation, final loss, wall time),
@@ -178,12 +178,10 @@ def _drying(scene, ft: dict):
         raise ValueError('fit.toml [fit]: drying settings need layer = "dried"')
     if not isinstance(table, dict):
         raise ValueError(f"fit.toml [fit]: drying must be a table of Drying settings, got {table!r}")
-    from ..render import drying_for
+    from ..scene import DryingSpec
 
-    info = dict(scene.info)
-    info.setdefault("drying", {})
     try:
-        return drying_for(info, params=scene.params, **table)
+        return (scene.drying or DryingSpec()).resolve(scene.materials, params=scene.params, **table)
     except TypeError as e:  # a wrong type for a field
         raise ValueError(f"fit.toml [fit] drying: {e}") from None
 
@@ -191,13 +189,8 @@ def _drying(scene, ft: dict):
 def _make(sc: dict, dim: int, ft: dict, kw: dict):
     from ..scenes import make_scene
     from .fit import differentiable
-    from .synthetic import FIT_SCENES
 
-    name = sc["preset"]
-    if name in FIT_SCENES:
-        scene = FIT_SCENES[name](dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
-    else:
-        scene = make_scene(name, dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
+    scene = make_scene(sc["preset"], dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
     return differentiable(scene)
 
 
@@ -215,7 +208,7 @@ def _start_and_space(scene, ft: dict):
 
 def _statistics_problem(sc: dict, ft: dict, target, pixels: int, kw: dict, dim: int, weights: dict):
     """A fit on statistics (``loss`` terms ``spectrum``/``edge`` only): the simulated image covers
-    the scene's painted square (``scene.info["extent"]``, else the fluid's extent) at ``pixels``
+    the scene's painted square (``scene.view.extent``, else the fluid's extent) at ``pixels``
     columns; the whole target is resampled to the same pixel size and compared through its
     tile-averaged statistics (:mod:`jaxpaint.inverse.losses`), not pixel by pixel."""
     from ..render import image_extent
@@ -224,7 +217,7 @@ def _statistics_problem(sc: dict, ft: dict, target, pixels: int, kw: dict, dim: 
     if dim != 3:
         raise ValueError("fit.toml: a fit on statistics (spectrum/edge) needs a 3D scene (an image)")
     scene = _make(sc, dim, ft, kw)
-    ext = scene.info.get("extent") or image_extent(scene.state, margin=0.0)
+    ext = scene.view.extent or image_extent(scene.state, margin=0.0)
     x0, x1, y0, y1 = map(float, ext)
     w = int(pixels)
     px = (x1 - x0) / w

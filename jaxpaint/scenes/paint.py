@@ -1,0 +1,345 @@
+"""Paint presets: watercolour drops and strokes on absorbent paper, and the paper's scenes
+(Pollock pour, flower, CASA logo drops, viscoelastic comparison) with Table 1 values, and
+:func:`paint_scene`, which assembles any paint scene from blocks of particles and a paper.
+
+Geometry is laid on the fluid lattice (:mod:`jaxpaint.scenes.geometry`): paper is two layers
+of boundary particles whose top layer sits half a spacing below z = 0, fluid particles start
+at z = (k + 1/2) d_p. In 2D the scene is an x–z slice, in 3D the paper is the x–y plane. Which
+physics stages compile is derived from the materials (:func:`features_for`); a parameter named
+in ``fitted`` keeps its stage even if its value is zero (DESIGN.md decision 3).
+:mod:`jaxpaint.scenes.registry` lists the presets by name.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from ..config import Features, SimConfig, free_fall_speed_limit
+from ..params import PARAMS, Materials
+from ..scene import DryingSpec, Scene, View, build_scene
+from . import geometry as geo
+
+# MODEL.md §8 Table 1 (flags resolved as MODEL.md says) and proposed defaults
+TABLE1 = {
+    "pollock_binder": {"viscosity": 80.0, "elasticity": 1000.0, "diffusivity_weight": 0.001,
+                       "capillary_radius": 0.0, "surface_tension": 0.028},
+    "flower_binder": {"viscosity": 10.0, "elasticity": 0.0, "diffusivity_weight": 0.038,
+                      "capillary_radius": 0.0, "surface_tension": 0.028},
+    "flower_solvent": {"viscosity": 5.0, "elasticity": 0.0, "diffusivity_weight": 0.05,
+                       "capillary_radius": 2.5e-5, "surface_tension": 0.07275},
+    "casa_binder": {"viscosity": 40.0, "elasticity": 0.0, "diffusivity_weight": 0.002,
+                    "capillary_radius": 0.0, "surface_tension": 0.028},
+    "casa_solvent": {"viscosity": 5.0, "elasticity": 0.0, "diffusivity_weight": 0.01,
+                     "capillary_radius": 2.5e-4, "surface_tension": 0.07275},
+}
+PAINT_C0 = 0.3  # pigment mass fraction of paint (MODEL.md §8 proposed default)
+# watercolour dries after the SPH phase (jaxpaint.physics.drying): gum-arabic binder and water
+# both evaporate; Stokes settling of ~0.3 µm pigment grains, which granulate in the paper's
+# valleys (jaxpaint.render.drying_for)
+WATERCOLOUR_DRYING = DryingSpec.of(volatile=("binder", "solvent"), settling_velocity=2e-7, granulation=0.7)
+
+
+def water(**kw) -> dict[str, float]:
+    """Water as a solvent (μ_v = 10⁻³ Pa s, γ_s = 0.07275 N/m, a little diffusivity and capillary
+    radius), with ``kw`` replacing values."""
+    return {"viscosity": 1e-3, "diffusivity_weight": 1e-6, "capillary_radius": 1e-7,
+            "surface_tension": 0.07275, **kw}
+
+
+# the material tables of the presets (name -> parameter values), read by the builders and, for
+# the names known before a build, by jaxpaint.scenes.registry
+WATERCOLOUR_MATERIALS = {"binder": {"viscosity": 0.05, "diffusivity_weight": 2e-7, "capillary_radius": 0.0,
+                                    "surface_tension": 0.028},
+                         "solvent": water()}
+POLLOCK_MATERIALS = {"binder": TABLE1["pollock_binder"]}
+FLOWER_MATERIALS = {"binder": TABLE1["flower_binder"], "solvent": TABLE1["flower_solvent"]}
+CASA_MATERIALS = {"binder": TABLE1["casa_binder"], "solvent": TABLE1["casa_solvent"]}
+VISCOELASTIC_MATERIALS = {
+    "elastic_paint": {"viscosity": 5.0, "elasticity": 1000.0, "yield_point": 0.5, "plastic_decay": 1.0},
+    "viscous_paint": {"viscosity": 5.0, "elasticity": 0.0},
+    "plain_paint": {"viscosity": 0.05, "elasticity": 0.0},
+}
+
+
+def features_for(materials: Mapping[str, Mapping[str, float]], n_pigments: int, has_paper: bool,
+                 viscosity: str, fitted: Iterable[str] = ()) -> Features:
+    """The stages a scene needs: elastic if any elasticity > 0, absorption if any capillary
+    radius > 0 and there is paper, diffusion if there is pigment and any diffusivity > 0.
+    ``fitted`` (``"MATERIAL.PARAM"`` keys) forces the stage of each fitted parameter on."""
+    fitted = {k.split(".", 1)[-1] for k in fitted}
+
+    def any_positive(name):
+        return any(float(m.get(name, PARAMS[name].default)) > 0 for m in materials.values())
+
+    elastic = any_positive("elasticity") or bool(fitted & {"elasticity", "yield_point", "plastic_decay"})
+    absorption = has_paper and (any_positive("capillary_radius") or
+                                bool(fitted & {"capillary_radius", "surface_tension", "contact_angle"}))
+    diffusion = n_pigments > 0 and (any_positive("diffusivity_weight") or "diffusivity_weight" in fitted)
+    return Features(viscosity=viscosity, elastic=elastic, diffusion=diffusion, absorption=absorption,
+                    n_pigments=n_pigments)
+
+
+def diffusion_substeps(dt: float, support: float, materials: Mapping[str, Mapping[str, float]],
+                       curvature_coeff: float = 1.0, kappa_max: float = 3.0) -> int:
+    """Sub-steps of the explicit pigment diffusion (Eq. 7) per time step ``dt`` (s): the
+    smallest count n with dt / n ≤ 0.1 h² / (ω_D (1 + c_κ κ̂_max)) (docs/model.md §4), h =
+    ``support`` (m), ω_D the largest ``diffusivity_weight`` of ``materials`` (m²/s), c_κ =
+    ``curvature_coeff`` and κ̂_max = ``kappa_max`` the largest normalised curvature; 1 without
+    diffusion."""
+    w = max(float(m.get("diffusivity_weight", 0.0)) for m in materials.values())
+    if w <= 0:
+        return 1
+    bound = 0.1 * support * support / (w * (1 + curvature_coeff * kappa_max))
+    return max(1, int(math.ceil(dt / bound)))
+
+
+def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[str, Mapping[str, float]],
+                blocks: list, paper_x: np.ndarray | None, steps: int, viscosity: str = "implicit",
+                fitted: Iterable[str] = (), drying: DryingSpec | None = None, view: View | None = None,
+                absorbent: bool = True, rim: bool = True, walls: np.ndarray | None = None, **cfg_kw) -> Scene:
+    """Assemble a paint scene from ``blocks`` = [(positions, material name, pigment C, velocity)]
+    (m, -, mass fraction, m/s) of ``materials`` (name -> parameter values) on the sheet
+    ``paper_x`` (:func:`~jaxpaint.scenes.geometry.paper`; ``absorbent`` False makes it a plate
+    that drinks nothing) in a rim 8 spacings high (``rim``), with extra non-absorbing ``walls``
+    (e.g. a tank). The stages follow the materials (:func:`features_for`), the diffusion
+    sub-steps :func:`diffusion_substeps`; the speed limit is 10 × (initial + free-fall speed from
+    the top) unless ``cfg_kw`` gives one."""
+    names = list(materials)
+    x = np.concatenate([b[0] for b in blocks])
+    mat = np.concatenate([np.full(len(b[0]), names.index(b[1]), np.int32) for b in blocks])
+    pig = np.concatenate([np.full((len(b[0]), 1), b[2]) for b in blocks])
+    v = np.concatenate([np.broadcast_to(np.asarray(b[3], float), b[0].shape) for b in blocks])
+    has_paper = paper_x is not None and len(paper_x) > 0
+    has_walls = walls is not None and len(walls) > 0
+    feats = features_for(materials, 1, has_paper and absorbent, viscosity, fitted)
+    substeps = diffusion_substeps(dt, 2 * dp, materials) if feats.diffusion else 1
+    # loud failure on a blow-up: speed limit 10 x (initial + free-fall speed from the top)
+    if "speed_limit" not in cfg_kw:
+        floor = (float(np.min(np.asarray(paper_x)[:, -1])) if has_paper else
+                 float(np.min(np.asarray(walls)[:, -1])) if has_walls else float(x[:, -1].min()))
+        cfg_kw["speed_limit"] = free_fall_speed_limit(float(np.max(np.linalg.norm(v, axis=1), initial=0.0)),
+                                                      max(float(x[:, -1].max()) - floor, dp))
+    cfg = SimConfig(dim=dim, spacing=dp, dt=dt, features=feats, diffusion_substeps=substeps, **cfg_kw)
+    params = Materials.create(materials)
+    parts, drinks = [], []
+    if has_paper:
+        parts.append(np.asarray(paper_x))
+        drinks.append(np.full(len(paper_x), bool(absorbent)))
+        if rim:
+            parts.append(geo.rim(np.asarray(paper_x), dp, height_layers=8))
+    if has_walls:
+        parts.append(np.asarray(walls))
+    drinks += [np.zeros(len(b), bool) for b in parts[len(drinks):]]
+    boundary = np.concatenate(parts) if parts else None
+    paper = np.concatenate(drinks) if parts else None
+    return build_scene(name, cfg, params, x, mat, boundary_x=boundary, paper=paper, pigment=pig, v=v,
+                       default_steps=steps, drying=drying, view=view)
+
+
+def watercolor_drop(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                    fitted: Iterable[str] = (), **kw) -> Scene:
+    """A drop of watercolour paint (binder + pigment, C0 = 0.3) resting on a thin solvent film
+    (two particle layers) on absorbent paper; physical scale, d_p = 1 mm (0.5 mm full)."""
+    dp = spacing or (0.5e-3 if full else 1e-3)
+    dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
+    half = (20 if dim == 2 else 10) * dp
+    y = (-half, half) if dim == 3 else (None, None)
+    film = geo.layer(dim, -half, half, 0.0, 2 * dp, dp, *y)
+    r = 4 * dp
+    centre = (0.0, 2 * dp + r) if dim == 2 else (0.0, 0.0, 2 * dp + r)
+    drop = geo.ball(dim, centre, r, dp)
+    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, -half - 4 * dp, half + 4 * dp)
+    return paint_scene("watercolor_drop", dim, dp, dt, WATERCOLOUR_MATERIALS,
+                       [(film, "solvent", 0.0, 0.0), (drop, "binder", PAINT_C0, 0.0)], paper,
+                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
+                       drying=WATERCOLOUR_DRYING,
+                       view=View(extent=(-half - 4 * dp, half + 4 * dp) * (1 if dim == 2 else 2)), **kw)
+
+
+def watercolor_stroke(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                      fitted: Iterable[str] = (), width: float | None = None, length: float | None = None,
+                      load: float = 1.0, angle: float = 0.0, bend: float = 0.25, **kw) -> Scene:
+    """A brush stroke of paint (two layers thick) laid along a gently curved path on wet paper
+    (one solvent layer); MODEL.md §10b. In 2D the stroke is its centre-line section. In 3D the
+    stroke of ``length`` × ``width`` (m) bends sideways by ``bend`` × width and is turned by
+    ``angle`` (rad, counter-clockwise from x) about its centre; ``load`` < 1 leaves the tail dry."""
+    dp = spacing or (0.5e-3 if full else 1e-3)
+    dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
+    L = length or 30 * dp
+    w = width or 8 * dp
+    half = max(L, w) / 2 + 8 * dp
+    y = (-half, half) if dim == 3 and (angle or w > L / 2) else ((-half / 2, half / 2) if dim == 3 else (None, None))
+    film = geo.layer(dim, -half, half, 0.0, dp, dp, *y)
+    if dim == 2:
+        stroke = geo.layer(2, -L / 2, L / 2, dp, 3 * dp, dp)
+    else:
+        raw = geo.layer(3, -L / 2, L / 2, dp, 3 * dp, dp, -w / 2, w / 2)
+        along = raw[:, 0].copy()
+        # gentle bend: an arc of sagitta bend × w, symmetric about the stroke's middle (even in
+        # x, so the principal axis stays along x and ``angle`` is the principal-axis angle; an
+        # odd offset would shear the stroke and turn its axis), less its mean (centroid kept)
+        raw[:, 1] += bend * w * (np.cos(np.pi * along / L) - 2.0 / np.pi)
+        c, sn = math.cos(angle), math.sin(angle)
+        raw[:, :2] = raw[:, :2] @ np.array([[c, sn], [-sn, c]])
+        stroke = raw
+    keep = np.ones(len(stroke), bool)
+    if load < 1.0:  # dry brush: drop paint where the load has run out along the stroke
+        s = stroke[:, 0] if dim == 2 else along  # arc length along the stroke, before the turn
+        keep = (s - s.min()) / L <= load
+    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
+    return paint_scene("watercolor_stroke", dim, dp, dt, WATERCOLOUR_MATERIALS,
+                       [(film, "solvent", 0.0, 0.0), (stroke[keep], "binder", PAINT_C0, 0.0)], paper,
+                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
+                       drying=WATERCOLOUR_DRYING, **kw)
+
+
+def watercolor_wash(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                    fitted: Iterable[str] = (), **kw) -> Scene:
+    """A wash of watercolour paint (binder + pigment, C0 = 0.3, two layers thick) laid on *dry*
+    absorbent paper in an irregular patch, the union of three overlapping discs (in 2D a band),
+    so that its edge is a contact line the paper pins. After the SPH phase the film dries
+    (:mod:`jaxpaint.physics.drying`): pigment carried to the pinned edge darkens it.
+    d_p = 1 mm (0.5 mm full)."""
+    dp = spacing or (0.5e-3 if full else 1e-3)
+    dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
+    if dim == 2:
+        half = 24 * dp
+        wash = geo.layer(2, -14 * dp, 14 * dp, 0.0, 2 * dp, dp)
+    else:
+        half = 20 * dp
+        slab = geo.layer(3, -half, half, 0.0, 2 * dp, dp, -half, half)
+        lobes = [((-5 * dp, -3 * dp), 9 * dp), ((6 * dp, 2 * dp), 8 * dp), ((-1 * dp, 8 * dp), 6 * dp)]
+        inside = np.zeros(len(slab), bool)
+        for (cx, cy), rad in lobes:
+            inside |= np.hypot(slab[:, 0] - cx, slab[:, 1] - cy) <= rad
+        wash = slab[inside]
+    y = (-half - 4 * dp, half + 4 * dp) if dim == 3 else (None, None)
+    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, *y)
+    return paint_scene("watercolor_wash", dim, dp, dt, WATERCOLOUR_MATERIALS, [(wash, "binder", PAINT_C0, 0.0)], paper,
+                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
+                       drying=WATERCOLOUR_DRYING, **kw)
+
+
+def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                 fitted: Iterable[str] = (), **kw) -> Scene:
+    """Viscoelastic acrylic (Table 1: μ_v = 80, μ_e = 1000, ω_D = 0.001) poured as a falling
+    stream onto canvas (no absorption). In 3D a thin rope (d_p = 5 mm) falls from a hand
+    tracing a figure of eight and lands as a looping trail; ``--full`` in 3D has the paper's
+    counts instead, a thick column of 29,263 paint over 20,716 canvas particles (d_p = 5 mm).
+    In 2D a column (d_p = 1 cm) falls with a sideways drift."""
+    dp = spacing or (5e-3 if full else 1e-2)
+    dt = dt or 1e-3
+    if dim == 3 and full and spacing is None:
+        # paper's counts: a 29,263-particle stream and a 20,716-particle two-layer canvas
+        canvas_n = int(math.ceil(math.sqrt(20716 / 2)))
+        side = canvas_n * dp
+        paper = geo.paper(3, -side / 2, side / 2, dp, -side / 2, side / 2)
+        # the paper's count exactly: trim the surplus from the edge of the lower layer
+        order = np.lexsort((paper[:, 0], paper[:, 1], -paper[:, 2]))
+        paper = paper[np.sort(order[:20716])]
+        col_r = 4.5 * dp
+        ring = geo.ball(2, (0.0, 0.0), col_r, dp)
+        nz = int(math.ceil(29263 / len(ring)))
+        z = 0.05 + (np.arange(nz) + 0.5) * dp
+        stream = np.concatenate([np.column_stack([ring, np.full(len(ring), zz)]) for zz in z])[:29263]
+    elif dim == 2:
+        side = 40 * dp
+        paper = geo.paper(2, -side / 2, side / 2, dp)
+        stream = geo.layer(2, -2 * dp, 2 * dp, 0.1, 0.1 + 30 * dp, dp)
+    else:
+        # a thin rope of paint falling from a hand that traces a figure of eight: the layer at
+        # height z left the hand at the point of the path it will land on, so the stream lays
+        # a looping rope across the canvas (d_p = 5 mm, rope 2–4.4 d_p across, 0.1 m loops)
+        dp = spacing or 5e-3
+        side = 0.32
+        paper = geo.paper(3, -side / 2, side / 2, dp, -side / 2, side / 2)
+        n_layers = 90
+        theta = 2 * np.pi * np.arange(n_layers) / n_layers
+        path = 0.1 * np.column_stack([np.sin(theta), 0.8 * np.sin(theta) * np.cos(theta)])
+        z = 0.05 + (np.arange(n_layers) + 0.5) * dp
+        # the flow from the can swells and thins: rope radius 1–2.2 d_p along the path
+        radius = dp * (1.0 + 1.2 * (0.5 + 0.5 * np.sin(3 * theta + 0.7)))
+        discs = [geo.ball(2, c, r, dp) for c, r in zip(path, radius)]
+        stream = [np.column_stack([d, np.full(len(d), zz)]) for d, zz in zip(discs, z)]
+        # drips flung off the stick: small drops beside the path, falling after the rope
+        for k, (a, off) in enumerate(zip((0.6, 1.9, 2.8, 3.7, 4.6, 5.6), (0.03, -0.035, 0.025, -0.03, 0.04, -0.025))):
+            c = 0.1 * np.array([np.sin(a), 0.8 * np.sin(a) * np.cos(a)]) + off * np.array([np.cos(a), np.sin(a)])
+            stream.append(geo.ball(3, (c[0], c[1], z[-1] + (3 + 3 * k) * dp), 1.2 * dp, dp))
+        stream = np.concatenate(stream)
+    vel = np.zeros(dim)
+    if dim == 2 or full:
+        vel[0] = 0.3  # the painter's hand moves sideways: ropes and drips, not a pile
+    vel[-1] = -1.0
+    return paint_scene("pollock_pour", dim, dp, dt, POLLOCK_MATERIALS, [(stream, "binder", PAINT_C0, vel)], paper,
+                       steps=int(round(0.6 / dt)), viscosity="implicit", fitted=fitted,
+                       view=View(relief=3.0), **kw)
+
+
+def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+           fitted: Iterable[str] = (), **kw) -> Scene:
+    """The paper's flower (Fig. 7): petals of binder paint dropped into a solvent layer on
+    absorbent paper, Table 1 values (binder μ_v 10, ω_D 0.038; solvent μ_v 5, ω_D 0.05,
+    r_c 2.5e-5 m, γ_s 0.07275)."""
+    dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
+    dt = dt or 2e-3
+    half = 24 * dp
+    y = (-half, half) if dim == 3 else (None, None)
+    film = geo.layer(dim, -half, half, 0.0, 2 * dp, dp, *y)
+    petals = []
+    n_petals = 5 if dim == 3 else 3
+    for k in range(n_petals):
+        ang = 2 * math.pi * k / n_petals
+        rr = 0.0 if dim == 2 and k == 1 else 9 * dp
+        if dim == 2:
+            c = ((k - 1) * 12 * dp, 2 * dp + 3 * dp)
+        else:
+            c = (rr * math.cos(ang), rr * math.sin(ang), 2 * dp + 3 * dp)
+        petals.append(geo.ball(dim, c, 3 * dp, dp))
+    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
+    blocks = [(film, "solvent", 0.0, 0.0)] + [(p, "binder", PAINT_C0, 0.0) for p in petals]
+    return paint_scene("flower", dim, dp, dt, FLOWER_MATERIALS, blocks, paper, steps=int(round(1.0 / dt)),
+                       viscosity="implicit", fitted=fitted, **kw)
+
+
+def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+              fitted: Iterable[str] = (), **kw) -> Scene:
+    """The paper's CASA scene (Fig. 8): drops of viscous paint (binder μ_v 40, ω_D 0.002) falling
+    one after another into a solvent pool (μ_v 5, ω_D 0.01, r_c 2.5e-4 m) on paper."""
+    dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
+    dt = dt or 1e-3
+    half = 20 * dp
+    y = (-half, half) if dim == 3 else (None, None)
+    pool = geo.layer(dim, -half, half, 0.0, 4 * dp, dp, *y)
+    drops = []
+    for k in range(4):
+        xk = (k - 1.5) * 8 * dp
+        zk = 4 * dp + 4 * dp + k * 10 * dp  # later drops start higher: they land one after another
+        c = (xk, zk) if dim == 2 else (xk, 0.0, zk)
+        drops.append(geo.ball(dim, c, 2.5 * dp, dp))
+    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
+    blocks = [(pool, "solvent", 0.0, 0.0)] + [(d, "binder", PAINT_C0, 0.0) for d in drops]
+    return paint_scene("logo_drop", dim, dp, dt, CASA_MATERIALS, blocks, paper, steps=int(round(0.6 / dt)),
+                       viscosity="implicit", fitted=fitted, **kw)
+
+
+def viscoelastic_compare(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+                         fitted: Iterable[str] = (), drop_height: float | None = None, **kw) -> Scene:
+    """The paper's Fig. 5: three equal blobs dropped side by side onto canvas — viscoelastic
+    (μ_v 5, μ_e 1000), viscous (μ_v 5, μ_e 0) and plain (μ_v 0.05) paint. The blobs' radius is
+    r = 5 d_p; their bottoms start ``drop_height`` (default 2r, m) above the canvas."""
+    dp = spacing or (2.5e-3 if full else 5e-3)
+    dt = dt or 5e-4
+    r = 5 * dp
+    z0 = drop_height if drop_height is not None else 2 * r
+    blobs = []
+    for k, name in enumerate(VISCOELASTIC_MATERIALS):
+        xk = (k - 1) * 4 * r
+        c = (xk, z0 + r) if dim == 2 else (xk, 0.0, z0 + r)
+        blobs.append((geo.ball(dim, c, r, dp), name, PAINT_C0, 0.0))
+    side = 8 * r
+    paper = geo.paper(dim, -side, side, dp, -2 * r, 2 * r)
+    return paint_scene("viscoelastic_compare", dim, dp, dt, VISCOELASTIC_MATERIALS, blobs, paper,
+                       steps=int(round(0.5 / dt)), viscosity="implicit", fitted=fitted, view=View(relief=3.0), **kw)
