@@ -28,7 +28,7 @@ from .failure import Failure, describe
 from .params import Materials
 from .scene import Scene, reallocate
 from .state import State
-from .step import step
+from .step import rollout, step
 from .timestep import (DENSITY_TARGET, DT_GROWTH, DT_SAFETY, CFL_NUMBER, AdaptiveStep, Chunk, FixedStep,  # noqa: F401
                        diffusion_substeps_needed, dt_bounds, dt_summary, suggested_dt)
 
@@ -142,6 +142,44 @@ def until_fits(scene: Scene, attempt, *, fits=None, grow=None, max_reallocations
             scene = grow(scene, states)
     raise RuntimeError("neighbour lists keep overflowing after re-allocation; the scene is "
                        "probably collapsing (particles clustering)")
+
+
+@functools.lru_cache(maxsize=16)
+def _probe_fn(cfg: SimConfig, steps: int):
+    return jax.jit(lambda p, s0: rollout(cfg, p, s0, steps, throw=False)[0])
+
+
+def sized_for(scene: Scene, steps: int, slack: float = 1.5, params: Materials | None = None) -> Scene:
+    """``scene`` with neighbour capacities that a ``steps``-step :func:`~jaxpaint.step.rollout`
+    (at ``params``, default the scene's) needs, times ``slack`` for the other parameter values a
+    fit or a sweep visits (allocation outside ``jit``, as jax-md's ``partition.allocate``).
+
+    A rollout cannot re-run inside ``jit``: a list that overflows silently drops pairs (so
+    ``rollout`` raises unless ``throw=False``), and for a fit the image jumps with the parameters
+    (measured on the recovery scene: the paper list overflowed from step 5 and the 100-step loss
+    jumped 10× within Δr_c/r_c = 6e-7). Runs through :func:`until_fits`; the returned scene
+    records ``lists_sized_for = steps``.
+    """
+    params = scene.params if params is None else params
+
+    def attempt(sc: Scene):
+        return None, _probe_fn(sc.cfg, int(steps))(params, sc.state)
+
+    def fits(sc: Scene, final: State) -> bool:
+        ff, fb = final.fluid_nbrs, final.boundary_nbrs
+        return not overflowed(final) and math.ceil(int(ff.max_count) * slack) <= sc.cfg.fluid_neighbors.capacity \
+            and math.ceil(int(fb.max_count) * slack) <= sc.cfg.boundary_neighbors.capacity
+
+    def grow(sc: Scene, final: State) -> Scene:
+        ff, fb, cfg = final.fluid_nbrs, final.boundary_nbrs, sc.cfg
+        cfg = replace(cfg, fluid_neighbors=cfg.fluid_neighbors.grown(int(math.ceil(int(ff.max_count) * slack)),
+                                                                     int(ff.max_row) + 1, factor=1.0),
+                      boundary_neighbors=cfg.boundary_neighbors.grown(int(math.ceil(int(fb.max_count) * slack)),
+                                                                      int(fb.max_row) + 1, factor=1.0))
+        return reallocate(replace(sc, cfg=cfg), sc.state)
+
+    scene, _, _, _ = until_fits(scene, attempt, fits=fits, grow=grow)
+    return replace(scene, lists_sized_for=int(steps))
 
 
 def _finite(state: State) -> bool:

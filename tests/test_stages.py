@@ -148,3 +148,18 @@ def test_the_blow_up_message_and_the_bounds_read_the_same_numbers():
     assert suggested_dt(cfg, params, scene.state) == pytest.approx(0.5 * min(dt_bounds(
         cfg, params, math.sqrt(2 * 9.81 * DP)).values()))
     assert state.dt == pytest.approx(cfg.dt)
+
+
+def test_readme_stage_example_runs_when_pasted(tmp_path):
+    """The README's "Inside a step" block, pasted into a fresh interpreter: the drag slows the dam break."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text[text.index("## Inside a step"):]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert 0.0 < float(proc.stdout.strip()) < 1.0  # 20 steps of the dam break: moving, and slower than free fall
