@@ -185,10 +185,7 @@ class Absorption(Stage):
 
     phase = "transport"
     name = "absorption"
-
-    @classmethod
-    def needed(cls, cfg) -> bool:
-        return cfg.features.absorption
+    feature = "absorption"
 
     def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
         cfg, f, b, new = ctx.cfg, ctx.fluid, ctx.boundary, update.fluid

@@ -104,11 +104,13 @@ class Stage(eqx.Module):
 
     phase: ClassVar[str] = "force"
     name: ClassVar[str] = "stage"
+    feature: ClassVar[str | None] = None  # a Features flag that switches the stage on
 
     @classmethod
     def needed(cls, cfg: "SimConfig") -> bool:
-        """Whether a scene with configuration ``cfg`` compiles this stage (static)."""
-        return False
+        """Whether a scene with configuration ``cfg`` compiles this stage (static): by default,
+        whether the :class:`~jaxpaint.config.Features` flag named ``feature`` is on."""
+        return bool(getattr(cfg.features, cls.feature)) if cls.feature else False
 
     @abc.abstractmethod
     def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:

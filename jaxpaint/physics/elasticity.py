@@ -150,10 +150,7 @@ class Elasticity(Stage):
 
     phase = "force"
     name = "elasticity"
-
-    @classmethod
-    def needed(cls, cfg) -> bool:
-        return cfg.features.elastic
+    feature = "elastic"
 
     def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
         f = ctx.fluid
