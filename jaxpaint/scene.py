@@ -84,7 +84,7 @@ class Scene:
     """What a run needs: ``cfg`` (static), ``params`` (differentiable), ``state`` (evolving),
     plus ``default_steps``, how it dries (``drying``, None if it does not), how it is pictured
     (``view``) and ``lists_sized_for``: the rollout length (steps) its neighbour capacities were
-    sized for by :func:`jaxpaint.inverse.fit.sized_for` (0: not sized)."""
+    sized for by :func:`jaxpaint.driver.sized_for` (0: not sized)."""
 
     name: str
     cfg: SimConfig

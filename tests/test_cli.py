@@ -86,3 +86,58 @@ def test_readme_python_example_runs_when_pasted(tmp_path):
     assert arr.shape[0] > 32 and arr.std() > 1.0  # a picture with paint in it, not blank paper
     shape, sens = proc.stdout.strip().split(")", 1)
     assert float(sens) > 0  # a larger capillary radius absorbs more (Eqs. 9-10: K grows with r_c)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["no_such_scene"], "unknown scene"),
+    (["dam_break", "--set", "water.viscosty=1"], "unknown parameter 'viscosty'"),
+    (["dam_break", "--set", "ink.viscosity=1"], "unknown material 'ink'"),
+    (["dam_break", "--set", "water.viscosity=-1"], "out of range"),
+    (["dam_break", "--set", "water.viscosity=thick"], "not a number"),
+    (["dam_break", "--steps", "0"], "--steps must be >= 1"),
+    (["dam_break", "--steps", "-3"], "--steps must be >= 1"),
+    (["dam_break", "--time", "0"], "--time must be a positive"),
+    (["dam_break", "--chunk", "0"], "--chunk must be >= 1"),
+    (["dam_break", "--resolution", "0"], "--resolution must be"),
+    (["dam_break", "--frames", "1"], "--frames must be at least 2"),
+    (["dam_break", "--dry-set", "settling_velocity=1e-7"], "does not dry"),
+    (["dam_break", "--drying", "on", "--dry-set", "settling_speed=1e-7"], "unknown setting(s) ['settling_speed']"),
+    (["watercolor_drop", "--dry-set", "steps=1.5"], "--dry-set steps: '1.5' is not a whole number"),
+    (["watercolor_drop", "--dry-set", "evaporation_rate=-1"], "Drying.evaporation_rate must be > 0"),
+    (["watercolor_drop", "--drying", "off", "--dry-set", "granulation=0.5"], "no effect with --drying off"),
+    (["watercolor_drop", "--set", "binder.viscosity=-2"], "out of range"),
+])
+def test_simulate_checks_every_argument_before_building_the_scene(argv, message, capsys, tmp_path, monkeypatch):
+    from dataclasses import replace
+
+    from jaxpaint.scenes import registry
+
+    def boom(**kw):
+        raise AssertionError("the scene was built before its arguments were checked")
+
+    for name in ("dam_break", "watercolor_drop"):
+        monkeypatch.setitem(registry.PRESETS, name, replace(registry.PRESETS[name], build=boom))
+    rc = main(["simulate", *argv, "--out", str(tmp_path), "--quiet"])
+    assert rc == 2
+    assert message in capsys.readouterr().err
+
+
+def test_simulate_help_lists_every_scene(capsys):
+    from jaxpaint.scenes import preset_names
+
+    with pytest.raises(SystemExit) as done:
+        main(["simulate", "--help"])
+    assert done.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # argparse wraps the help
+    assert len(preset_names()) >= 12 and "..." not in text
+    for name in preset_names():
+        assert name in text, name
+    assert "NAME.toml" in text
+
+
+def test_the_mit_licence_of_pyproject_is_in_the_repository():
+    import tomllib
+
+    assert tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["license"] == {"text": "MIT"}
+    text = (ROOT / "LICENSE").read_text()
+    assert text.startswith("MIT License") and "Copyright (c) 2026 the jaxpaint developers" in text

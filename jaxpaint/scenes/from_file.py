@@ -413,11 +413,7 @@ def _support(top: _Table, dim: int) -> tuple[Surface | None, Tank | None]:
     t = top.table(given[0])
     if given[0] == "tank":
         t.only(("lower", "upper", "open_top"))
-        lower, upper = t.vector("lower", dim, what="corner, m"), t.vector("upper", dim, what="corner, m")
-        for d in range(dim):
-            if upper[d] <= lower[d]:
-                raise t.error("upper", f"must be above lower on every axis, got lower {lower}, upper {upper}")
-        return None, Tank(lower, upper, t.boolean("open_top", True))
+        return None, Tank(*_box(t, dim), t.boolean("open_top", True))
     keys = ("size", "centre", "rim") + (("absorbent",) if given[0] == "paper" else ())
     t.only(keys)
     size = t.vector("size", dim - 1, None, what="horizontal size, m")
@@ -447,10 +443,7 @@ def _shapes(top: _Table, kind: str, dim: int, materials: dict) -> list[Shape]:
 
 def _geometry(t: _Table, kind: str, dim: int) -> dict[str, Any]:
     if kind == "blocks":
-        lower, upper = t.vector("lower", dim, what="corner, m"), t.vector("upper", dim, what="corner, m")
-        for d in range(dim):
-            if upper[d] <= lower[d]:
-                raise t.error("upper", f"must be above lower on every axis, got lower {lower}, upper {upper}")
+        lower, upper = _box(t, dim)
         return {"lower": lower, "upper": upper}
     if kind == "balls":
         return {"centre": t.vector("centre", dim, what="m"), "radius": t.number("radius", what="m", lower=0.0)}
@@ -468,6 +461,14 @@ def _geometry(t: _Table, kind: str, dim: int) -> dict[str, Any]:
     width = t.number("width", None if dim == 2 else _MISSING, what="m", lower=0.0)
     return {"path": path, "width": width, "thickness": t.number("thickness", None, what="m", lower=0.0),
             "height": t.number("height", 0.0, lower=0.0, strict=False)}
+
+
+def _box(t: _Table, dim: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """``lower`` and ``upper`` corners (m) of a box, upper above lower on every axis."""
+    lower, upper = t.vector("lower", dim, what="corner, m"), t.vector("upper", dim, what="corner, m")
+    if any(u <= lo for lo, u in zip(lower, upper)):
+        raise t.error("upper", f"must be above lower on every axis, got lower {lower}, upper {upper}")
+    return lower, upper
 
 
 def _check_placement(top: _Table, scene: SceneFile, s: Shape) -> None:

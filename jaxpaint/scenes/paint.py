@@ -139,6 +139,17 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[st
                        default_steps=steps, drying=drying, view=view)
 
 
+def _binder_in_solvent(name: str, dim: int, dp: float, dt: float, materials, half: float, depth: float,
+                       binder: list[np.ndarray], steps: int, **kw) -> Scene:
+    """Shapes of binder paint (pigment C0) in a solvent layer ``depth`` (m) deep over the square
+    (band in 2D) of half-width ``half`` (m), on absorbent paper 4 spacings wider on every side."""
+    y = (-half, half) if dim == 3 else (None, None)
+    film = geo.layer(dim, -half, half, 0.0, depth, dp, *y)
+    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
+    blocks = [(film, "solvent", 0.0, 0.0)] + [(b, "binder", PAINT_C0, 0.0) for b in binder]
+    return paint_scene(name, dim, dp, dt, materials, blocks, paper, steps=steps, **kw)
+
+
 def watercolor_drop(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
                     fitted: Iterable[str] = (), **kw) -> Scene:
     """A drop of watercolour paint (binder + pigment, C0 = 0.3) resting on a thin solvent film
@@ -146,17 +157,12 @@ def watercolor_drop(dim: int = 2, spacing: float | None = None, dt: float | None
     dp = spacing or (0.5e-3 if full else 1e-3)
     dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)
     half = (20 if dim == 2 else 10) * dp
-    y = (-half, half) if dim == 3 else (None, None)
-    film = geo.layer(dim, -half, half, 0.0, 2 * dp, dp, *y)
     r = 4 * dp
     centre = (0.0, 2 * dp + r) if dim == 2 else (0.0, 0.0, 2 * dp + r)
-    drop = geo.ball(dim, centre, r, dp)
-    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, -half - 4 * dp, half + 4 * dp)
-    return paint_scene("watercolor_drop", dim, dp, dt, WATERCOLOUR_MATERIALS,
-                       [(film, "solvent", 0.0, 0.0), (drop, "binder", PAINT_C0, 0.0)], paper,
-                       steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
-                       drying=WATERCOLOUR_DRYING,
-                       view=View(extent=(-half - 4 * dp, half + 4 * dp) * (1 if dim == 2 else 2)), **kw)
+    return _binder_in_solvent("watercolor_drop", dim, dp, dt, WATERCOLOUR_MATERIALS, half, 2 * dp,
+                              [geo.ball(dim, centre, r, dp)], int(round(0.3 / dt)), viscosity="explicit",
+                              fitted=fitted, drying=WATERCOLOUR_DRYING,
+                              view=View(extent=(-half - 4 * dp, half + 4 * dp) * (1 if dim == 2 else 2)), **kw)
 
 
 def watercolor_stroke(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
@@ -286,8 +292,6 @@ def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, 
     dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
     dt = dt or 2e-3
     half = 24 * dp
-    y = (-half, half) if dim == 3 else (None, None)
-    film = geo.layer(dim, -half, half, 0.0, 2 * dp, dp, *y)
     petals = []
     n_petals = 5 if dim == 3 else 3
     for k in range(n_petals):
@@ -298,10 +302,8 @@ def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, 
         else:
             c = (rr * math.cos(ang), rr * math.sin(ang), 2 * dp + 3 * dp)
         petals.append(geo.ball(dim, c, 3 * dp, dp))
-    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
-    blocks = [(film, "solvent", 0.0, 0.0)] + [(p, "binder", PAINT_C0, 0.0) for p in petals]
-    return paint_scene("flower", dim, dp, dt, FLOWER_MATERIALS, blocks, paper, steps=int(round(1.0 / dt)),
-                       viscosity="implicit", fitted=fitted, **kw)
+    return _binder_in_solvent("flower", dim, dp, dt, FLOWER_MATERIALS, half, 2 * dp, petals, int(round(1.0 / dt)),
+                              viscosity="implicit", fitted=fitted, **kw)
 
 
 def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
@@ -311,18 +313,14 @@ def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = Non
     dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
     dt = dt or 1e-3
     half = 20 * dp
-    y = (-half, half) if dim == 3 else (None, None)
-    pool = geo.layer(dim, -half, half, 0.0, 4 * dp, dp, *y)
     drops = []
     for k in range(4):
         xk = (k - 1.5) * 8 * dp
         zk = 4 * dp + 4 * dp + k * 10 * dp  # later drops start higher: they land one after another
         c = (xk, zk) if dim == 2 else (xk, 0.0, zk)
         drops.append(geo.ball(dim, c, 2.5 * dp, dp))
-    paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
-    blocks = [(pool, "solvent", 0.0, 0.0)] + [(d, "binder", PAINT_C0, 0.0) for d in drops]
-    return paint_scene("logo_drop", dim, dp, dt, CASA_MATERIALS, blocks, paper, steps=int(round(0.6 / dt)),
-                       viscosity="implicit", fitted=fitted, **kw)
+    return _binder_in_solvent("logo_drop", dim, dp, dt, CASA_MATERIALS, half, 4 * dp, drops, int(round(0.6 / dt)),
+                              viscosity="implicit", fitted=fitted, **kw)
 
 
 def viscoelastic_compare(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
