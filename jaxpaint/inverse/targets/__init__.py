@@ -53,12 +53,13 @@ from .density import (as_density, km_density, optical_density, paper_white, phot
                       reflectance_ratio, to_density)
 from .geometry import (Extent, StrokeGeometry, centroid_and_axis, check_extent, image_extent,
                        pixel_centres, stroke_geometry)
-from .photo import INCH, LUMA, IMAGE_SUFFIXES, Photo, load_image, luminance, pixel_size_m, srgb_to_linear
+from .photo import INCH, LUMA, Photo, load_image, luminance, pixel_size_m, srgb_to_linear
 from .resample import resample
 from .segmentation import Box, auto_threshold, check_box, crop_box, label_components, largest_dark_region
 from .sheet import (LABEL_CORNER, SHEET_MARGINS, grid_cells, grid_lines, remove_cell_label,
                     resolve_scale, scale_from_bar, sheet_scale)
-from .target import TARGET_KEYS, Target, load_target, save_target, stroke_from_sheet, strokes_from_sheet
+from .target import (TARGET_KEYS, Target, load_target, save_target, stroke_from_sheet, strokes_from_sheet,
+                     summary_extent)
 
 __all__ = [
     "Photo", "Target", "Box", "Extent",
@@ -68,8 +69,8 @@ __all__ = [
     "grid_lines", "grid_cells", "stroke_from_sheet", "strokes_from_sheet", "SHEET_MARGINS",
     "pixel_size_m", "scale_from_bar", "sheet_scale",
     "centroid_and_axis", "stroke_geometry", "StrokeGeometry", "resample", "image_extent",
-    "load_target", "save_target", "TARGET_KEYS",
+    "load_target", "save_target", "TARGET_KEYS", "summary_extent",
     # helpers shared by the modules of this package
     "as_density", "check_box", "check_extent", "pixel_centres", "remove_cell_label", "resolve_scale",
-    "INCH", "LUMA", "IMAGE_SUFFIXES", "LABEL_CORNER",
+    "INCH", "LUMA", "LABEL_CORNER",
 ]

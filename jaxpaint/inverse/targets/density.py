@@ -105,8 +105,9 @@ def optical_density(rgb_linear: np.ndarray, white=None, band: str | int | None =
     (dimensionless; D = 1 lets 10 % of the paper's light through, twice). Proportional to the
     areal pigment density of a non-scattering layer (Beer–Lambert). ``eps`` bounds the ratio
     from below, so D ≤ −log10(eps) = 3 (8-bit sRGB cannot resolve much darker, ≈ 3e-4 linear,
-    and JPEG noise dominates there; the black paint of the stroke scans is at D ≈ 1.9). ``band`` as in :func:`reflectance_ratio`; ``"mean"`` and
-    ``"max"`` reduce the per-channel densities."""
+    and JPEG noise dominates there; the black paint of the stroke scans is at D ≈ 1.9).
+    ``band`` as in :func:`reflectance_ratio`; ``"mean"`` and ``"max"`` reduce the per-channel
+    densities."""
     inner = None if (band is not None and not isinstance(band, (int, np.integer))
                      and str(band).lower() in ("mean", "max")) else band
     d = -np.log10(reflectance_ratio(rgb_linear, white, inner, eps))

@@ -15,12 +15,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["Photo", "load_image", "srgb_to_linear", "luminance", "pixel_size_m", "INCH", "LUMA",
-           "IMAGE_SUFFIXES"]
+__all__ = ["Photo", "load_image", "srgb_to_linear", "luminance", "pixel_size_m", "INCH", "LUMA"]
 
 INCH = 0.0254  # m
 LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 / sRGB luminance weights (linear light)
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".gif", ".webp")
 
 
 @dataclass(frozen=True, eq=False)

@@ -136,7 +136,7 @@ def strokes_from_sheet(sheet, indices: Sequence[int] | None = None, rows: int = 
     for index in idx:
         cell_box = cells[int(index) - 1]
         cell = remove_cell_label(crop_box(dens, cell_box).astype(np.float64),
-                                  0.3 if measure == "od" else 0.5)
+                                 0.3 if measure == "od" else 0.5)
         try:
             b = largest_dark_region(cell, bridge=bridge, margin=margin)
         except ValueError as e:
@@ -259,7 +259,8 @@ def load_target(spec, base_dir: str | os.PathLike | None = None, **options) -> T
     ``kind`` ``"photo"`` | ``"density"`` (default: from the file suffix);
     ``pixel_size`` (m) or ``extent`` (m) — required for a bare density (except a ``.npy`` that
     ``jaxpaint simulate`` wrote, whose extent is read from the ``summary.json`` next to it,
-    :func:`summary_extent`), and for a photo they override the metadata; ``dpi`` (a photo's resolution when the file has none);
+    :func:`summary_extent`), and for a photo they override the metadata; ``dpi`` (a photo's
+    resolution when the file has none);
     ``scale`` ``"dpi"`` (default) | ``"bar"`` (:func:`scale_from_bar` over the whole image);
     ``measure`` ``"od"`` (default) | ``"km"``; ``band`` (see :func:`optical_density`);
     ``white`` (paper linear RGB or a scalar; default :func:`paper_white`);
