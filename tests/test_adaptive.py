@@ -15,6 +15,7 @@ import jaxpaint as jp
 from jaxpaint import driver
 from jaxpaint.config import free_fall_speed_limit
 from jaxpaint.driver import simulate
+from jaxpaint.scenes.engine import DAM_A
 from jaxpaint.timestep import DENSITY_TARGET, DT_SAFETY, cfl_over_chunk, dt_bounds, dt_summary
 
 T_END = 0.08
@@ -51,7 +52,7 @@ def test_adaptive_run_completes_and_stays_stable(adaptive_run, big_dt_scene):
     assert res.steps == sum(r["steps"] for r in res.dt_log) == int(st.step)
     # the surge has started and no particle left the tank
     x = np.asarray(st.fluid.x)
-    assert x[:, 0].max() > 1.2 * jp.scenes.DAM_A and x.min() > -0.01
+    assert x[:, 0].max() > 1.2 * DAM_A and x.min() > -0.01
     # frames at 0, T/2, T
     assert res.frames_t == pytest.approx([0.0, T_END / 2, T_END], rel=1e-5, abs=1e-9)
 
