@@ -163,3 +163,29 @@ def test_readme_stage_example_runs_when_pasted(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert 0.0 < float(proc.stdout.strip()) < 1.0  # 20 steps of the dam break: moving, and slower than free fall
+
+
+def test_public_api_resolves_and_no_private_name_crosses_a_module():
+    import ast
+    from pathlib import Path
+
+    for name in jp.__all__:
+        assert getattr(jp, name) is not None, name
+    root = Path(jp.__file__).parent
+    crossings = []
+    for path in root.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.level > 0 or (node.module or "").startswith("jaxpaint")):
+                crossings += [f"{path.relative_to(root)}: {a.name}" for a in node.names
+                              if a.name.startswith("_") and not a.name.startswith("__")]
+    assert crossings == []
+
+
+@pytest.mark.parametrize("module", ["jaxpaint.scenes.paint", "jaxpaint.scenes.engine", "jaxpaint.physics.drying",
+                                    "jaxpaint.inverse.targets", "jaxpaint.timestep"])
+def test_each_module_imports_on_its_own(module):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
