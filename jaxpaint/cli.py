@@ -271,7 +271,7 @@ def cmd_fit(args) -> int:
         return 2
     try:
         if args.shard:
-            from .batch import run_batch_fit_dirs
+            from .inverse.batch import run_batch_fit_dirs
 
             outs = run_batch_fit_dirs(dirs, progress=not args.quiet)
         else:

@@ -1,4 +1,4 @@
-"""Batches over parameter sets and targets, sharded over devices (jaxpaint.batch, issue 7).
+"""Batches over parameter sets and targets, sharded over devices (jaxpaint.batch, jaxpaint.inverse.batch; issue 7).
 
 The sharded cases run in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``
 (the flag must be set before JAX starts, so it cannot apply to this pytest process).
@@ -23,7 +23,8 @@ SHARDED_SCRIPT = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
     import jaxpaint as jp
-    from jaxpaint.batch import batch_fit, batch_images, local_mesh, params_grid
+    from jaxpaint.batch import batch_images, local_mesh, params_grid
+    from jaxpaint.inverse.batch import batch_fit
     from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable, run_fit
 
     out = {"devices": len(jax.devices())}
@@ -127,7 +128,7 @@ def test_batch_element_equals_a_single_run_and_grows_an_overflowing_capacity(sce
     from jaxpaint.scene import reallocate
 
     # the preset's boundary capacity overflows within 10 steps of this drop: the batch must grow it
-    raw, _ = jp.rollout(scene.cfg, scene.params, scene.state, 10)
+    raw, _ = jp.rollout(scene.cfg, scene.params, scene.state, 10, throw=False)
     assert bool(raw.boundary_nbrs.overflow)
     P, _ = params_grid(scene.params, {"binder.diffusivity_weight": [1e-7, 1e-5]})
     x = np.asarray(scene.state.fluid.x)
@@ -151,7 +152,7 @@ def test_bad_batches_are_clear_errors(scene):
         stack_params([])
     with pytest.raises(ValueError, match="not a stacked batch"):
         batch_images(scene, scene.params, 1, (0, 1, 0, 1), (2, 2))
-    from jaxpaint.batch import batch_fit
+    from jaxpaint.inverse.batch import batch_fit
     from jaxpaint.inverse.fit import FitProblem, ParamSpace
 
     problem = FitProblem(scene=scene, space=ParamSpace.create(FITTED, around={k: 1e-6 for k in FITTED}), steps=1,

@@ -32,6 +32,7 @@ import optax
 
 from ..params import PARAMS, split_key
 from ..render import density_image, density_layers, dried_layers
+from ..driver import sized_for
 from ..scene import Scene
 from ..step import rollout
 from .losses import image_loss, residuals
@@ -158,27 +159,61 @@ class FitProblem:
             p = p.set(k, v)
         return p
 
-    def _observe(self, u):
-        state, _ = rollout(self.scene.cfg, self.params_at(u), self.scene.state, self.steps, checkpoint="step")
-        overflow = state.fluid_nbrs.overflow | state.boundary_nbrs.overflow
-        return observe_state(state, self.extent, self.shape, self.radius, self.layer, self.drying), overflow
+    def observe_final(self, u):
+        """(simulated density image [H, W] (kg/m², summed over pigments), final state) of the
+        ``steps``-step rollout at coordinates ``u``."""
+        state, _ = rollout(self.scene.cfg, self.params_at(u), self.scene.state, self.steps, checkpoint="step",
+                           throw=False)
+        return observe_state(state, self.extent, self.shape, self.radius, self.layer, self.drying), state
 
     def observe(self, u):
         """Simulated density image [H, W] (summed over pigments) at coordinates ``u``."""
-        return self._observe(u)[0]
+        return self.observe_final(u)[0]
 
-    def loss(self, u):
-        """The image loss; NaN when a neighbour list overflowed in the rollout (pairs were
-        dropped: the image is wrong and jumps with u), which :func:`run_fit` rejects."""
-        sim, overflow = self._compared(u)
-        loss = image_loss(sim, np.asarray(self.target), self.pixel_size, self.loss_weights, self.levels)
-        return jnp.where(overflow, jnp.nan, loss)
+    def compare(self, u, target=None):
+        """(the simulated image as compared with ``target``, final state). ``target`` is a
+        density image (kg/m²), default the problem's own; a traced array batches over targets.
+        With ``normalise`` the image is scaled to the target's total pigment (a photo's optical
+        density is proportional to pigment, not equal): S·ΣT/ΣS, or S·mean(T)·HW/ΣS for a
+        target of another shape (statistics losses)."""
+        sim, state = self.observe_final(u)
+        if self.normalise:
+            t = self._target(target)
+            same = tuple(t.shape) == tuple(sim.shape)
+            if isinstance(t, np.ndarray):  # a fixed target: its total once, on the host
+                total = float(np.sum(t)) if same else float(np.mean(t)) * sim.size
+            else:
+                total = jnp.sum(t) if same else jnp.mean(t) * sim.size
+            sim = sim * (total / (jnp.sum(sim) + 1e-30))
+        return sim, state
 
-    def residuals(self, u):
+    def compared(self, u, target=None):
+        """The simulated image as compared with ``target`` (scaled when ``normalise``)."""
+        return self.compare(u, target)[0]
+
+    def loss_and_state(self, u, target=None):
+        """(the image loss at ``u`` against ``target`` (default the problem's), final state). The
+        loss is NaN when a neighbour list overflowed in the rollout (pairs were dropped: the
+        image is wrong and jumps with u), which :func:`run_fit` rejects and a batch fit re-runs
+        with grown lists."""
+        t = self._target(target)
+        sim, state = self.compare(u, t)
+        loss = image_loss(sim, t, self.pixel_size, self.loss_weights, self.levels)
+        return jnp.where(overflowed(state), jnp.nan, loss), state
+
+    def loss(self, u, target=None):
+        """The image loss at ``u`` against ``target`` (default the problem's); see :meth:`loss_and_state`."""
+        return self.loss_and_state(u, target)[0]
+
+    def residuals(self, u, target=None):
         """Residual vector r(u), |r|² = :meth:`loss` (sum-of-squares terms; :func:`.losses.residuals`)."""
-        sim, overflow = self._compared(u)
-        r = residuals(sim, np.asarray(self.target), self.pixel_size, self.loss_weights, self.levels)
-        return jnp.where(overflow, jnp.nan, r)
+        t = self._target(target)
+        sim, state = self.compare(u, t)
+        r = residuals(sim, t, self.pixel_size, self.loss_weights, self.levels)
+        return jnp.where(overflowed(state), jnp.nan, r)
+
+    def _target(self, target):
+        return np.asarray(self.target) if target is None else target
 
     def jitted(self, name: str):
         """The compiled ``"loss"``, ``"value_and_grad"``, ``"residuals"`` or ``"observe"`` of this
@@ -189,20 +224,13 @@ class FitProblem:
             raise ValueError(f"no compiled {name!r}; choose from {sorted(fns)}")
         return _cached(self, name, lambda: jax.jit(fns[name]()))
 
-    def compared(self, u):
-        """The simulated image as compared with the target (scaled when ``normalise``)."""
-        return self._compared(u)[0]
-
-    def _compared(self, u):
-        sim, overflow = self._observe(u)
-        if self.normalise:  # a photo's optical density is proportional to pigment, not equal
-            t = np.asarray(self.target)
-            total = float(np.sum(t)) if t.shape == sim.shape else float(np.mean(t)) * sim.size
-            sim = sim * (total / (jnp.sum(sim) + 1e-30))
-        return sim, overflow
-
 
 LAYERS = ("total", "deposited", "layers", "dried")
+
+
+def overflowed(state):
+    """True where the fluid or the boundary neighbour list of ``state`` overflowed its capacity."""
+    return state.fluid_nbrs.overflow | state.boundary_nbrs.overflow
 
 
 def observe_state(state, extent, shape, radius, layer: str = "total", drying: tuple | None = None):
@@ -222,35 +250,6 @@ def observe_state(state, extent, shape, radius, layer: str = "total", drying: tu
     return jnp.concatenate([jnp.sum(dep, axis=-1), jnp.sum(wet, axis=-1)], axis=0)
 
 
-def sized_for(scene: Scene, steps: int, slack: float = 1.5, params=None) -> Scene:
-    """``scene`` with neighbour capacities that a ``steps``-step rollout (at ``params``, default
-    the scene's) needs, times ``slack`` for the other parameter values a fit visits.
-
-    :func:`jaxpaint.step.rollout` carries list overflow as data (the driver grows the lists and
-    re-runs); a fit's rollout cannot re-run, and a list that overflows silently drops pairs, so
-    that the image jumps with the parameters (measured on the recovery scene: the paper list
-    overflowed from step 5 and the 100-step loss jumped 10× within Δr_c/r_c = 6e-7).
-    """
-    from ..scene import reallocate
-
-    params = scene.params if params is None else params
-    run = jax.jit(lambda p, s0, cfg=scene.cfg: rollout(cfg, p, s0, steps)[0])
-    for _ in range(8):
-        final = run(params, scene.state)
-        ff, fb = final.fluid_nbrs, final.boundary_nbrs
-        cfg = scene.cfg
-        need_ff = int(math.ceil(int(ff.max_count) * slack))
-        need_fb = int(math.ceil(int(fb.max_count) * slack))
-        if (not bool(ff.overflow) and not bool(fb.overflow) and need_ff <= cfg.fluid_neighbors.capacity
-                and need_fb <= cfg.boundary_neighbors.capacity):
-            return replace(scene, lists_sized_for=int(steps))
-        grown = replace(cfg, fluid_neighbors=cfg.fluid_neighbors.grown(need_ff, int(ff.max_row) + 1, factor=1.0),
-                        boundary_neighbors=cfg.boundary_neighbors.grown(need_fb, int(fb.max_row) + 1, factor=1.0))
-        scene = reallocate(replace(scene, cfg=grown), scene.state)
-        run = jax.jit(lambda p, s0, cfg=scene.cfg: rollout(cfg, p, s0, steps)[0])
-    raise RuntimeError("neighbour lists keep overflowing after re-allocation")
-
-
 def differentiable(scene: Scene, pci_iterations: int = 4) -> Scene:
     """The scene with fixed-count PCISPH (``lax.scan``-able for reverse mode)."""
     return replace(scene, cfg=replace(scene.cfg, pci_fixed=True, pci_iterations=pci_iterations))
@@ -267,8 +266,34 @@ class FitResult:
     u: np.ndarray
 
 
-def _optimizer(lr: float, clip: float):
+def adam(lr: float, clip: float) -> optax.GradientTransformation:
+    """Adam (optax defaults β₁ = 0.9, β₂ = 0.999, ε = 1e-8) on the gradient clipped to global
+    norm ``clip``, with learning rate ``lr`` (per unit of the log-space coordinates u) held as a
+    hyperparameter that :func:`adam_step` halves on a rejected step."""
     return optax.chain(optax.clip_by_global_norm(clip), optax.inject_hyperparams(optax.adam)(learning_rate=lr))
+
+
+def adam_step(opt: optax.GradientTransformation, u, g, ok, state):
+    """One step of ``opt`` (:func:`adam`) from coordinates ``u`` [p] with gradient ``g`` [p]:
+    ``(u_next, state_next)``. Where ``ok`` is false (a non-finite loss or gradient) the step is
+    rejected: ``u`` and the optimiser state are kept and the learning rate is halved, so a NaN
+    never propagates. ``ok`` may be traced: ``jax.vmap`` of this is the batch fit's step, each
+    element accepting or rejecting on its own."""
+    upd, new = opt.update(jnp.where(ok, g, 0.0), state, u)
+    new = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state)
+    lr = state[1].hyperparams["learning_rate"]
+    new[1].hyperparams["learning_rate"] = jnp.where(ok, new[1].hyperparams["learning_rate"], lr * 0.5)
+    return jnp.where(ok, optax.apply_updates(u, upd), u), new
+
+
+def iteration_record(iteration: int, keys: Sequence[str], values, loss, grad_norm, ok: bool, lr: float,
+                     wall_s: float) -> dict:
+    """One line of ``history.jsonl``: the parameter ``values`` (SI) at which the iteration's
+    ``loss`` and gradient norm (|∂loss/∂u|) were taken (None where the step was rejected), the
+    learning rate (Adam) or damping λ (LM) used, and its wall time in seconds."""
+    return {"iteration": int(iteration), "loss": float(loss) if ok else None,
+            "params": dict(zip(keys, map(float, values))), "grad_norm": float(grad_norm) if ok else None,
+            "lr": float(lr), "rejected": not ok, "wall_s": float(wall_s)}
 
 
 def _save_checkpoint(path: Path, it: int, u, opt_state, lr: float):
@@ -334,7 +359,7 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
     ckpt = out / "checkpoint.npz" if out else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
-    opt = _optimizer(lr, clip)
+    opt = adam(lr, clip)
     u0 = space.coords([init[k] for k in space.keys])
     history: list[dict] = []
     start_it = 0
@@ -365,16 +390,9 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
         loss_f = float(loss)
         ok = math.isfinite(loss_f) and bool(jnp.all(jnp.isfinite(g)))
         cur_lr = float(state[1].hyperparams["learning_rate"])
-        if ok:
-            updates, state = opt.update(g, state, u)
-            u_next = optax.apply_updates(u, updates)
-        else:  # never propagate a NaN: reject, keep u, halve the learning rate
-            state[1].hyperparams["learning_rate"] = jnp.asarray(cur_lr * 0.5, dtype=jnp.asarray(cur_lr).dtype)
-            u_next = u
-        vals = np.asarray(space.values(u))
-        rec = {"iteration": it, "loss": loss_f if ok else None, "params": dict(zip(space.keys, map(float, vals))),
-               "grad_norm": float(jnp.linalg.norm(g)) if ok else None, "lr": cur_lr, "rejected": not ok,
-               "wall_s": time.perf_counter() - t}
+        u_next, state = adam_step(opt, u, g, ok, state)
+        rec = iteration_record(it, space.keys, np.asarray(space.values(u)), loss_f,
+                               jnp.linalg.norm(g), ok, cur_lr, time.perf_counter() - t)
         u = u_next
         it += 1
         done_here += 1
@@ -448,10 +466,8 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
         else:
             lam *= 4.0
             u_next = u
-        vals = np.asarray(space.values(u))
-        rec = {"iteration": it, "loss": loss if ok else None, "params": dict(zip(space.keys, map(float, vals))),
-               "grad_norm": float(np.linalg.norm(2 * J.T @ r)) if ok else None, "lr": lam_used,
-               "rejected": not ok, "wall_s": time.perf_counter() - t}
+        rec = iteration_record(it, space.keys, np.asarray(space.values(u)), loss,
+                               np.linalg.norm(2 * J.T @ r) if ok else None, ok, lam_used, time.perf_counter() - t)
         u = u_next
         it += 1
         done_here += 1
@@ -500,8 +516,7 @@ def _multi_start(value_and_grad, opt, space, u0, starts, probe_iterations, sprea
             if not (math.isfinite(loss) and bool(jnp.all(jnp.isfinite(g)))):
                 loss = math.inf
                 break
-            upd, st = opt.update(g, st, u)
-            u = optax.apply_updates(u, upd)
+            u, st = adam_step(opt, u, g, True, st)
         if loss < best_loss:
             best, best_loss = u, loss
     return best if best is not None else jnp.asarray(u0)
@@ -545,4 +560,5 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
     return dict(zip(problem.space.keys, map(float, std))), corr
 
 
-__all__ = ["ParamSpace", "FitProblem", "FitResult", "run_fit", "gauss_newton_std", "differentiable", "PARAMS"]
+__all__ = ["ParamSpace", "FitProblem", "FitResult", "run_fit", "gauss_newton_std", "differentiable", "adam",
+           "adam_step", "iteration_record", "observe_state", "overflowed", "PARAMS"]

@@ -42,12 +42,12 @@ def recovery_problem(keys=tuple(TRUTH), steps: int = 100, pixels: int = 64, nois
     scene's own image at :data:`TRUTH` (rendered by the problem's observation, so with the same
     neighbour capacities), optionally blurred and noisy (:func:`blur_and_noise`). Bounds are
     [start/100, start·100] around ``start`` (default :data:`TRUTH`). ``scene``: a differentiable
-    recovery scene already :func:`~jaxpaint.inverse.fit.sized_for` ``steps`` (built when None).
+    recovery scene already :func:`~jaxpaint.driver.sized_for` ``steps`` (built when None).
     Returns (problem, truth)."""
     from ..render import image_extent
     from .fit import FitProblem, ParamSpace, differentiable
 
-    from .fit import sized_for
+    from ..driver import sized_for
 
     keys = tuple(keys)
     scene = sized_for(differentiable(recovery_scene()), steps) if scene is None else scene
