@@ -75,6 +75,74 @@ def test_bad_fit_directory_is_a_named_error(tmp_path, capsys, toml, image, fragm
     assert fragment in capsys.readouterr().err
 
 
+TYPO_IN_PARAMS = GOOD.replace('params = ["solvent.capillary_radius"]', 'params = ["solvent.capilary_radius"]')
+TYPO_IN_MATERIAL = GOOD.replace('params = ["solvent.capillary_radius"]', 'params = ["solvnt.capillary_radius"]')
+
+
+@pytest.mark.parametrize("toml, fragments", [
+    # a misspelt fitted parameter whose correct spelling has a [fit.init] entry: named in params
+    (TYPO_IN_PARAMS, ["[fit] params", "'solvent.capilary_radius'", "did you mean 'solvent.capillary_radius'"]),
+    (TYPO_IN_MATERIAL, ["[fit] params", "'solvnt.capillary_radius'", "no material 'solvnt'",
+                        "did you mean 'solvent.capillary_radius'"]),
+    (GOOD.replace('params = ["solvent.capillary_radius"]', 'params = ["solvent.capillary_radius", "solvent.capillary_radius"]'),
+     ["listed twice"]),
+    (GOOD.replace('params = ["solvent.capillary_radius"]', 'params = []'), ["at least one"]),
+    (GOOD + '[fit.bounds]\n"binder.capillary_radius" = [1e-8, 1e-4]\n', ["[fit.bounds] binder.capillary_radius",
+                                                                         "not among the fitted params"]),
+    (GOOD + '[fit.bounds]\n"solvent.capillary_radius" = [1e-8]\n', ["[fit.bounds] solvent.capillary_radius"]),
+    (GOOD.replace('"solvent.capillary_radius" = 1e-6', '"solvent.capillary_radius" = -1e-6'), ["[fit.init]", "-1e-06"]),
+    (GOOD.replace("iterations = 2", "iterations = 2\nlr = -0.1"), ["[fit] lr", "-0.1"]),
+    (GOOD.replace("iterations = 2", "iterations = 2\nclip = 'big'"), ["[fit] clip", "'big'"]),
+    (GOOD.replace("iterations = 2", "iterations = 2\nstarts = 0"), ["[fit] starts"]),
+    (GOOD.replace("iterations = 2", "iterations = 2.5"), ["[fit] iterations", "integer"]),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dry"'), ["layer", "'dry'"]),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dried"\ndrying = { setling = 1.0 }'),
+     ["[fit] drying", "'setling'", "did you mean 'settling_velocity'"]),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dried"\ndrying = { steps = 1.5 }'),
+     ["[fit] drying steps", "integer"]),
+    (GOOD.replace("iterations = 2", "iterations = 2\nloss = { spectrum = 1.0 }"), ["3D"]),
+    (GOOD.replace("steps = 5", "steps = 0"), ["[scene] steps"]),
+    (GOOD.replace("dim = 2", "dim = 4"), ["[scene] dim", "4"]),
+    (GOOD.replace("dim = 2", "dim = 2\nspacing = '1 mm'"), ["[scene] spacing", "'1 mm'"]),
+    (GOOD.replace("dim = 2", "dim = 2\nfrom_target = 1"), ["from_target"]),
+    (GOOD.replace("dim = 2", "dim = 2\noptions = 3"), ["[scene]", "options must be a table"]),
+    (GOOD.replace('preset = "watercolor_stroke"', 'preset = "watercolour_stroke"'),
+     ["'watercolour_stroke'", "did you mean 'watercolor_stroke'"]),
+    (GOOD.replace('kind = "photo"', 'kinds = "photo"'), ["[target]", "'kinds'", "did you mean 'kind'"]),
+    (GOOD.replace('image = "target.png"', 'image = "elsewhere.png"'), ["[target] image", "elsewhere.png"]),
+    (GOOD.replace('crop = "none"', 'crop = "none"\npixels = 0'), ["[target] pixels"]),
+])
+def test_fit_toml_errors_are_named_before_anything_is_built(tmp_path, capsys, monkeypatch, toml, fragments):
+    """Every fit.toml key and value is checked by read_fit_toml, before the target is read or a
+    scene built: the builders are replaced by ones that fail the test if called."""
+    import jaxpaint.inverse.fitdir as fitdir
+    import jaxpaint.scenes as scenes
+
+    built = []
+    monkeypatch.setattr(fitdir, "build_problem", lambda *a, **k: built.append("problem"))
+    monkeypatch.setattr(scenes, "make_scene", lambda *a, **k: built.append("scene"))
+    d = _fit_dir(tmp_path, toml)
+    rc = main(["fit", str(d), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    for fragment in fragments:
+        assert fragment in err
+    if not any("[fit.init]" in f for f in fragments):
+        assert "[fit.init]" not in err  # a misspelling in params is not blamed on [fit.init]
+    assert built == []
+
+
+def test_a_good_fit_toml_passes_validation_and_misspelt_option_is_named(tmp_path, capsys):
+    d = _fit_dir(tmp_path, GOOD)
+    assert read_fit_toml(d)["fit"]["params"] == ["solvent.capillary_radius"]
+    # [scene] options are the preset's keywords: the builder names an unknown one before building
+    (tmp_path / "b").mkdir()
+    bad = _fit_dir(tmp_path / "b", GOOD.replace("dim = 2", "dim = 2\noptions = { lenght = 0.01 }"))
+    assert main(["fit", str(bad), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "[scene] options" in err and "lenght" in err
+
+
 def test_missing_fit_toml_is_a_named_error(tmp_path, capsys):
     rc = main(["fit", str(tmp_path), "--quiet"])
     assert rc == 2

@@ -38,12 +38,18 @@ statistics are averaged over tiles of the simulated image's size. ``preset`` may
 fitting scene of :mod:`jaxpaint.scenes.fitting` (``mottled_wash``,
 ``recovery_band``).
 
+:func:`read_fit_toml` checks every key and value before anything is read or built: an unknown
+key or name is reported with the closest valid one, the fitted ``params`` against the parameter
+table (docs/model.md §8.1) and the scene's materials (known from the scene registry without
+building it) before ``[fit.init]`` and ``[fit.bounds]`` are checked against ``params``.
+
 Results: ``params.json`` (value and std per parameter, correlation, final loss, wall time),
 ``history.jsonl`` and ``checkpoint.npz`` (resumable), ``compare.png`` and ``loss.png``.
 """
 
 from __future__ import annotations
 
+import difflib
 import math
 import time
 import tomllib
@@ -58,15 +64,157 @@ STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
 
-def _check_keys(table: dict, allowed: set, where: str):
-    unknown = sorted(set(table) - allowed)
+def _check_keys(table: dict, allowed, where: str):
+    """An unknown key of ``table`` (``where``: its place in fit.toml) is named, with the closest known one."""
+    unknown = sorted(set(table) - set(allowed))
     if unknown:
-        raise ValueError(f"fit.toml [{where}]: unknown key(s) {', '.join(map(repr, unknown))}; "
-                         f"known: {', '.join(sorted(allowed))}")
+        hint = difflib.get_close_matches(unknown[0], sorted(allowed), n=1, cutoff=0.5)
+        raise ValueError(f"fit.toml {where}: unknown key(s) {', '.join(map(repr, unknown))}"
+                         + (f" (did you mean {hint[0]!r}?)" if hint else "") + f"; known: {', '.join(sorted(allowed))}")
+
+
+def _table(cfg: dict, key: str, where: str) -> dict:
+    value = cfg.get(key, {})
+    if not isinstance(value, dict):
+        raise ValueError(f"fit.toml {where}: {key} must be a table, got {value!r}")
+    return value
+
+
+def _number(value, what: str, *, integer: bool = False, minimum: float | None = 0.0, strict: bool = True):
+    """``value`` if it is a finite number (an integer when ``integer``) above ``minimum``
+    (at least it when not ``strict``); else a ValueError naming ``what``."""
+    kind = "an integer" if integer else "a number"
+    ok = isinstance(value, int) if integer else isinstance(value, (int, float))
+    ok = ok and not isinstance(value, bool) and math.isfinite(value)
+    if ok and minimum is not None:
+        ok = value > minimum if strict else value >= minimum
+    if not ok:
+        bound = "" if minimum is None else f" {'>' if strict else '>='} {minimum:g}"
+        raise ValueError(f"fit.toml {what} must be {kind}{bound}, got {value!r}")
+    return value
+
+
+def scene_materials(name) -> tuple[str, ...]:
+    """The material names of ``[scene] preset`` (a scene of :mod:`jaxpaint.scenes`' registry, or
+    a TOML scene file), without building it; an unknown name is named with the closest preset."""
+    from ..scenes import preset_materials, preset_names
+
+    if not isinstance(name, str):
+        raise ValueError(f"fit.toml [scene] preset must be a scene name, got {name!r}")
+    try:
+        return preset_materials(name)
+    except ValueError as e:
+        hint = difflib.get_close_matches(name, preset_names(), n=1)
+        raise ValueError(f"fit.toml [scene] preset: {e}" + (f" (did you mean {hint[0]!r}?)" if hint else "")) from None
+
+
+def _check_scene(sc: dict) -> tuple[str, ...]:
+    """[scene]: every key and value; returns the preset's material names."""
+    if "preset" not in sc:
+        raise ValueError("fit.toml [scene]: 'preset' is required")
+    materials = scene_materials(sc["preset"])
+    if sc.get("dim", 3) not in (2, 3) or isinstance(sc.get("dim"), bool):
+        raise ValueError(f"fit.toml [scene] dim must be 2 or 3, got {sc['dim']!r}")
+    _number(sc.get("steps", 60), "[scene] steps", integer=True)
+    for key in ("spacing", "dt"):
+        if key in sc:
+            _number(sc[key], f"[scene] {key}")
+    if not isinstance(sc.get("from_target", False), bool):
+        raise ValueError(f"fit.toml [scene] from_target must be true or false, got {sc['from_target']!r}")
+    _table(sc, "options", "[scene]")  # the builder's keywords: it names an unknown one before building
+    return materials
+
+
+def _check_target(tg: dict, fit_dir: Path):
+    """[target]: the keys of :func:`jaxpaint.inverse.targets.load_target` (which checks their
+    values) and ``pixels``; the image file must exist."""
+    from .targets import TARGET_KEYS
+
+    _check_keys(tg, set(TARGET_KEYS) | TARGET_EXTRA, "[target]")
+    if "image" not in tg:
+        raise ValueError("fit.toml [target]: 'image' is required (a photo, or a .npy/.npz density)")
+    if not isinstance(tg["image"], str):
+        raise ValueError(f"fit.toml [target] image must be a file name, got {tg['image']!r}")
+    image = Path(tg["image"]) if Path(tg["image"]).is_absolute() else Path(fit_dir) / tg["image"]
+    if not image.exists():
+        raise FileNotFoundError(f"fit.toml [target] image: no file {image}")
+    if "pixels" in tg:
+        _number(tg["pixels"], "[target] pixels", integer=True)
+
+
+def _check_params(names, materials: tuple[str, ...]) -> list[str]:
+    """[fit] params: distinct ``MATERIAL.PARAM`` names of the parameter table
+    (:data:`jaxpaint.params.PARAMS`) and the scene's ``materials``; a misspelt one is named with
+    the closest valid name."""
+    from ..params import PARAMS
+
+    if not isinstance(names, list) or not names:
+        raise ValueError("fit.toml [fit]: 'params' must list at least one MATERIAL.PARAM")
+    valid = [f"{m}.{p}" for m in materials for p in PARAMS]
+    for key in names:
+        if key in valid:
+            continue
+        hint = difflib.get_close_matches(str(key), valid, n=1, cutoff=0.5)
+        mat, _, par = str(key).partition(".")
+        why = (f"unknown parameter {par!r}" if mat in materials else
+               f"the scene has no material {mat!r} (it has {', '.join(materials)})")
+        raise ValueError(f"fit.toml [fit] params: {key!r} is not a parameter of this scene ({why})"
+                         + (f"; did you mean {hint[0]!r}?" if hint else f"; parameters: {', '.join(PARAMS)}"))
+    twice = sorted({k for k in names if names.count(k) > 1})
+    if twice:
+        raise ValueError(f"fit.toml [fit] params: {', '.join(twice)} listed twice")
+    return names
+
+
+def _check_fit(fit: dict, materials: tuple[str, ...]):
+    """[fit]: every key and value; ``params`` first, so that a misspelling there is named as such
+    and not as an unknown [fit.init] or [fit.bounds] entry."""
+    from ..physics.drying import Drying
+    from .fit import LAYERS
+    from .losses import LOSSES
+
+    params = _check_params(fit.get("params"), materials)
+    _number(fit.get("iterations", 30), "[fit] iterations", integer=True)
+    _number(fit.get("starts", 1), "[fit] starts", integer=True)
+    for key in ("lr", "clip"):
+        if key in fit:
+            _number(fit[key], f"[fit] {key}")
+    loss = fit.get("loss", {"l2": 1.0})
+    if not isinstance(loss, dict) or not loss:
+        raise ValueError(f"fit.toml [fit]: loss must be a table of weights, e.g. {{ l2 = 1.0 }}, got {loss!r}")
+    for name, wgt in loss.items():
+        if name not in LOSSES:
+            raise ValueError(f"fit.toml [fit] loss: unknown term {name!r}; known: {', '.join(LOSSES)}")
+        _number(wgt, f"[fit] loss: weight of {name!r}", strict=False)
+    if fit.get("method", "adam") not in ("adam", "lm"):
+        raise ValueError(f"fit.toml [fit]: method must be 'adam' or 'lm', got {fit.get('method')!r}")
+    if fit.get("layer", "total") not in LAYERS:
+        raise ValueError(f"fit.toml [fit]: layer must be one of {', '.join(LAYERS)}, got {fit.get('layer')!r}")
+    if "drying" in fit:
+        if fit.get("layer") != "dried":
+            raise ValueError('fit.toml [fit]: drying settings need layer = "dried"')
+        drying = _table(fit, "drying", "[fit]")
+        fields = Drying.__dataclass_fields__
+        _check_keys(drying, set(fields), "[fit] drying")
+        for k, v in drying.items():
+            _number(v, f"[fit] drying {k}", integer=isinstance(fields[k].default, int), strict=False)
+    for where in ("init", "bounds"):
+        for name in _table(fit, where, "[fit]"):
+            if name not in params:
+                raise ValueError(f"fit.toml [fit.{where}] {name}: not among the fitted params {params}")
+    for name, v in _table(fit, "init", "[fit]").items():
+        _number(v, f"[fit.init] {name}: start value")
+    for name, pair in _table(fit, "bounds", "[fit]").items():
+        lo, hi = pair if isinstance(pair, list) and len(pair) == 2 else (None, None)
+        if not (all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (lo, hi))
+                and 0 < lo < hi < math.inf):
+            raise ValueError(f"fit.toml [fit.bounds] {name}: need [lower, upper] with 0 < lower < upper, got {pair!r}")
 
 
 def read_fit_toml(fit_dir: Path) -> dict:
-    """Parse and validate ``fit_dir/fit.toml``; every unknown key or bad value is named."""
+    """Parse and validate ``fit_dir/fit.toml`` before anything is built: every unknown key or
+    bad value is named (a misspelt name with the closest valid one), the fitted parameters are
+    checked against the parameter table and the scene's materials."""
     path = Path(fit_dir) / "fit.toml"
     if not path.exists():
         raise FileNotFoundError(f"no fit.toml in {fit_dir}")
@@ -74,41 +222,23 @@ def read_fit_toml(fit_dir: Path) -> dict:
         cfg = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{path}: not valid TOML: {e}") from None
-    _check_keys(cfg, TOP_KEYS, "top level")
-    for t in TOP_KEYS:
-        if t not in cfg:
+    _check_keys(cfg, TOP_KEYS, "(top level)")
+    for t in sorted(TOP_KEYS):
+        if not isinstance(cfg.get(t), dict):
             raise ValueError(f"fit.toml: missing [{t}] table")
-    _check_keys(cfg["scene"], SCENE_KEYS, "scene")
-    _check_keys(cfg["fit"], FIT_KEYS, "fit")
-    if "preset" not in cfg["scene"]:
-        raise ValueError("fit.toml [scene]: 'preset' is required")
-    fit = cfg["fit"]
-    if not fit.get("params"):
-        raise ValueError("fit.toml [fit]: 'params' must list at least one MATERIAL.PARAM")
-    it = fit.get("iterations", 30)
-    if not isinstance(it, int) or it < 1:
-        raise ValueError(f"fit.toml [fit]: iterations must be a positive integer, got {it!r}")
-    from .losses import LOSSES
-
-    loss = fit.get("loss", {"l2": 1.0})
-    if not isinstance(loss, dict) or not loss:
-        raise ValueError(f"fit.toml [fit]: loss must be a table of weights, e.g. {{ l2 = 1.0 }}, got {loss!r}")
-    for name, wgt in loss.items():
-        if name not in LOSSES:
-            raise ValueError(f"fit.toml [fit] loss: unknown term {name!r}; known: {', '.join(LOSSES)}")
-        if not (isinstance(wgt, (int, float)) and wgt >= 0 and math.isfinite(wgt)):
-            raise ValueError(f"fit.toml [fit] loss: weight of {name!r} must be a number >= 0, got {wgt!r}")
-    if fit.get("method", "adam") not in ("adam", "lm"):
-        raise ValueError(f"fit.toml [fit]: method must be 'adam' or 'lm', got {fit.get('method')!r}")
-    for name, (lo, hi) in fit.get("bounds", {}).items():
-        if not (isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and 0 < lo < hi):
-            raise ValueError(f"fit.toml [fit.bounds] {name}: need 0 < lower < upper, got [{lo}, {hi}]")
-    for name, v in fit.get("init", {}).items():
-        if name not in fit["params"]:
-            raise ValueError(f"fit.toml [fit.init] {name}: not among the fitted params {fit['params']}")
-        if not (isinstance(v, (int, float)) and v > 0 and math.isfinite(v)):
-            raise ValueError(f"fit.toml [fit.init] {name}: start value must be positive, got {v!r}")
+    _check_keys(cfg["scene"], SCENE_KEYS, "[scene]")
+    _check_keys(cfg["fit"], FIT_KEYS, "[fit]")
+    materials = _check_scene(cfg["scene"])
+    _check_target(cfg["target"], Path(fit_dir))
+    _check_fit(cfg["fit"], materials)
+    if _statistics_only(cfg["fit"]) and cfg["scene"].get("dim", 3) != 3:
+        raise ValueError("fit.toml: a fit on statistics (spectrum/edge) needs a 3D scene (an image)")
     return cfg
+
+
+def _statistics_only(ft: dict) -> bool:
+    """Whether [fit] loss has only the statistics terms (spectrum, edge) with nonzero weight."""
+    return {k for k, v in ft.get("loss", {"l2": 1.0}).items() if v} <= STAT_LOSSES
 
 
 def build_problem(fit_dir: Path, cfg: dict):
@@ -122,7 +252,7 @@ def build_problem(fit_dir: Path, cfg: dict):
     kw = dict(sc.get("options", {}))
     dim = int(sc.get("dim", 3))
     weights = {k: float(v) for k, v in ft.get("loss", {"l2": 1.0}).items()}
-    if {k for k, v in weights.items() if v} <= STAT_LOSSES:
+    if _statistics_only(ft):
         return _statistics_problem(sc, ft, target, pixels, kw, dim, weights)
     if sc.get("from_target"):
         _stroke_options(kw, target, dim)
@@ -174,10 +304,6 @@ def _drying(scene, ft: dict):
     table = ft.get("drying")
     if table is None:
         return None
-    if ft.get("layer") != "dried":
-        raise ValueError('fit.toml [fit]: drying settings need layer = "dried"')
-    if not isinstance(table, dict):
-        raise ValueError(f"fit.toml [fit]: drying must be a table of Drying settings, got {table!r}")
     from ..scene import DryingSpec
 
     try:
@@ -190,7 +316,13 @@ def _make(sc: dict, dim: int, ft: dict, kw: dict):
     from ..scenes import make_scene
     from .fit import differentiable
 
-    scene = make_scene(sc["preset"], dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
+    name = sc["preset"]
+    try:
+        scene = make_scene(name, dim=dim, spacing=sc.get("spacing"), dt=sc.get("dt"), fitted=ft["params"], **kw)
+    except TypeError as e:  # an unknown [scene] options keyword, named by the builder before it builds
+        if "unexpected keyword" not in str(e):
+            raise
+        raise ValueError(f"fit.toml [scene] options: {name} {str(e).split(' ', 1)[-1]}") from None
     return differentiable(scene)
 
 
@@ -214,8 +346,6 @@ def _statistics_problem(sc: dict, ft: dict, target, pixels: int, kw: dict, dim: 
     from ..render import image_extent
     from .fit import FitProblem
 
-    if dim != 3:
-        raise ValueError("fit.toml: a fit on statistics (spectrum/edge) needs a 3D scene (an image)")
     scene = _make(sc, dim, ft, kw)
     ext = scene.view.extent or image_extent(scene.state, margin=0.0)
     x0, x1, y0, y1 = map(float, ext)
@@ -312,7 +442,7 @@ def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.nd
     """compare.png for a fit on statistics: a target tile, the fit, and the two statistics."""
     from ..figures import subplots
 
-    from .losses import _tiles, edge_bins, radial_spectrum, spectrum_bins, target_statistic, edge_profile
+    from .losses import edge_bins, edge_profile, radial_spectrum, spectrum_bins, target_statistic, tiles
 
     px = problem.pixel_size
     edges = spectrum_bins(sim.shape, px)
@@ -325,7 +455,7 @@ def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.nd
     et = np.asarray(target_statistic("edge", tgt, sim.shape, px))
     fig, axs = subplots(1, 4, figsize=(16, 3.8))
     ext = [v * 1e3 for v in problem.extent]
-    tile = _tiles(tgt, sim.shape)[0]
+    tile = tiles(tgt, sim.shape)[0]
     for ax, img, title in zip(axs[:2], [tile, sim], ["target (one tile)", "fit"]):
         im = ax.imshow(img / img.mean(), extent=ext, cmap="magma_r", origin="lower")
         fig.colorbar(im, ax=ax, shrink=0.8, label="density / mean")

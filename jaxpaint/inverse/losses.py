@@ -148,7 +148,7 @@ def radial_spectrum(img: Float[Array, "h w"], pixel_size: float, edges) -> Float
     return jnp.einsum("bhw,hw->b", jnp.asarray(onehot / counts[:, None, None], img.dtype), power)
 
 
-def _tiles(img: np.ndarray, shape: tuple[int, int]) -> list[np.ndarray]:
+def tiles(img: np.ndarray, shape: tuple[int, int]) -> list[np.ndarray]:
     """Tiles of ``shape`` cut from ``img`` at half-tile strides, wrapping periodically around
     its edges (statistics targets are taken as periodic: the scanned washes tile seamlessly),
     so that a target smaller than one tile still gives one."""
@@ -180,8 +180,8 @@ def target_statistic(kind: str, target, shape: tuple[int, int], pixel_size: floa
             edges = edge_bins(pixel_size)
             fn = jax.jit(lambda x: edge_profile(x, pixel_size, edges))
         with jax.ensure_compile_time_eval():
-            tiles = [t] if t.shape == tuple(shape) else _tiles(t, shape)
-            _STAT_CACHE[key] = np.mean([np.asarray(fn(jnp.asarray(x))) for x in tiles], axis=0)
+            parts = [t] if t.shape == tuple(shape) else tiles(t, shape)
+            _STAT_CACHE[key] = np.mean([np.asarray(fn(jnp.asarray(x))) for x in parts], axis=0)
     return _STAT_CACHE[key]
 
 
