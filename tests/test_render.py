@@ -360,8 +360,10 @@ def test_figures_write_valid_nontrivial_files(wet3d, wet2d, tmp_path):
     assert im.n_frames == 2 and s > 10
 
 
-def test_animation_as_mp4_reads_back_frame_by_frame(tmp_path):
+def test_animation_as_mp4_reads_back_frame_by_frame(tmp_path, monkeypatch):
     imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")  # in the test extra, so CI runs this
+    # the reader below starts ffmpeg through a preexec_fn unless told not to, and JAX warns of the fork
+    monkeypatch.setenv("IMAGEIO_FFMPEG_NO_PREVENT_SIGINT", "1")
     # three flat frames of odd size (exercises the even-size padding): dark, mid, light grey
     frames = [np.full((15, 21, 3), v, np.float64) for v in (0.1, 0.5, 0.9)]
     path = figures.animate_images(frames, tmp_path / "grey.mp4", fps=5.0)
