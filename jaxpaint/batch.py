@@ -29,10 +29,10 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 from jaxtyping import Array, Float
 
-from .driver import SimulationError, check_health
+from .driver import SimulationError, check_health, until_fits
 from .params import Materials
 from .render import density_image
-from .scene import Scene, reallocate
+from .scene import Scene
 from .step import rollout
 
 BATCH_AXIS = "batch"
@@ -145,20 +145,13 @@ def check_batch(scene: Scene, states) -> None:
             raise SimulationError(e.step, f"{e.quantity} (batch element {i})", e.count, e.dt, e.suggested_dt) from None
 
 
-def _overflowed(states) -> bool:
-    return bool(np.any(np.asarray(states.fluid_nbrs.overflow)) or np.any(np.asarray(states.boundary_nbrs.overflow)))
-
-
 def _run_batch(scene: Scene, one: Callable, params: Materials, mesh: Mesh | None, check: bool, retries: int = 3):
     """Run ``one(scene)(state, p) -> (out, final_state)`` over the batch; on a neighbour overflow in
-    any element, grow the shared capacity to the largest count seen (``reallocate``) and re-run."""
+    any element, grow the shared capacity to the largest count seen and re-run (the driver's one
+    grow-and-re-run rule, :func:`jaxpaint.driver.until_fits`)."""
     batch_size(params)
-    for _ in range(retries + 1):
-        out, states = sharded(one(scene), mesh)(scene.state, params)
-        if not _overflowed(states):
-            break
-        needed = jax.tree.map(lambda a: jnp.max(a, axis=0), states)  # only the counts are read
-        scene = reallocate(scene, scene.state, needed)
+    scene, out, states, _ = until_fits(scene, lambda sc: sharded(one(sc), mesh)(sc.state, params),
+                                       max_reallocations=retries)
     if check:
         check_batch(scene, states)
     return out, states

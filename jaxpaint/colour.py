@@ -79,7 +79,6 @@ def _even_functions(q):
     2e^{-β}/(1 + e^{-2β}) so it underflows to 0 instead of overflowing for large β.
     """
     small = jnp.abs(q) < _SERIES_Q
-    qs = jnp.where(small, 0.0, q)
     tanhc_series = 1.0 + q * (-1.0 / 3.0 + q * (2.0 / 15.0 + q * (-17.0 / 315.0)))
     sech_series = 1.0 + q * (-0.5 + q * (5.0 / 24.0 + q * (-61.0 / 720.0)))
     beta = jnp.sqrt(jnp.where(small, 1.0, jnp.maximum(q, _SERIES_Q)))

@@ -118,7 +118,9 @@ def drop_loss():
     jax.config.update("jax_enable_x64", True)
     scene = jp.make_scene("watercolor_drop", dim=2)
     params = scene.params.set("solvent.capillary_radius", 2.5e-6)
-    cfg = replace(scene.cfg, pci_fixed=True, pci_iterations=3)
+    scene = replace(scene, cfg=replace(scene.cfg, pci_fixed=True, pci_iterations=3))
+    scene = jp.sized_for(scene, 24, params=params)  # lists that hold the 24 steps (an overflow raises)
+    cfg = scene.cfg
 
     @jax.jit
     def run(p):
@@ -134,7 +136,9 @@ def test_watercolor_drop_gradients_are_alive_and_match_finite_differences(drop_l
     loss, params = drop_loss
     value = float(params.get(key))
     g = float(jax.grad(lambda v: loss(key, v))(value))
-    eps = 1e-2 * value  # central differences; see test_paint_stages for the step size
+    # central differences at 0.1 %: with lists that hold the run (no silent overflow) the loss is
+    # curved enough in μ that a 1 % step is 1 % off, while AD matches a 0.01 % step to 1e-8
+    eps = 1e-3 * value
     fd = float((loss(key, value + eps) - loss(key, value - eps)) / (2 * eps))
     assert np.isfinite(g) and g != 0.0
     assert g == pytest.approx(fd, rel=1e-3)

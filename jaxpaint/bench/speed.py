@@ -16,7 +16,6 @@ import jax
 import numpy as np
 
 from ..driver import compiled_chunk, run_chunk, simulate
-from ..scene import reallocate
 from ..scenes import make_scene
 from ..step import rebuild_neighbors
 

@@ -29,6 +29,7 @@ from jax.sharding import Mesh
 from jaxtyping import Array, Float
 
 from ..batch import local_mesh, sharded
+from ..driver import until_fits
 from ..io import write_json
 from ..scene import reallocate
 from .fit import FitProblem, FitResult, adam, adam_step, gauss_newton_std, iteration_record
@@ -114,12 +115,13 @@ def _loss_and_grad(mesh: Mesh | None):
         return compiled[id(prob)][1]
 
     def evaluate(prob, u, targets):
-        for _ in range(4):
-            (loss, counts), g = value_and_grad(prob)(None, (u, targets))
-            if not np.any(np.asarray(counts)[:, 4]):
-                return loss, g, prob
-            prob = grown(prob, counts)
-        raise RuntimeError("neighbour lists still overflow after growing the capacity 4 times")
+        def attempt(p):
+            (loss, counts), g = value_and_grad(p)(None, (u, targets))
+            return (loss, g), counts
+
+        prob, (loss, g), _, _ = until_fits(prob, attempt, fits=lambda p, counts: not np.any(np.asarray(counts)[:, 4]),
+                                           grow=grown, max_reallocations=3)
+        return loss, g, prob
 
     return evaluate
 

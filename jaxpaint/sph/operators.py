@@ -76,8 +76,8 @@ def gradient_sum(pairs: Pairs, source_weight: Float[Array, " m"]) -> Float[Array
     return jnp.einsum("nk,nkd->nd", gather(source_weight, pairs.j), pairs.grad_w)
 
 
-def difference_sum(coeff: Float[Array, "n k *c"], j: Int[Array, "n k"], field: Float[Array, "n *rest"]
-                   ) -> Float[Array, "n *rest"]:
+def difference_sum(coeff: Float[Array, "n k ..."], j: Int[Array, "n k"], field: Float[Array, "n ..."]
+                   ) -> Float[Array, "n ..."]:
     """Σ_j c_ij (f_j − f_i): the symmetric pair sum of the viscosity, diffusion and implicit
     operators. ``coeff`` is [n, k] (one coefficient for every component of ``field``) or has
     ``field``'s trailing shape (one per component)."""
