@@ -335,6 +335,18 @@ def test_simulate_output_is_a_target_with_the_summary_extent(tmp_path):
     assert pigment > 0 and t.total() == pytest.approx(pigment, rel=1e-5)  # kg (per metre in 2D)
     given = T.load_target(out / "density.npy", extent=[0.0, 0.04, 0.0, 1.0])  # a given scale wins
     assert given.extent == (0.0, 0.04, 0.0, 1.0) and "extent_from" not in given.meta
+    # a 2D fit against it compares the same profile: the one-row target keeps its mass on the fitting grid
+    from jaxpaint.inverse.fitdir import build_problem, read_fit_toml
+
+    (tmp_path / "fit.toml").write_text('[scene]\npreset = "watercolor_wash"\ndim = 2\nsteps = 1\n'
+                                       '[target]\nimage = "run/density.npy"\nkind = "density"\npixels = 24\n'
+                                       '[fit]\nparams = ["binder.viscosity"]\n')
+    problem, _, _ = build_problem(tmp_path, read_fit_toml(tmp_path))
+    x0, x1 = t.extent[:2]
+    fitted = np.asarray(problem.target)
+    assert fitted.shape == (1, 24)
+    # kg/m² × pixel width (m) summed over the row = kg per metre of depth, as the target holds
+    assert fitted.sum() * (x1 - x0) / 24 == pytest.approx(t.total(), rel=1e-3)
 
 
 def test_density_next_to_a_summary_without_extent_is_the_named_error(tmp_path):

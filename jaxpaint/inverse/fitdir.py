@@ -262,7 +262,9 @@ def build_problem(fit_dir: Path, cfg: dict):
     w = min(pixels, target.density.shape[1])
     h = max(1, int(round(w * (y1 - y0) / (x1 - x0))))
     if dim == 2:  # a 2D scene sees one row: the target's profile along x, averaged over y
-        row = target.resampled(target.extent, (h, w)).density.mean(axis=0, keepdims=True)
+        # (resampled along x only: h rows stretched from a one-row target would blend with the
+        # zero outside it at top and bottom and lose a quarter of its mass)
+        row = target.resampled(target.extent, (target.density.shape[0], w)).density.mean(axis=0, keepdims=True)
         image, extent = row, (x0, x1, -0.5, 0.5)
     else:
         image, extent = target.resampled(target.extent, (h, w)).density, target.extent
