@@ -3,7 +3,7 @@
 Each preset runs in 3D at its default size through the same calls ``jaxpaint simulate`` makes,
 and its Kubelka–Munk top view (and, for the falling scenes, a side view) is written to
 ``docs/img/gallery_<preset>.png``. The watercolour presets dry after the run as ``simulate``
-does (jaxpaint.physics.drying); their picture at the end of the SPH phase, still wet, is
+does (jaxpaint.film.drying); their picture at the end of the SPH phase, still wet, is
 ``gallery_<preset>_wet.png``.
 """
 

@@ -327,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: the preset's, e.g. 3 for pollock_pour; 0 = flat colour)")
     s.add_argument("--drying", choices=("auto", "on", "off"), default="auto",
                    help="dry the liquid left on the paper after the run (edge darkening; "
-                        "jaxpaint.physics.drying): auto = as the preset says (the watercolour presets do), "
+                        "jaxpaint.film.drying): auto = as the preset says (the watercolour presets do), "
                         "on = every material evaporates unless the preset names its volatile ones")
     s.add_argument("--dry-set", action="append", metavar="NAME=VALUE",
                    help="a drying setting, e.g. settling_velocity=1e-7 or edge_exponent=0 (repeatable)")

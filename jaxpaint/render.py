@@ -59,7 +59,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import colour as km
-from .physics.drying import Drying, dry
+from .film.drying import Drying, dry
 from .scene import DryingSpec
 from .state import State
 
@@ -292,12 +292,12 @@ def height_map(state: State, extent: Extent, shape: tuple[int, int], radius: flo
 
 
 # ---------------------------------------------------------------------------------------------
-# Drying (jaxpaint.physics.drying): the picture once the volatile liquid has evaporated
+# Drying (jaxpaint.film.drying): the picture once the volatile liquid has evaporated
 # ---------------------------------------------------------------------------------------------
 
 def drying_for(scene, params=None, **overrides) -> tuple[Drying, tuple[float, ...]] | None:
     """The drying settings a scene asks for (its :class:`~jaxpaint.scene.DryingSpec`,
-    ``scene.drying``: the volatile materials and :class:`~jaxpaint.physics.drying.Drying` fields),
+    ``scene.drying``: the volatile materials and :class:`~jaxpaint.film.drying.Drying` fields),
     as ``(Drying, volatile fraction per material)``; ``None`` if the scene does not dry and no
     ``overrides`` are given. ``overrides`` replace fields (a bad name is an error). With
     ``params`` (the scene's :class:`~jaxpaint.params.Materials`) the quasi-static check uses the
@@ -310,13 +310,13 @@ def drying_for(scene, params=None, **overrides) -> tuple[Drying, tuple[float, ..
 
 def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: Drying, volatile=None,
                  radius: float | None = None, rest_density=None, paper_deposit=None) -> dict:
-    """The paper once the volatile liquid has dried (:func:`jaxpaint.physics.drying.dry`).
+    """The paper once the volatile liquid has dried (:func:`jaxpaint.film.drying.dry`).
 
     ``volatile`` is the evaporating fraction per material (``[n_materials]``, default all 1):
     the liquid thickness and suspended pigment of that part dry on the pixel grid, the rest stays
     wet. Returns ``deposited`` (kg/m², SPH deposit plus the dried deposit), ``wet`` (pigment in
     the liquid that stays), ``height`` (m, that liquid's thickness) and ``result`` (the
-    :class:`~jaxpaint.physics.drying.DryingResult`). Pigment is conserved: Σ (deposited + wet)
+    :class:`~jaxpaint.film.drying.DryingResult`). Pigment is conserved: Σ (deposited + wet)
     equals :func:`density_image`'s sum to round-off. ``paper_deposit`` is the SPH deposit
     already splatted on this grid (the first of :func:`density_layers`), if the caller has it."""
     r = _radius(state, radius)
@@ -346,7 +346,7 @@ def _dry(film, suspended, extent, drying):
 
 
 def drying_summary(result) -> dict:
-    """summary.json's ``"drying"`` diagnostics of a :class:`~jaxpaint.physics.drying.DryingResult`."""
+    """summary.json's ``"drying"`` diagnostics of a :class:`~jaxpaint.film.drying.DryingResult`."""
     return {"regions": int(result.regions), "drying_time_s": float(result.drying_time),
             "max_courant": float(result.courant), "shape_residual": float(result.shape_residual),
             "flow_residual": float(result.flow_residual), "wet_pixels": int(np.asarray(result.wet).sum()),
@@ -413,7 +413,7 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
     library's :func:`~jaxpaint.colour.default_pigments` at a reference density suggested by
     the image. ``relief`` > 0 adds :func:`shade` (impasto view) of the liquid height map.
 
-    With ``drying`` (a :class:`~jaxpaint.physics.drying.Drying`; ``volatile`` per material as in
+    With ``drying`` (a :class:`~jaxpaint.film.drying.Drying`; ``volatile`` per material as in
     :func:`dried_layers`) the picture is the paper after the volatile liquid has evaporated:
     ``density``/``deposited``/``wet``/``height``/colour describe the dried paper, the state at
     the end of the SPH phase is kept under ``"before_drying"`` (``density``, ``linear``,

@@ -17,7 +17,7 @@ import numpy as np
 from .config import SimConfig
 from .params import Materials
 from .physics.boundary import akinci_volume
-from .physics.drying import Drying
+from .film.drying import Drying
 from .sph.neighbors import NeighborSpec, allocate, build_cells, make_grid
 from .state import Boundary, Fluid, Health, State
 from .step import rebuild_neighbors
@@ -28,9 +28,9 @@ DRYING_WHOLE_NUMBERS = ("steps", "solver_iterations", "granulation_steps", "pape
 
 @dataclass(frozen=True)
 class DryingSpec:
-    """How a scene dries after its SPH phase (:mod:`jaxpaint.physics.drying`): the names of the
+    """How a scene dries after its SPH phase (:mod:`jaxpaint.film.drying`): the names of the
     materials that evaporate (``volatile``; None = every material) and the
-    :class:`~jaxpaint.physics.drying.Drying` fields that differ from its defaults
+    :class:`~jaxpaint.film.drying.Drying` fields that differ from its defaults
     (``settings``, ``(name, value)`` pairs; build with :meth:`of`)."""
 
     volatile: tuple[str, ...] | None = None

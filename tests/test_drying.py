@@ -1,4 +1,4 @@
-"""Drying (jaxpaint.physics.drying): a pinned film that evaporates carries its pigment to the edge.
+"""Drying (jaxpaint.film.drying): a pinned film that evaporates carries its pigment to the edge.
 
 Specifications: the analytic tracer law of a drying disc; exact pigment budgets, region by region;
 darker edges, and settling that controls how much darker; a one-row (2D scene) film; gradients
@@ -14,8 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpaint.physics import drying as drying_stage
-from jaxpaint.physics.drying import Drying, capillary_length, edge_distance, region_labels, stokes_velocity
+from jaxpaint.film import drying as drying_stage
+from jaxpaint.film.drying import Drying, capillary_length, edge_distance, region_labels, stokes_velocity
 
 # one compilation per grid shape and static setting, shared by the tests (the float settings are traced)
 dry = jax.jit(drying_stage.dry, static_argnums=2)
@@ -288,7 +288,7 @@ def test_simulate_writes_the_dried_and_the_wet_picture(tmp_path, capsys):
 
 
 def test_granulation_moves_pigment_into_the_papers_valleys_and_conserves_it(x64):
-    from jaxpaint.physics.drying import granulate, paper_texture
+    from jaxpaint.film.drying import granulate, paper_texture
 
     n = 64
     tex = paper_texture((n, n), L / n, L / n, 4e-4, seed=3)

@@ -262,7 +262,7 @@ def test_a_parameter_the_image_does_not_see_gets_infinite_std(recovery):
 
 
 def test_dried_observation_is_differentiable_and_matches_finite_differences(recovery):
-    """layer = "dried" (the paper after evaporation, jaxpaint.physics.drying) compared with a
+    """layer = "dried" (the paper after evaporation, jaxpaint.film.drying) compared with a
     target rendered the same way: d loss/d u against central differences (float64)."""
     problem, truth = recovery_problem(KEYS, scene=recovery, start=INIT, layer="dried")
     assert problem.drying is not None

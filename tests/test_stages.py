@@ -181,7 +181,7 @@ def test_public_api_resolves_and_no_private_name_crosses_a_module():
     assert crossings == []
 
 
-@pytest.mark.parametrize("module", ["jaxpaint.scenes.paint", "jaxpaint.scenes.engine", "jaxpaint.physics.drying",
+@pytest.mark.parametrize("module", ["jaxpaint.scenes.paint", "jaxpaint.scenes.engine", "jaxpaint.film.drying",
                                     "jaxpaint.inverse.targets", "jaxpaint.timestep"])
 def test_each_module_imports_on_its_own(module):
     import subprocess

@@ -102,7 +102,7 @@ class FitProblem:
     levels: int = 3
     # "total" (deposited + wet, what a photo sees), "deposited" (paper only), "layers" (deposited
     # and wet stacked as two channels, [2H, W]: sees how much liquid the paper drank) or "dried"
-    # (the paper once the liquid has evaporated, jaxpaint.physics.drying: what a scan of a dry
+    # (the paper once the liquid has evaporated, jaxpaint.film.drying: what a scan of a dry
     # painting sees)
     layer: str = "total"
     # for layer "dried": (Drying, volatile per material); default the scene's drying settings
@@ -127,7 +127,7 @@ class FitProblem:
         if self.layer not in LAYERS:
             raise ValueError(f"layer must be one of {LAYERS}, got {self.layer!r}")
         if self.layer == "dried" and self.drying is None:
-            from ..physics.drying import Drying
+            from ..film.drying import Drying
             from ..render import drying_for
 
             self.drying = drying_for(self.scene, params=self.scene.params) or (Drying(), None)

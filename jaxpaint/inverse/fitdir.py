@@ -22,7 +22,7 @@
     lr = 0.1                # optional
     starts = 1              # optional: multi-start
     layer = "total"         # optional: "total" | "deposited" | "dried" (after evaporation)
-    # drying = { settling_velocity = 1e-7 }  # with layer = "dried": jaxpaint.physics.drying.Drying fields
+    # drying = { settling_velocity = 1e-7 }  # with layer = "dried": jaxpaint.film.drying.Drying fields
     loss = { l2 = 1.0 }     # optional: l2, sinkhorn, mass, spectrum, edge weights (see below)
     method = "adam"         # optional: "adam" | "lm" (Levenberg–Marquardt; sum-of-squares losses)
     [fit.init]              # optional start values (default: the preset's)
@@ -169,7 +169,7 @@ def _check_params(names, materials: tuple[str, ...]) -> list[str]:
 def _check_fit(fit: dict, materials: tuple[str, ...]):
     """[fit]: every key and value; ``params`` first, so that a misspelling there is named as such
     and not as an unknown [fit.init] or [fit.bounds] entry."""
-    from ..physics.drying import Drying
+    from ..film.drying import Drying
     from .fit import LAYERS
     from .losses import LOSSES
 

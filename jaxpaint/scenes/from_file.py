@@ -29,7 +29,7 @@ import numpy as np
 
 from ..params import PARAMS, Materials
 from ..physics.boundary import box_walls
-from ..physics.drying import Drying
+from ..film.drying import Drying
 from ..scene import DRYING_WHOLE_NUMBERS, DryingSpec, Scene
 from . import geometry as geo
 from .paint import paint_scene

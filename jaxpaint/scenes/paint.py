@@ -36,7 +36,7 @@ TABLE1 = {
                      "capillary_radius": 2.5e-4, "surface_tension": 0.07275},
 }
 PAINT_C0 = 0.3  # pigment mass fraction of paint (MODEL.md §8 proposed default)
-# watercolour dries after the SPH phase (jaxpaint.physics.drying): gum-arabic binder and water
+# watercolour dries after the SPH phase (jaxpaint.film.drying): gum-arabic binder and water
 # both evaporate; Stokes settling of ~0.3 µm pigment grains, which granulate in the paper's
 # valleys (jaxpaint.render.drying_for)
 WATERCOLOUR_DRYING = DryingSpec.of(volatile=("binder", "solvent"), settling_velocity=2e-7, granulation=0.7)
@@ -207,7 +207,7 @@ def watercolor_wash(dim: int = 2, spacing: float | None = None, dt: float | None
     """A wash of watercolour paint (binder + pigment, C0 = 0.3, two layers thick) laid on *dry*
     absorbent paper in an irregular patch, the union of three overlapping discs (in 2D a band),
     so that its edge is a contact line the paper pins. After the SPH phase the film dries
-    (:mod:`jaxpaint.physics.drying`): pigment carried to the pinned edge darkens it.
+    (:mod:`jaxpaint.film.drying`): pigment carried to the pinned edge darkens it.
     d_p = 1 mm (0.5 mm full)."""
     dp = spacing or (0.5e-3 if full else 1e-3)
     dt = dt or 0.25 * dp / math.sqrt(9.81 * 8 * dp)

@@ -1,7 +1,7 @@
 """Drying: evaporation of the liquid left on the paper, with a pinned contact line (edge darkening).
 
-MODEL.md has no evaporation: the SPH phase covers fractions of a second, a wash dries in
-minutes. This stage is our [PROPOSAL] for what happens after the SPH phase, on the image grid
+The published model has no evaporation: the SPH phase covers fractions of a second, a wash dries
+in minutes. This stage is our [PROPOSAL] (docs/model.md §13, Eqs. 19–29) for what happens after the SPH phase, on the image grid
 of :mod:`jaxpaint.render`, under a separation of time scales: capillary relaxation of a film
 thinner than a few millimetres takes milliseconds, evaporation takes minutes, so the liquid keeps
 its equilibrium shape while it loses volume (the quasi-static limit of Deegan et al. 2000,
@@ -40,8 +40,9 @@ the contact line is pinned at its edge, as absorbent paper pins it):
    texture τ(u) of correlation length ``paper_grain`` (a seeded random field, fixed per paper).
    Settling pigment rolls into the valleys: the dried deposit in the wet region drifts down
    the texture, in ``granulation_steps`` conservative upwind transfers whose largest share per
-   face is ``granulation / granulation_steps`` (0 = none, 1 = the steepest faces pass on their
-   whole content over the drying). Pigment is still conserved to round-off.
+   face is ``granulation / (4 granulation_steps)`` (a quarter per face, so that a pixel never
+   gives away more than it holds through its four faces; 0 = none, 1 = the steepest faces pass
+   on up to a quarter of their content over the drying). Pigment is still conserved to round-off.
 
 Exact: pigment is conserved to round-off (flux form), and nothing is created or lost.
 Checked against analytics (tests/test_drying.py): for a disc with uniform evaporation and no
@@ -304,8 +305,8 @@ def paper_texture(shape: tuple[int, int], dx: float, dy: float, grain: float, se
 def granulate(deposit: Float[Array, "h w p"], texture: Float[Array, "h w"], wet: Bool[Array, "h w"], granulation,
               steps: int = 8) -> Float[Array, "h w p"]:
     """Step 5: ``deposit`` (kg/m²) drifts down ``texture`` inside ``wet``: ``steps`` upwind transfers,
-    each face passing ``(granulation / steps) · Δτ / max Δτ`` of the higher cell's pigment to the
-    lower one (≤ 1/4 per face, so content stays non-negative). Conserves pigment exactly."""
+    each face passing ``(granulation / (4 steps)) · Δτ / max Δτ`` of the higher cell's pigment to
+    the lower one (≤ 1/4 per face, so content stays non-negative; docs/model.md Eq. 26). Conserves pigment exactly."""
     h, w = texture.shape
     g = jnp.clip(jnp.asarray(granulation, deposit.dtype), 0.0, 1.0) / steps * 0.25
     dtx = texture[:, :-1] - texture[:, 1:]  # > 0: left cell higher, pigment moves right
