@@ -181,7 +181,7 @@ def batch_rollout(scene: Scene, params: Materials, steps: int, *, mesh: Mesh | N
 def batch_images(scene: Scene, params: Materials, steps: int, extent: Sequence[float], shape: Sequence[int],
                  radius: float | None = None, *, mesh: Mesh | None = None,
                  check: bool = True) -> Float[Array, "b h w p"]:
-    """Top-view pigment density (kg/m², MODEL.md §9) after ``steps`` steps, per parameter set.
+    """Top-view pigment density (kg/m², docs/model.md §9) after ``steps`` steps, per parameter set.
 
     ``extent`` = (x0, x1, y0, y1) in metres, ``shape`` = (H, W) pixels, ``radius`` the splat
     radius in metres (default the smoothing length 2 d_p).

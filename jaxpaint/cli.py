@@ -1,4 +1,4 @@
-"""Command line: ``jaxpaint simulate | bench`` (the contract in DESIGN.md)."""
+"""Command line: ``jaxpaint simulate | bench`` (the contract in docs/design.md)."""
 
 from __future__ import annotations
 
@@ -333,7 +333,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a drying setting, e.g. settling_velocity=1e-7 or edge_exponent=0 (repeatable)")
     s.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk (progress and checks between)")
     s.add_argument("--adaptive-dt", action="store_true",
-                   help="pick dt per chunk from the CFL, viscous, elastic and diffusion bounds (MODEL.md §6) for "
+                   help="pick dt per chunk from the CFL, viscous, elastic and diffusion bounds (docs/model.md §6) for "
                         "the same simulated time (--time, or --steps x the scene's dt); summary.json records it")
     s.add_argument("--out", default="out", help="output directory (default ./out)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

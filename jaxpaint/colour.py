@@ -1,18 +1,18 @@
-"""Kubelka–Munk colour of pigment layers on paper (MODEL.md §9.1).
+"""Kubelka–Munk colour of pigment layers on paper (docs/model.md §9.1).
 
 Everything here is pure ``jax.numpy``: jittable, ``vmap``-able and differentiable with respect
 to pigment densities and pigment optics. Three colour bands are used and treated directly as
-*linear sRGB* reflectances (MODEL.md §9.1: "RGB bands are fine").
+*linear sRGB* reflectances (docs/model.md §9.1: "RGB bands are fine").
 
 Units
 -----
 - Areal pigment density σ^k: kg/m² (the output of :func:`jaxpaint.render.density_image`).
 - Pigment absorption k_k and scattering s_k: m²/kg per band, so the optical thicknesses
   τ_K = Σ_k σ^k k_k and τ_S = Σ_k σ^k s_k (+ τ_S of the binder) are dimensionless (Duncan 1940
-  mixing; MODEL.md §9.1 "Mixing").
+  mixing; docs/model.md §9.1 "Mixing").
 - Reflectances and transmittances are fractions in [0, 1].
 
-The pipeline, bottom up (MODEL.md §9.1 "Compositing"): paper of reflectance R_g, then the
+The pipeline, bottom up (docs/model.md §9.1 "Compositing"): paper of reflectance R_g, then the
 deposited layer σ_dep, then the wet layer σ_wet, each a Kubelka–Munk layer (:func:`layer`)
 stacked with Kubelka's (1954) formulas (:func:`composite`, :func:`over`).
 
@@ -33,7 +33,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 BANDS = ("R", "G", "B")  # linear-sRGB bands
 DEFAULT_REFERENCE_DENSITY = 1e-2  # kg/m²: areal density at which a library pigment shows its swatch colour
-DEFAULT_PAPER_REFLECTANCE = 0.88  # watercolour paper, MODEL.md §9.1 (R_g ≈ 0.85–0.9)
+DEFAULT_PAPER_REFLECTANCE = 0.88  # watercolour paper, docs/model.md §9.1 (R_g ≈ 0.85–0.9)
 
 _SERIES_Q = 1e-4  # below |q| = |β²| the even functions of β are evaluated by their Taylor series
 
@@ -90,7 +90,7 @@ def _even_functions(q):
 
 def layer(tau_k: Float[ArrayLike, "..."], tau_s: Float[ArrayLike, "..."]
           ) -> tuple[Float[Array, "..."], Float[Array, "..."]]:
-    """Reflectance R and transmittance T of one Kubelka–Munk layer (MODEL.md §9.1 "Layer").
+    """Reflectance R and transmittance T of one Kubelka–Munk layer (docs/model.md §9.1 "Layer").
 
     With a = 1 + τ_K/τ_S, b = √(a² − 1), c = a sinh(bτ_S) + b cosh(bτ_S):
     R = sinh(bτ_S)/c and T = b/c. Multiplying through by τ_S/cosh(β), with
@@ -187,7 +187,7 @@ def render_colour(density: Float[ArrayLike, "... p"], pigments: Pigments,
                   paper_reflectance: float | Float[ArrayLike, " 3"] = DEFAULT_PAPER_REFLECTANCE,
                   binder_scattering: float = 0.0) -> Float[Array, "... 3"]:
     """Linear-sRGB reflectance of one pigment layer (densities kg/m², e.g. ``[H, W, P]``) on
-    paper of reflectance ``paper_reflectance`` (scalar or per band). MODEL.md §9.1.
+    paper of reflectance ``paper_reflectance`` (scalar or per band). docs/model.md §9.1.
 
     Zero density gives exactly the paper colour. Use :func:`render_layers` to keep deposited
     and wet pigment as separate layers.
@@ -200,7 +200,7 @@ def render_colour(density: Float[ArrayLike, "... p"], pigments: Pigments,
 def render_layers(deposited: Float[ArrayLike, "... p"], wet: Float[ArrayLike, "... p"], pigments: Pigments,
                   paper_reflectance: float | Float[ArrayLike, " 3"] = DEFAULT_PAPER_REFLECTANCE,
                   wet_binder_scattering: float = 0.0) -> Float[Array, "... 3"]:
-    """Paper, then the deposited layer, then the wet layer on top (MODEL.md §9.1
+    """Paper, then the deposited layer, then the wet layer on top (docs/model.md §9.1
     "Compositing", bottom up), as linear sRGB."""
     r_dep, t_dep = layer_rt(deposited, pigments)
     r_wet, t_wet = layer_rt(wet, pigments, wet_binder_scattering)
@@ -222,7 +222,7 @@ def pigment_from_colour(rgb_over_white: Float[ArrayLike, " 3"], rgb_over_black: 
                         reference_density: float = DEFAULT_REFERENCE_DENSITY, name: str = "custom",
                         srgb: bool = True, eps: float = 1e-4) -> Pigments:
     """A pigment from the colour of a reference layer σ_ref (kg/m²) over white (R_g = 1) and
-    over black (R_g = 0), inverting Kubelka–Munk as Curtis et al. (1997) (MODEL.md §9.1):
+    over black (R_g = 0), inverting Kubelka–Munk as Curtis et al. (1997) (docs/model.md §9.1):
 
         a = ½(R_w + (R_b − R_w + 1)/R_b),  b = √(a² − 1),
         S = (1/b) arccoth[(b² − (a − R_w)(a − 1)) / (b(1 − R_w))],  K = S(a − 1),

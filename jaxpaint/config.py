@@ -1,4 +1,4 @@
-"""Static configuration: everything that changing recompiles (DESIGN.md, "three kinds of data").
+"""Static configuration: everything that changing recompiles (docs/design.md, "three kinds of data").
 
 A :class:`SimConfig` is a frozen, hashable dataclass passed as a static argument to the jitted
 step. It says which physics stages exist (:class:`Features`), how the pressure and viscosity
@@ -34,7 +34,7 @@ def free_fall_speed_limit(initial_speed: float, height: float, g: float = 9.81,
 
 @dataclass(frozen=True)
 class Features:
-    """Which physics stages a scene compiles (DESIGN.md decision 3)."""
+    """Which physics stages a scene compiles (docs/design.md decision 3)."""
 
     viscosity: str = "explicit"  # "explicit" | "implicit" | "none"
     elastic: bool = False
@@ -54,7 +54,7 @@ class SimConfig:
     """Static simulation settings. Lengths in metres, times in seconds.
 
     ``spacing`` is the initial particle spacing d_p and ``support`` the kernel support radius h
-    (MODEL.md §2; default 2 d_p). ``pci_fixed`` runs exactly ``pci_iterations`` PCISPH
+    (docs/model.md §2; default 2 d_p). ``pci_fixed`` runs exactly ``pci_iterations`` PCISPH
     iterations (needed for reverse-mode gradients); otherwise the loop stops once the density
     error is below ``pci_tol`` after at least ``pci_min_iterations`` and at most
     ``pci_iterations`` iterations.
@@ -144,12 +144,12 @@ class SimConfig:
 
     @property
     def particle_volume(self) -> float:
-        """V = 1/Σ_lattice W: the volume that puts a cubic lattice exactly at ρ0 (MODEL.md §1)."""
+        """V = 1/Σ_lattice W: the volume that puts a cubic lattice exactly at ρ0 (docs/model.md §1)."""
         return lattice_volume(self.kern, self.spacing)
 
     @property
     def pcisph_delta(self) -> float:
-        """PCISPH coefficient δ (MODEL.md §3.2) from a filled prototype neighbourhood, Pa·m³/kg."""
+        """PCISPH coefficient δ (docs/model.md §3.2) from a filled prototype neighbourhood, Pa·m³/kg."""
         s2, g2 = lattice_gradient_sums(self.kern, self.spacing)
         denom = s2 + g2
         beta = 2.0 * (self.dt * self.particle_volume) ** 2

@@ -1,4 +1,4 @@
-"""Writing states, frames and summaries (the `jaxpaint simulate` output contract, DESIGN.md)."""
+"""Writing states, frames and summaries (the `jaxpaint simulate` output contract, docs/design.md)."""
 
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ def state_arrays(state: State) -> dict[str, np.ndarray]:
 
 
 def conservation(state: State) -> dict[str, object]:
-    """Budgets of MODEL.md §10: fluid + absorbed mass, pigment in fluid + paper + internal, momentum."""
+    """Budgets of docs/model.md §10: fluid + absorbed mass, pigment in fluid + paper + internal, momentum."""
     f, b = state.fluid, state.boundary
     m = np.asarray(f.mass, np.float64)
     a = np.asarray(f.absorbed, np.float64)

@@ -1,4 +1,4 @@
-"""Per-material physical parameters: the differentiable leaves (DESIGN.md, MODEL.md §8).
+"""Per-material physical parameters: the differentiable leaves (docs/design.md, docs/model.md §8).
 
 A :class:`Materials` holds one array entry per material for every physical parameter, plus
 the material names (static). Values are validated when built from Python numbers
@@ -21,7 +21,7 @@ from jaxtyping import Array, Float
 
 @dataclass(frozen=True)
 class ParamInfo:
-    """A physical parameter's unit, default, valid range and meaning (MODEL.md §8)."""
+    """A physical parameter's unit, default, valid range and meaning (docs/model.md §8)."""
     unit: str
     default: float
     lower: float  # inclusive lower bound of valid values

@@ -1,4 +1,4 @@
-"""The top view of the paper: pigment-density and height images (MODEL.md §9).
+"""The top view of the paper: pigment-density and height images (docs/model.md §9).
 
 An image covers the physical rectangle ``extent = (x0, x1, y0, y1)`` (m) of the paper plane
 with ``shape = (H, W)`` pixels. Row 0 is the *top* of the picture (largest y, as in a photo or
@@ -6,7 +6,7 @@ a PNG seen from above with y pointing up the page) and column 0 the left (smalle
 (j, i) has its centre at ``x = x0 + (i + ½)Δx``, ``y = y1 − (j + ½)Δy`` with
 ``Δx = (x1 − x0)/W``, ``Δy = (y1 − y0)/H``.
 
-Splatting (MODEL.md §9, "Deposited pigment on the paper")
+Splatting (docs/model.md §9, "Deposited pigment on the paper")
 ---------------------------------------------------------
 Each particle's amount is spread with the 2D poly6 profile ``(r_g² − s²)³`` over the in-plane
 distance s, normalised *discretely*: its weights over the pixel centres of an unbounded pixel
@@ -23,11 +23,11 @@ What is drawn
 -------------
 - deposited pigment: ``boundary.pigment [M, P]`` (kg) at the boundary particles' positions;
 - wet pigment: ``mass·(1 − absorbed)·pigment [N, P]`` (kg) of every fluid particle, projected
-  along z onto the paper plane (the column density σ_wet of MODEL.md §9.1);
+  along z onto the paper plane (the column density σ_wet of docs/model.md §9.1);
 - pigment that entered the paper with the liquid (``state.pigment_internal``) is not visible
   and is not drawn.
 
-Every fluid particle is projected, whatever its height: the column integral of MODEL.md §9.1
+Every fluid particle is projected, whatever its height: the column integral of docs/model.md §9.1
 over φ < 0 is, for particle amounts, the sum over the non-absorbed particles, and their
 (1 − a) weight already removes absorbed liquid. Particles that left the paper (ran off its edge
 or through it) are still drawn at their (x, y), so the budget stays exact; choose the extent
@@ -240,7 +240,7 @@ def fluid_pigment_mass(state: State) -> Float[Array, "n p"]:
 def density_layers(state: State, extent: Extent, shape: tuple[int, int], radius: float | None = None
                    ) -> tuple[Float[Array, "h w p"], Float[Array, "h w p"]]:
     """``(deposited, wet)`` areal pigment densities ``[H, W, P]`` (kg/m²): pigment on the paper
-    (MODEL.md §9 σ_dep) and the column density of pigment in the liquid above it (§9.1
+    (docs/model.md §9 σ_dep) and the column density of pigment in the liquid above it (§9.1
     σ_wet), each splatted with the 2D poly6 profile of radius ``radius`` (m; default
     :func:`default_radius`). In 2D scenes ``[1, W, P]`` (module docstring)."""
     r = _radius(state, radius)
@@ -253,7 +253,7 @@ def density_image(state: State, extent: Extent, shape: tuple[int, int], radius: 
                   ) -> Float[Array, "h w p"]:
     """Areal pigment density ``[H, W, P]`` (kg/m²) seen from above: deposited plus wet pigment
     (the sum of :func:`density_layers`). ``Σ density × pixel_area`` equals the fluid plus
-    deposited pigment to round-off when ``extent`` covers every splat (MODEL.md §10.1).
+    deposited pigment to round-off when ``extent`` covers every splat (docs/model.md §10.1).
     2D scenes give ``[1, W, P]`` (kg/m², per unit depth)."""
     r = _radius(state, radius)
     u = jnp.concatenate([_plane(state.boundary.x), _plane(state.fluid.x)])
@@ -406,7 +406,7 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
                  drying: Drying | None = None, volatile=None) -> dict:
     """Everything the CLI writes for one state (host side): ``density`` [H, W, P] (kg/m²),
     ``deposited``, ``wet``, ``height`` [H, W] (m), ``linear`` and ``srgb`` [H, W, 3], the
-    ``extent`` (m) and ``shape``. Colour: paper, deposited layer, wet layer (MODEL.md §9.1).
+    ``extent`` (m) and ``shape``. Colour: paper, deposited layer, wet layer (docs/model.md §9.1).
 
     Defaults: ``extent`` from :func:`image_extent`; ``shape`` from ``resolution`` (pixels per
     metre; default 4 pixels per particle spacing, at most 1024 a side); ``pigments`` the

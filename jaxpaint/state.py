@@ -1,4 +1,4 @@
-"""Particle, paper and solver state: fixed-shape pytrees (MODEL.md §1).
+"""Particle, paper and solver state: fixed-shape pytrees (docs/model.md §1).
 
 Only the fields a scene's physics needs exist: without an elastic material ``Fluid.strain`` is
 ``None`` (no leaf in the pytree), so nothing elastic is stored or computed.
@@ -16,7 +16,7 @@ from .sph.neighbors import CellList, NeighborList
 class Fluid(eqx.Module):
     """Fluid particles (binder, solvent, water …). SI units.
 
-    ``absorbed`` is the soft absorbed fraction a_i ∈ [0, 1] (MODEL.md §7): the particle's
+    ``absorbed`` is the soft absorbed fraction a_i ∈ [0, 1] (docs/model.md §7): the particle's
     effective mass in every sum is ``(1 - a_i) m_i``.
     """
 

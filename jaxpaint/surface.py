@@ -1,4 +1,4 @@
-"""The liquid surface in 3D (MODEL.md §9, Eq. 11; Zhu & Bridson 2005) as a triangle mesh.
+"""The liquid surface in 3D (docs/model.md §9, Eq. 11; Zhu & Bridson 2005) as a triangle mesh.
 
 :func:`implicit_function` samples
 
@@ -7,7 +7,7 @@
 
 on a regular grid (pure JAX, jittable, differentiable in the particle positions). Particles are
 weighted by their non-absorbed fraction (1 − a_j), so absorbed particles drop out of the surface
-(MODEL.md §9: "over non-absorbed fluid particles only"). Where no particle lies within R,
+(docs/model.md §9: "over non-absorbed fluid particles only"). Where no particle lies within R,
 φ would be +∞; the grid holds ``far = R − r`` there instead, the value φ tends to at the edge
 of an isolated particle's support, so the zero set is unchanged and interpolation stays finite.
 
@@ -191,7 +191,7 @@ def liquid_surface(state: State, spacing: float | None = None, grid_spacing: flo
                    min_weight: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Mesh ``(vertices [V, 3] m, faces [F, 3])`` of the liquid surface of a 3D state (host side).
 
-    Defaults (MODEL.md §9): r = d_p/2, R = 2 d_p, grid spacing d_p/2, with d_p estimated from
+    Defaults (docs/model.md §9): r = d_p/2, R = 2 d_p, grid spacing d_p/2, with d_p estimated from
     the particle volumes when ``spacing`` is not given. Particles with non-absorbed fraction
     1 − a < ``min_weight`` are left out of the grid bounds (they still enter φ, weighted by 1 − a).
     """

@@ -1,4 +1,4 @@
-"""Absorption (MODEL.md §5, Eqs. 9–10; soft contact and absorbed fraction of §7)."""
+"""Absorption (docs/model.md §5, Eqs. 9–10; soft contact and absorbed fraction of §7)."""
 
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ def test_washburn_coefficient(x64):
     ph = np.array([0.0, 50.0, 1e3, 10.0])
     K = np.asarray(washburn_coefficient(*map(jnp.asarray, (r_c, gam, th, eta, ph))))
     np.testing.assert_allclose(K, washburn_eq9(r_c, gam, th, eta, ph), rtol=1e-12)
-    assert K[0] == pytest.approx(9.09375e-8, rel=1e-12)  # MODEL.md §5 timescale check (≈ 9e-8 m²/s)
+    assert K[0] == pytest.approx(9.09375e-8, rel=1e-12)  # docs/model.md §5 timescale check (≈ 9e-8 m²/s)
     assert K[3] < 0  # θ > 90°: no capillary suction
     # r_c = 0: K = 0 exactly, dK/dr_c = 2 γ cosθ/(8η) (no 1/r_c pole)
     K0 = washburn_coefficient(jnp.zeros(1), jnp.full(1, 0.07275), jnp.zeros(1), jnp.full(1, 5.0), jnp.full(1, 100.0))

@@ -1,4 +1,4 @@
-"""Adaptive time step (issue 6, item 3): Δt from the MODEL.md §6 bounds per chunk, as data.
+"""Adaptive time step (issue 6, item 3): Δt from the docs/model.md §6 bounds per chunk, as data.
 
 The scene: the 2D dam break at 8 × its own step, which a fixed step takes to a loud
 SimulationError within 0.04 s; the adaptive run over the same 0.08 s completes."""

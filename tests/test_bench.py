@@ -81,7 +81,7 @@ def test_accuracy_diffusion_at_one_small_level():
     cal = by["diffusion", "calibrated"]
     assert cal["error"] < 0.02 and cal["extra"]["mass_drift"] < 1e-5
     assert by["diffusion_field", "calibrated"]["error"] < 0.05
-    # the engine's uncalibrated operator spreads slower by exactly its lattice factor (MODEL.md's 0.01 h² guard)
+    # the engine's uncalibrated operator spreads slower by exactly its lattice factor (docs/model.md's 0.01 h² guard)
     kern = SimConfig(dim=2, spacing=2e-3, dt=1.0).kern
     assert by["diffusion", "engine"]["error"] == pytest.approx(1 - 1 / laplacian_lattice_scale(kern, 2e-3), abs=2e-3)
     for r in recs:

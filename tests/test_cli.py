@@ -1,4 +1,4 @@
-"""The command-line contract of DESIGN.md and the README's pasted example."""
+"""The command-line contract of docs/design.md and the README's pasted example."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Kubelka–Munk colour (MODEL.md §9.1): layer optics, compositing, pigments, sRGB."""
+"""Kubelka–Munk colour (docs/model.md §9.1): layer optics, compositing, pigments, sRGB."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ def x64():
 
 
 def textbook_layer(K, S):
-    """Kubelka–Munk layer as printed (MODEL.md §9.1): a = 1 + K/S, b = √(a²−1),
+    """Kubelka–Munk layer as printed (docs/model.md §9.1): a = 1 + K/S, b = √(a²−1),
     c = a sinh(bS) + b cosh(bS), R = sinh(bS)/c, T = b/c (needs S > 0)."""
     a = 1.0 + K / S
     b = np.sqrt(a * a - 1.0)

@@ -1,4 +1,4 @@
-"""Pigment diffusion (MODEL.md §4: Eq. 7 and the Eq. 8 proposal)."""
+"""Pigment diffusion (docs/model.md §4: Eq. 7 and the Eq. 8 proposal)."""
 
 from __future__ import annotations
 

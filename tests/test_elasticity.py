@@ -1,4 +1,4 @@
-"""Viscoelastic strain (MODEL.md §3.1, A.3–A.7) and elastic force (Eq. 5)."""
+"""Viscoelastic strain (docs/model.md §3.1, A.3–A.7) and elastic force (Eq. 5)."""
 
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ def lattice(dim, n, dp):
 
 
 def spiky_dwdr(r, h, dim):
-    """Müller spiky dW/dr written out independently of the package (MODEL.md §2)."""
+    """Müller spiky dW/dr written out independently of the package (docs/model.md §2)."""
     c = 10.0 / (math.pi * h**5) if dim == 2 else 15.0 / (math.pi * h**6)
     return np.where(r < h, -3.0 * c * (h - r) ** 2, 0.0)
 
@@ -232,7 +232,7 @@ def test_elastic_force_is_stress_divergence(x64):
 
 
 def test_gradients_finite_at_zero_strain():
-    """Safe norm and softplus: d/d(γ_Y, α, μ_e) are finite at ε = 0 (MODEL.md §7)."""
+    """Safe norm and softplus: d/d(γ_Y, α, μ_e) are finite at ε = 0 (docs/model.md §7)."""
     dim = 2
     x, rng = _cloud(dim, 40, 6)
     kernel = Kernel("muller", dim, 2.5e-2)

@@ -62,7 +62,7 @@ def test_hydrostatic_pressure_grows_as_rho_g_depth(settled_tank):
 
 
 def test_pcisph_coefficient_matches_model_reference():
-    """MODEL.md §10: δ ≈ 850 Pa·m³/kg for d_p = 5 mm, h = 2 d_p, Δt = 2e-4 s (Müller spiky)."""
+    """docs/model.md §10: δ ≈ 850 Pa·m³/kg for d_p = 5 mm, h = 2 d_p, Δt = 2e-4 s (Müller spiky)."""
     k = Kernel("muller", 3, 0.01)
     s2, g2 = lattice_gradient_sums(k, 0.005)
     beta = 2.0 * (2e-4 * lattice_volume(k, 0.005)) ** 2
@@ -98,7 +98,7 @@ def _channel(solver: str, dt_factor: float, top_velocity: float, body_force: flo
     walls = box_walls((0.0, 0.0), (L, H), dp, layers=2, open_top=False, periodic=(True, False))
     vb = np.zeros_like(walls)
     vb[walls[:, 1] > H, 0] = top_velocity
-    dt_visc = 0.125 * rho * (2 * dp) ** 2 / mu  # explicit limit of MODEL.md §6
+    dt_visc = 0.125 * rho * (2 * dp) ** 2 / mu  # explicit limit of docs/model.md §6
     cfg = SimConfig(dim=2, spacing=dp, dt=dt_factor * dt_visc, gravity=(body_force, 0.0),
                     features=Features(viscosity=solver), periodic_length=(L, 0.0))
     scene = build_scene("channel", cfg, jp.Materials.create({"w": {"viscosity": mu}}), x, np.zeros(len(x), np.int32),

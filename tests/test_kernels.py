@@ -1,4 +1,4 @@
-"""Specification tests for the SPH smoothing kernels (jaxpaint/sph/kernels.py, MODEL.md §2).
+"""Specification tests for the SPH smoothing kernels (jaxpaint/sph/kernels.py, docs/model.md §2).
 
 Every "expected" value here comes from an independent source: a numerical quadrature done in
 this file with numpy (float64), a kernel formula written out in this file, or ``jax.grad`` of
@@ -44,7 +44,7 @@ def radial_integral(f, h: float, dim: int, n: int = 96) -> float:
     return float(0.5 * h * np.sum(wq * vals * sphere_area(dim, r)))
 
 
-# ---- independent reference formulas (MODEL.md §2 and the brief) ----------------------------
+# ---- independent reference formulas (docs/model.md §2 and the brief) ----------------------------
 
 def poly6_ref(r, h, dim):
     c = 4.0 / (np.pi * h**8) if dim == 2 else 315.0 / (64.0 * np.pi * h**9)

@@ -1,4 +1,4 @@
-"""Pigment-density and height images, the liquid surface mesh and figures (MODEL.md §9)."""
+"""Pigment-density and height images, the liquid surface mesh and figures (docs/model.md §9)."""
 
 from __future__ import annotations
 

@@ -54,7 +54,7 @@ Cases and references
     (A.4, lattice-corrected kernel as in the step) drives :func:`update_strain` (α = 25 /s,
     γ_Y = 0.1, max ‖D'‖_F = 2.5 /s). Reference: the exact solution of A.7 for that constant
     D' per particle, ‖ε'‖ = ‖D'‖ t until γ_Y, then γ_Y + ‖D'‖/α (1 − e^{−α(t − t_Y)}), which
-    tends to the saturation value γ_Y + ‖D'‖_F/α of MODEL.md §10; t_end = t_Y + 4/α.
+    tends to the saturation value γ_Y + ‖D'‖_F/α of docs/model.md §10; t_end = t_Y + 4/α.
     Error: max_i |‖ε'_i‖ − ref_i| / max_i ref_i over the interior columns.
 ``dam_break``
     The ``dam_break`` scene (2D, column a × 2a, a = 2.25 in = 0.05715 m, i.e. Martin & Moyce's

@@ -96,7 +96,7 @@ def stability_table(data: dict, source: str = "") -> str:
     lines += ["", "Steps walked on the ladder preset Δt × 2^k; a step counts as stable when every start (lattice, "
               "jittered, clustered) ran without a loud failure and kept the density error of the second half of the "
               f"run below {meta.get('density_limit', 0.05):.0%}; '≥': stable at the top of the walk, '<': unstable at "
-              "every step tried. Bounds of MODEL.md §6 (CFL at the largest speed of the stable runs; implicit viscosity "
+              "every step tried. Bounds of docs/model.md §6 (CFL at the largest speed of the stable runs; implicit viscosity "
               "has none).",
               "", _footer(meta.get("device", ""), source, meta, "")]
     return "\n".join(lines)

@@ -40,7 +40,7 @@ perturbation
     positions at every time step.
 
 For each (preset, solver, resolution, viscosity, elasticity) the summary gives the largest
-stable time step (over all perturbation variants) next to the bounds of MODEL.md §6 from
+stable time step (over all perturbation variants) next to the bounds of docs/model.md §6 from
 ``jaxpaint.timestep.dt_bounds`` (CFL with the largest speed observed in the stable runs, viscous,
 elastic, and diffusion with ω_D (1 + c_κ κ̂_max)); the presets sub-step diffusion, so its bound
 limits the sub-step, not Δt.

@@ -1,6 +1,6 @@
 """Fitting paint parameters to a target image by gradients through the simulation (issue 5).
 
-The chain (DESIGN.md "data flows one way"): bounded log-space vector ``u`` → parameter values
+The chain (docs/design.md "data flows one way"): bounded log-space vector ``u`` → parameter values
 → ``rollout`` (fixed-count PCISPH, checkpointed per step) → :func:`jaxpaint.render.density_image`
 → :func:`jaxpaint.inverse.losses.image_loss` against the target → gradient → optax update.
 
@@ -132,7 +132,7 @@ class FitProblem:
 
             self.drying = drying_for(self.scene, params=self.scene.params) or (Drying(), None)
         if self.radius is None:
-            self.radius = 2.0 * self.scene.cfg.spacing  # splat radius r_g = h (MODEL.md §8)
+            self.radius = 2.0 * self.scene.cfg.spacing  # splat radius r_g = h (docs/model.md §8)
         if self.size_lists and self.scene.lists_sized_for < self.steps:
             self.scene = sized_for(self.scene, self.steps)  # (skipped for a scene already sized: replace())
 

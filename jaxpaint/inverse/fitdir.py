@@ -1,4 +1,4 @@
-"""``jaxpaint fit FIT_DIR``: read ``fit.toml``, fit, write ``results/`` (DESIGN.md CLI contract).
+"""``jaxpaint fit FIT_DIR``: read ``fit.toml``, fit, write ``results/`` (docs/design.md CLI contract).
 
 ``fit.toml``::
 

@@ -1,11 +1,11 @@
-"""Absorption into the paper (MODEL.md §5, Eqs. 9–10, and the soft form of §7).
+"""Absorption into the paper (docs/model.md §5, Eqs. 9–10, and the soft form of §7).
 
 A fluid particle in contact with paper draws liquid into the pores at the Lucas–Washburn
 rate (Eq. 9 with the capillary pressure of Eq. 10), written as d(l²)/dt = 2 χ K with
 
     K = (r_c² p_h + 2 γ_s cosθ r_c) / (8 η_LW)    [m²/s]
 
-(MODEL.md §5 "implementation form": no division by r_c, so r_c = 0 gives K = 0). The
+(docs/model.md §5 "implementation form": no division by r_c, so r_c = 0 gives K = 0). The
 penetration length l (m) is non-decreasing; the soft absorbed fraction a = S((l - l_abs + w)/2w)
 (§7) rises from 0 to 1 around l_abs, and each step's increase Δa moves Δa·m of liquid and
 Δa·m·C of pigment from the particle into the paper (:func:`deposit`).
@@ -32,8 +32,8 @@ def washburn_coefficient(capillary_radius: Float[Array, " n"], surface_tension: 
     """Lucas–Washburn coefficient K (m²/s) of Eqs. (9)–(10), implementation form of §5.
 
     ``K = (r_c² p_h + 2 γ_s cosθ r_c) / (8 η_LW)``: polynomial in r_c (no 1/r_c pole), so r_c = 0
-    gives K = 0 with finite derivatives. Inputs: r_c (m), γ_s (N/m), θ (rad), η_LW (Pa·s; MODEL.md
-    uses the particle's viscosity μ_v), p_h (Pa; MODEL.md takes max(p_i, 0) of the PCISPH
+    gives K = 0 with finite derivatives. Inputs: r_c (m), γ_s (N/m), θ (rad), η_LW (Pa·s; docs/model.md
+    uses the particle's viscosity μ_v), p_h (Pa; docs/model.md takes max(p_i, 0) of the PCISPH
     pressure — clamp before calling if wanted). η is floored at ``eta_floor`` so that an inviscid
     liquid with r_c = 0 gives 0, not 0/0. K may be negative (θ > 90°); :func:`penetration_update`
     uses max(K, 0).
@@ -51,7 +51,7 @@ def _safe_sqrt(s: Array) -> Array:
 
 def penetration_update(l: Float[Array, " n"], K: Float[Array, " n"], contact: Float[Array, " n"],
                        dt) -> Float[Array, " n"]:
-    """``l^{n+1} = sqrt((l^n)² + 2 χ max(K, 0) Δt)`` (m), MODEL.md §5.
+    """``l^{n+1} = sqrt((l^n)² + 2 χ max(K, 0) Δt)`` (m), docs/model.md §5.
 
     Exact for constant K and χ = 1 (d(l²)/dt = 2K gives l = sqrt(l0² + 2Kt)); not singular at
     l = 0 (the 1/l of Eq. 9 is integrated analytically) and non-decreasing. The square root is
@@ -63,7 +63,7 @@ def penetration_update(l: Float[Array, " n"], K: Float[Array, " n"], contact: Fl
 
 def contact_fraction(fb: Pairs, paper_mask: Bool[Array, " m"], contact_distance, tau,
                      tau_d=None) -> Float[Array, " n"]:
-    """Soft contact χ_i ∈ (0, 1) with the paper (MODEL.md §5 χ, smoothed as in §7).
+    """Soft contact χ_i ∈ (0, 1) with the paper (docs/model.md §5 χ, smoothed as in §7).
 
     ``χ_i = σ((d_c - d̃_i)/τ_d)`` with the soft minimum distance
     ``d̃_i = -τ log Σ_b exp(-r_ib/τ)`` over the paper sources b in i's list within the support
@@ -73,7 +73,7 @@ def contact_fraction(fb: Pairs, paper_mask: Bool[Array, " m"], contact_distance,
     Args:
         fb: fluid→boundary pairs (sources are all boundary particles).
         paper_mask: [m] True for absorbent paper particles among the sources.
-        contact_distance: d_c (m), default in MODEL.md 1.5 d_p.
+        contact_distance: d_c (m), default in docs/model.md 1.5 d_p.
         tau: soft-min length τ (m).
         tau_d: sigmoid width τ_d (m).
     """
@@ -124,8 +124,8 @@ class Deposit(NamedTuple):
 def deposition_weights(fb: Pairs, paper_mask: Bool[Array, " m"]) -> tuple[Float[Array, "n k"], Bool[Array, " n"]]:
     """Normalised weights w_ib (Σ_b w_ib = 1 where defined) and whether i has any paper source.
 
-    ``w_ib = W_poly6(x_ib) / Σ_b' W_poly6(x_ib')`` over paper sources in the list (MODEL.md §5).
-    Fallback (MODEL.md §5 "fall back to the nearest b"): a particle whose paper sources all
+    ``w_ib = W_poly6(x_ib) / Σ_b' W_poly6(x_ib')`` over paper sources in the list (docs/model.md §5).
+    Fallback (docs/model.md §5 "fall back to the nearest b"): a particle whose paper sources all
     have zero kernel weight (e.g. only beyond h in a list with a skin) gives weight 1 to the
     nearest listed paper source. A particle with no paper source in its list gets all-zero
     weights and ``has_paper = False``.
@@ -145,7 +145,7 @@ def deposition_weights(fb: Pairs, paper_mask: Bool[Array, " m"]) -> tuple[Float[
 
 def deposit(fb: Pairs, paper_mask: Bool[Array, " m"], delta_a: Float[Array, " n"], mass: Float[Array, " n"],
             pigment: Float[Array, "n p"], f_dep=1.0) -> Deposit:
-    """Move this step's absorbed liquid and pigment into the paper (MODEL.md §5 and §7).
+    """Move this step's absorbed liquid and pigment into the paper (docs/model.md §5 and §7).
 
     Particle i absorbs Δa_i m_i of liquid (``mass`` is the full particle mass m_i, kg) and
     Δa_i m_i C_i^k of pigment k; its C_i is unchanged (its effective mass (1 - a_i) m_i drops

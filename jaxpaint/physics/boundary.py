@@ -1,4 +1,4 @@
-"""Boundary particles (Akinci et al. 2012; MODEL.md §2): walls, containers, paper.
+"""Boundary particles (Akinci et al. 2012; docs/model.md §2): walls, containers, paper.
 
 Walls are built as layers of particles that continue the fluid's cubic lattice outside the
 fluid domain. Their volume V_b is either Akinci's ``1/Σ_b' W_bb'`` (right for a single layer

@@ -1,4 +1,4 @@
-"""Density summation with the Akinci boundary term (MODEL.md §2)."""
+"""Density summation with the Akinci boundary term (docs/model.md §2)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ def density(kernel: Kernel, ff: Pairs, fb: Pairs, mass_eff: Float[Array, " n"], 
 
     ``self_mass`` (default ``mass_eff``) is the mass in a particle's own term m_i W(0): the full
     mass keeps a particle that is soaking into the paper (effective mass m_i(1 − a_i) → 0)
-    seeing its own density, so that its pressure still holds it on the paper (MODEL.md §5).
+    seeing its own density, so that its pressure still holds it on the paper (docs/model.md §5).
     """
     own = mass_eff if self_mass is None else self_mass
     fluid = own * kernel.w0() + jnp.sum(gather(mass_eff, ff.j) * ff.w, axis=1)

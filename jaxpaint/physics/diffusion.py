@@ -1,4 +1,4 @@
-"""Pigment diffusion (MODEL.md §4: Eq. 7, and the curvature diffusivity proposal Eq. 8).
+"""Pigment diffusion (docs/model.md §4: Eq. 7, and the curvature diffusivity proposal Eq. 8).
 
 Pigment k is a mass fraction C^k (kg/kg) carried by every fluid particle; it diffuses among
 all fluid neighbours, binder and solvent alike, by the Cleary & Monaghan (1999) conduction
@@ -10,12 +10,12 @@ operator (Eq. 7):
 with K_ij = 4 (ρ_i D_i)(ρ_j D_j)/(ρ_i D_i + ρ_j D_j + ε_D) (harmonic, default) or
 ρ_i D_i + ρ_j D_j (arithmetic). ``m_i c_ij`` is symmetric in (i, j), so on a symmetric
 neighbour list Σ_i m_i dC_i/dt = 0 exactly: the operator moves pigment mass m C between
-particles and never creates it. ``s`` (``laplacian_scale``, default 1 = MODEL.md as written) is
+particles and never creates it. ``s`` (``laplacian_scale``, default 1 = docs/model.md as written) is
 an optional constant calibration, see :func:`laplacian_lattice_scale`.
 
 Explicit Euler with Δt Σ_j c_ij ≤ 1 is a convex combination, so the discrete maximum
 principle holds; :func:`stable_substeps` gives the number of sub-steps that guarantees it and
-:func:`diffuse` applies them with D held at its step-n value (MODEL.md Eq. 8, "evaluate D at
+:func:`diffuse` applies them with D held at its step-n value (docs/model.md Eq. 8, "evaluate D at
 step n").
 
 Units: lengths m, D and ω_D m²/s, densities kg/m³, masses kg, rates 1/s.
@@ -55,11 +55,11 @@ def diffusivity(ff: Pairs, pigment: Float[Array, "n p"], mass_eff: Float[Array, 
     ``n_i = Σ_j V_j (C_j - C_i) ∇_i W_ij`` (1/m), ``L_i = 2 Σ_j V_j (C_i - C_j) x_ij·∇_i W_ij /
     (r_ij² + 0.01 h²)`` (1/m², the Brookshaw Laplacian), ``κ_i = -L_i / sqrt(|n_i|² + (ε_g/h)²)``
     (1/m) and ``D_i = ω_D,i (1 + c_κ κ̂_max tanh(|h κ_i|_s / κ̂_max))`` with V_j = m_j/ρ_j and
-    the smoothed absolute value ``|u|_s = sqrt(u² + eps_abs²) - eps_abs`` (MODEL.md §7; the
+    the smoothed absolute value ``|u|_s = sqrt(u² + eps_abs²) - eps_abs`` (docs/model.md §7; the
     shift keeps D = ω_D exactly where κ = 0). Hence ω_D ≤ D ≤ (1 + c_κ κ̂_max) ω_D.
 
     ``curvature_coeff = 0`` (a Python number) returns the constant D = ω_D exactly (the
-    ablation of MODEL.md §4). ``reg`` is the 0.01 of the r² + 0.01 h² guard.
+    ablation of docs/model.md §4). ``reg`` is the 0.01 of the r² + 0.01 h² guard.
     """
     n_p = pigment.shape[1]
     omega = jnp.broadcast_to(diffusivity_weight[:, None], (pigment.shape[0], n_p)).astype(pigment.dtype)
@@ -101,7 +101,7 @@ def pigment_rate(ff: Pairs, pigment: Float[Array, "n p"], D: Float[Array, "n p"]
                  reg: float = 0.01, laplacian_scale: float = 1.0) -> Float[Array, "n p"]:
     """dC_i^k/dt of Eq. (7), in 1/s: ``Σ_j c_ij (C_j - C_i)`` (see :func:`pair_coefficients`).
 
-    Equivalent to MODEL.md's ``Σ_j m_j/(ρ_iρ_j) K_ij (C_i - C_j) x_ij·∇W/(r² + 0.01h²)`` because
+    Equivalent to docs/model.md's ``Σ_j m_j/(ρ_iρ_j) K_ij (C_i - C_j) x_ij·∇W/(r² + 0.01h²)`` because
     x_ij·∇_iW_ij ≤ 0. For equal D and ρ it is D times the Brookshaw Laplacian, which on a
     lattice equals D ∇²C times the lattice factor 1/:func:`laplacian_lattice_scale`.
     Σ_i m_i dC_i/dt = 0 to round-off on a symmetric neighbour list (``m`` = ``mass_eff``).
@@ -156,7 +156,7 @@ def diffuse(ff: Pairs, pigment: Float[Array, "n p"], D: Float[Array, "n p"], mas
 def laplacian_lattice_scale(kernel: Kernel, spacing: float, reg: float = 0.01) -> float:
     """Calibration s making Eq. (7) exact for quadratic C on the prototype lattice (host side).
 
-    On a simple cubic (square) lattice of ``spacing`` d_p with V = 1/Σ W (MODEL.md §1), the
+    On a simple cubic (square) lattice of ``spacing`` d_p with V = 1/Σ W (docs/model.md §1), the
     operator gives D ∇²C · (1/dim) Σ_j V (-x_ij·∇W_ij) r_ij²/(r_ij² + reg h²), and the lattice
     sum is not 1: for the spiky gradient at h = 2 d_p it is ≈ 0.85 in 2D and ≈ 0.92 in 3D (the
     0.01 h² guard alone costs 3–5 %). Passing ``laplacian_scale = s`` (this function's value)

@@ -1,15 +1,15 @@
-"""Viscoelastic strain and elastic force (MODEL.md §3, Eq. 5, and §3.1, A.3–A.7).
+"""Viscoelastic strain and elastic force (docs/model.md §3, Eq. 5, and §3.1, A.3–A.7).
 
 The binder carries an elastic strain ε (dimensionless, symmetric [dim, dim]) that grows with
 the strain rate D = sym(∇v) and relaxes plastically above the von Mises yield point
 (Goktekin et al. 2004, as used by Chang et al. 2009). Its stress σ = μ_e ε (Pa) enters the
 momentum equation through the symmetric SPH divergence of Eq. (5).
 
-Order within a step (MODEL.md §3.1 and §6): :func:`velocity_gradient` (A.4) at step n, then
+Order within a step (docs/model.md §3.1 and §6): :func:`velocity_gradient` (A.4) at step n, then
 :func:`update_strain` (A.3, A.5–A.7) giving ε^{n+1}, then :func:`elastic_accel` (Eq. 5) with
 ε^{n+1}.
 
-Dimension: the deviator of A.5 is ε' = ε - tr(ε)/dim · I, i.e. 1/3 in 3D as in MODEL.md and
+Dimension: the deviator of A.5 is ε' = ε - tr(ε)/dim · I, i.e. 1/3 in 3D as in docs/model.md and
 1/2 in 2D, so that ε' is traceless in the simulated space. (A 2D vertical slice could also be
 read as plane strain with ε_zz = 0, whose 3D deviator has in-plane part ε - tr(ε)/3 · I and
 an out-of-plane component; that variant is not implemented.)
@@ -72,8 +72,8 @@ def plastic_rate(strain: Float[Array, "n dim dim"], plastic_decay: Float[Array, 
                  eps: float = 1e-6) -> Float[Array, "n dim dim"]:
     """Plastic strain rate (A.6), in 1/s: ``α ε'/‖ε'‖_F · max(0, ‖ε'‖_F - γ_Y)``.
 
-    ``‖ε'‖_F`` is the safe norm ``sqrt(‖ε'‖_F² + eps²)`` (MODEL.md §7), finite in gradient at
-    ε' = 0. With ``smooth = τ_Y > 0`` the max is a softplus of temperature τ_Y (MODEL.md §7): the
+    ``‖ε'‖_F`` is the safe norm ``sqrt(‖ε'‖_F² + eps²)`` (docs/model.md §7), finite in gradient at
+    ε' = 0. With ``smooth = τ_Y > 0`` the max is a softplus of temperature τ_Y (docs/model.md §7): the
     rate is then nonzero, but O(τ_Y e^{-(γ_Y - ‖ε'‖)/τ_Y}), below the yield point and ≈ α τ_Y log 2
     at it; ``smooth = 0`` (a Python number) is the exact max.
     """

@@ -1,4 +1,4 @@
-"""PCISPH pressure (Solenthaler & Pajarola 2009; MODEL.md §3.2, Eq. 3).
+"""PCISPH pressure (Solenthaler & Pajarola 2009; docs/model.md §3.2, Eq. 3).
 
 The pressure acceleration uses the symmetric form of Eq. (3) with the rest density in the
 denominators, ``-Σ_j m_j (p_i/ρ0_i² + p_j/ρ0_j²) ∇W_ij - (p_i/ρ0_i²) Σ_b ρ0_i V_b ∇W_ib``,

@@ -1,4 +1,4 @@
-"""Viscosity (MODEL.md Eq. 4): explicit Müller form and an implicit, CG-solved backward-Euler form.
+"""Viscosity (docs/model.md Eq. 4): explicit Müller form and an implicit, CG-solved backward-Euler form.
 
 Eq. (4), with the symmetric pair viscosity μ_ij = (μ_i + μ_j)/2 and optional wall friction
 (wall particles at their prescribed velocity, mass ρ0_i V_b and density ρ0_i):

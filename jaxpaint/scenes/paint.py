@@ -6,7 +6,7 @@ Geometry is laid on the fluid lattice (:mod:`jaxpaint.scenes.geometry`): paper i
 of boundary particles whose top layer sits half a spacing below z = 0, fluid particles start
 at z = (k + 1/2) d_p. In 2D the scene is an x–z slice, in 3D the paper is the x–y plane. Which
 physics stages compile is derived from the materials (:func:`features_for`); a parameter named
-in ``fitted`` keeps its stage even if its value is zero (DESIGN.md decision 3).
+in ``fitted`` keeps its stage even if its value is zero (docs/design.md decision 3).
 :mod:`jaxpaint.scenes.registry` lists the presets by name.
 """
 
@@ -22,7 +22,7 @@ from ..params import PARAMS, Materials
 from ..scene import DryingSpec, Scene, View, build_scene
 from . import geometry as geo
 
-# MODEL.md §8 Table 1 (flags resolved as MODEL.md says) and proposed defaults
+# docs/model.md §8 Table 1 (flags resolved as docs/model.md says) and proposed defaults
 TABLE1 = {
     "pollock_binder": {"viscosity": 80.0, "elasticity": 1000.0, "diffusivity_weight": 0.001,
                        "capillary_radius": 0.0, "surface_tension": 0.028},
@@ -35,7 +35,7 @@ TABLE1 = {
     "casa_solvent": {"viscosity": 5.0, "elasticity": 0.0, "diffusivity_weight": 0.01,
                      "capillary_radius": 2.5e-4, "surface_tension": 0.07275},
 }
-PAINT_C0 = 0.3  # pigment mass fraction of paint (MODEL.md §8 proposed default)
+PAINT_C0 = 0.3  # pigment mass fraction of paint (docs/model.md §8 proposed default)
 # watercolour dries after the SPH phase (jaxpaint.film.drying): gum-arabic binder and water
 # both evaporate; Stokes settling of ~0.3 µm pigment grains, which granulate in the paper's
 # valleys (jaxpaint.render.drying_for)
@@ -169,7 +169,7 @@ def watercolor_stroke(dim: int = 2, spacing: float | None = None, dt: float | No
                       fitted: Iterable[str] = (), width: float | None = None, length: float | None = None,
                       load: float = 1.0, angle: float = 0.0, bend: float = 0.25, **kw) -> Scene:
     """A brush stroke of paint (two layers thick) laid along a gently curved path on wet paper
-    (one solvent layer); MODEL.md §10b. In 2D the stroke is its centre-line section. In 3D the
+    (one solvent layer); docs/model.md §10b. In 2D the stroke is its centre-line section. In 3D the
     stroke of ``length`` × ``width`` (m) bends sideways by ``bend`` × width and is turned by
     ``angle`` (rad, counter-clockwise from x) about its centre; ``load`` < 1 leaves the tail dry."""
     dp = spacing or (0.5e-3 if full else 1e-3)

@@ -1,4 +1,4 @@
-"""Smoothing kernels in 2D and 3D (MODEL.md §2).
+"""Smoothing kernels in 2D and 3D (docs/model.md §2).
 
 Two families, selected by name in the static configuration:
 
@@ -7,7 +7,7 @@ Two families, selected by name in the static configuration:
 - ``"wendland"``: Wendland C2 for densities and gradients; the viscosity Laplacian is the same
   as in the Müller family (it only enters Eq. 4).
 
-All kernels have compact support ``h`` (the support radius, MODEL.md's ``h``) and are
+All kernels have compact support ``h`` (the support radius, docs/model.md's ``h``) and are
 normalised so that their integral over R^dim is one (the Laplacian is normalised so that
 ``∫ r² ∇²W dV = 2·dim``, which makes it consistent for quadratic fields). Lengths in metres,
 kernel values in m^-dim, gradients in m^-(dim+1).
@@ -27,7 +27,7 @@ KERNEL_NAMES = ("muller", "wendland")
 
 
 def safe_norm(r: Float[Array, "... dim"], eps: float) -> Float[Array, "..."]:
-    """``sqrt(|r|² + eps²)``: a norm with a finite gradient at r = 0 (MODEL.md §7)."""
+    """``sqrt(|r|² + eps²)``: a norm with a finite gradient at r = 0 (docs/model.md §7)."""
     return jnp.sqrt(jnp.sum(r * r, axis=-1) + eps * eps)
 
 
@@ -126,7 +126,7 @@ def lattice_offsets(dim: int, spacing: float, radius: float, include_self: bool 
 
 @functools.lru_cache(maxsize=256)
 def lattice_volume(kernel: Kernel, spacing: float) -> float:
-    """Particle volume V = 1 / Σ_lattice W (MODEL.md §1): a cubic lattice then has ρ = ρ0."""
+    """Particle volume V = 1 / Σ_lattice W (docs/model.md §1): a cubic lattice then has ρ = ρ0."""
     import numpy as np
 
     pts = lattice_offsets(kernel.dim, spacing, kernel.h, include_self=True)
@@ -155,7 +155,7 @@ def lattice_corrected(kernel: Kernel, spacing: float) -> Kernel:
     symmetric pressure gradient of a linear field comes out at ``|L|`` times the true one
     (L = Σ_j V (x_i − x_j)_x ∂_x W_ij; 0.94 for Wendland, 0.87 for spiky) and the viscosity
     Laplacian of a quadratic field likewise. One scalar per operator, fixed by the lattice as
-    the particle mass is (MODEL.md §1), makes both exact there: a resting column then feels
+    the particle mass is (docs/model.md §1), makes both exact there: a resting column then feels
     exactly ρ0 g of pressure gradient and a Poiseuille profile has the right curvature.
     """
     import numpy as np

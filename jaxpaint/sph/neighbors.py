@@ -1,4 +1,4 @@
-"""Cell lists and fixed-capacity neighbour lists (DESIGN.md decision 2).
+"""Cell lists and fixed-capacity neighbour lists (docs/design.md decision 2).
 
 The pattern follows jax-md's ``partition``: :func:`allocate` runs outside ``jit`` and sizes
 the capacities from the actual configuration; :func:`update` runs inside ``jit`` with those
