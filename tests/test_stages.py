@@ -189,3 +189,20 @@ def test_each_module_imports_on_its_own(module):
 
     proc = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_readme_and_docs_link_only_inside_the_repository():
+    """A fresh clone has no ../shared: every relative link of README.md and docs/*.md resolves in the tree."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    broken = []
+    for doc in [root / "README.md", *sorted((root / "docs").glob("*.md"))]:
+        for target in re.findall(r"\]\(([^)\s]+)\)", doc.read_text()):
+            if re.match(r"[a-z]+:", target) or target.startswith("#"):
+                continue  # a web address or an anchor
+            path = (doc.parent / target.split("#")[0]).resolve()
+            if not path.is_relative_to(root) or not path.exists():
+                broken.append(f"{doc.name}: {target}")
+    assert broken == []
