@@ -14,6 +14,7 @@ from .sph.kernels import KERNEL_NAMES, Kernel, lattice_corrected, lattice_gradie
 from .sph.neighbors import NeighborSpec
 
 VISCOSITY_SOLVERS = ("explicit", "implicit", "none")
+PRESSURE_SOLVERS = ("pcisph", "dfsph")
 SPEED_LIMIT_FACTOR = 10.0  # paint presets: speed_limit = this × the energy bound of :func:`free_fall_speed_limit`
 
 
@@ -40,6 +41,7 @@ class Features:
     elastic: bool = False
     diffusion: bool = False
     absorption: bool = False
+    surface_tension: bool = False  # cohesion, curvature and adhesion (jaxpaint.physics.surface_tension)
     n_pigments: int = 0
 
     def __post_init__(self):
@@ -57,7 +59,11 @@ class SimConfig:
     (docs/model.md §2; default 2 d_p). ``pci_fixed`` runs exactly ``pci_iterations`` PCISPH
     iterations (needed for reverse-mode gradients); otherwise the loop stops once the density
     error is below ``pci_tol`` after at least ``pci_min_iterations`` and at most
-    ``pci_iterations`` iterations.
+    ``pci_iterations`` iterations. ``pressure_solver`` picks the pressure stage: ``"pcisph"``
+    (:mod:`jaxpaint.physics.pressure`) or ``"dfsph"`` (:mod:`jaxpaint.physics.dfsph`, which reads
+    the same ``pci_*`` iteration settings, with the mean rather than the largest density error
+    against ``pci_tol``, and stops its divergence-free solve at a mean relative density change per
+    step of ``dfsph_divergence_tol``; ``dfsph_relaxation`` is its Jacobi relaxation ω).
     """
 
     dim: int
@@ -72,6 +78,9 @@ class SimConfig:
     pci_tol: float = 0.01
     pci_fixed: bool = False
     pci_relaxation: float = 0.5
+    pressure_solver: str = "pcisph"  # "pcisph" | "dfsph"
+    dfsph_divergence_tol: float = 0.01
+    dfsph_relaxation: float = 0.5
     cg_tol: float = 1e-5
     cg_max_iterations: int = 100
     boundary_friction: bool = True
@@ -122,6 +131,13 @@ class SimConfig:
             raise ValueError("PCISPH needs at least one iteration")
         if not (0 < self.pci_tol < 1):
             raise ValueError(f"pci_tol is a relative density error in (0, 1), got {self.pci_tol}")
+        if self.pressure_solver not in PRESSURE_SOLVERS:
+            raise ValueError(f"pressure_solver must be one of {PRESSURE_SOLVERS}, got {self.pressure_solver!r}")
+        if not (0 < self.dfsph_divergence_tol < 1):
+            raise ValueError(f"dfsph_divergence_tol is a relative density change per step in (0, 1), "
+                             f"got {self.dfsph_divergence_tol}")
+        if not (0 < self.dfsph_relaxation <= 1):
+            raise ValueError(f"dfsph_relaxation is a Jacobi relaxation in (0, 1], got {self.dfsph_relaxation}")
         if not (self.curvature_max > 0 and math.isfinite(self.curvature_max)):
             raise ValueError(f"curvature_max (κ̂_max of Eq. 8) must be a positive number, got {self.curvature_max!r}")
         from .physics.base import PHASES, Stage  # (the stages import nothing from here at import time)

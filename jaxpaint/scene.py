@@ -208,6 +208,8 @@ def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, bo
         absorbed=jnp.zeros((n,), dtype),
         penetration=jnp.zeros((n,), dtype),
         strain=jnp.zeros((n, dim, dim), dtype) if cfg.features.elastic else None,
+        kappa_density=jnp.zeros((n,), dtype) if cfg.pressure_solver == "dfsph" else None,
+        kappa_divergence=jnp.zeros((n,), dtype) if cfg.pressure_solver == "dfsph" else None,
     )
     state = fresh_state(cfg, fluid, boundary, n_pig, dtype)
     return Scene(name=name, cfg=cfg, params=params, state=state, default_steps=default_steps, drying=drying,

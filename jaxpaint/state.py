@@ -17,7 +17,9 @@ class Fluid(eqx.Module):
     """Fluid particles (binder, solvent, water …). SI units.
 
     ``absorbed`` is the soft absorbed fraction a_i ∈ [0, 1] (docs/model.md §7): the particle's
-    effective mass in every sum is ``(1 - a_i) m_i``.
+    effective mass in every sum is ``(1 - a_i) m_i``. ``kappa_density`` and ``kappa_divergence``
+    (Pa) are DFSPH's pressures of the last step, its warm start (``None`` unless
+    ``SimConfig.pressure_solver == "dfsph"``; :mod:`jaxpaint.physics.dfsph`).
     """
 
     x: Float[Array, "n dim"]
@@ -30,6 +32,8 @@ class Fluid(eqx.Module):
     absorbed: Float[Array, " n"]
     penetration: Float[Array, " n"]
     strain: Float[Array, "n dim dim"] | None = None
+    kappa_density: Float[Array, " n"] | None = None
+    kappa_divergence: Float[Array, " n"] | None = None
 
     @property
     def n(self) -> int:

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 from .absorption import Absorption
 from .base import PHASES, Stage, StepContext, StepUpdate
+from .dfsph import DFSPH
 from .diffusion import Diffusion
 from .elasticity import Elasticity
 from .pressure import PCISPH
+from .surface_tension import SurfaceTension
 from .viscosity import ExplicitViscosity, ImplicitViscosity
 
-STAGES = (Elasticity, ExplicitViscosity, ImplicitViscosity, PCISPH, Diffusion, Absorption)
+STAGES = (Elasticity, SurfaceTension, ExplicitViscosity, ImplicitViscosity, PCISPH, DFSPH, Diffusion, Absorption)
 
 
 def stages_for(cfg) -> tuple[Stage, ...]:
@@ -24,4 +26,4 @@ def stages_for(cfg) -> tuple[Stage, ...]:
 
 
 __all__ = ["PHASES", "STAGES", "Stage", "StepContext", "StepUpdate", "stages_for", "Absorption", "Diffusion",
-           "Elasticity", "PCISPH", "ExplicitViscosity", "ImplicitViscosity"]
+           "Elasticity", "PCISPH", "DFSPH", "ExplicitViscosity", "ImplicitViscosity", "SurfaceTension"]

@@ -93,7 +93,7 @@ class PCISPH(Stage):
 
     @classmethod
     def needed(cls, cfg) -> bool:
-        return True
+        return cfg.pressure_solver == "pcisph"
 
     def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
         cfg, f, b = ctx.cfg, ctx.fluid, ctx.boundary

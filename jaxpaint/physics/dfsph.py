@@ -1,0 +1,191 @@
+"""DFSPH pressure (Bender & Koschier 2015, 2017; docs/model.md §3.2): a divergence-free solve and a
+constant-density solve on the step's kernel gradients, warm-started from the previous step.
+
+Both solves find pressures p ≥ 0 (Pa) whose acceleration is Eq. (3) of docs/model.md, the
+symmetric form with rest densities in the denominators that PCISPH uses,
+
+    a_i(p) = −(p_i/ρ0_i²) S_i − Σ_j m_j (p_j/ρ0_j²) ∇W_ij   (m/s²),
+    S_i = Σ_j m_j ∇W_ij + ρ0_i Σ_b V_b ∇W_ib               (kg/m⁴),
+
+with the Akinci boundary mass ρ0_i V_b and effective masses m_j = (1 − a_j) m_j^full. The pair
+term is antisymmetric, so Σ_i m_i a_i = 0 over the fluid: momentum is conserved.
+
+**Density change from a velocity field** (no kernel is re-evaluated inside the solves: the
+step's pairs ∇W_ij, the sums S_i and m_j ∇W_ij are fixed for the step; walls are static):
+
+    (Dρ/Dt)_i(v) = Σ_j m_j (v_i − v_j)·∇W_ij + ρ0_i Σ_b V_b v_i·∇W_ib
+                 = v_i·S_i − Σ_j m_j v_j·∇W_ij                (kg/m³/s).
+
+**DFSPH factor** (once per step): the diagonal of the map p ↦ Δt (Dρ/Dt)(Δt a(p)) is
+−(Δt²/ρ0_i²) D_i with D_i = |S_i|² + m_i Σ_j m_j |∇W_ij|² (kg²/m⁸), so
+
+    α_i = ρ0_i² / D_i   (m²; 0 where D_i vanishes: a particle with no neighbours).
+
+**Relaxed Jacobi with a clamped total pressure** (each solve): with the error e_i(p) of the
+solve, p_i ← max(p_i + ω α_i e_i / Δt², 0), ω = ``cfg.dfsph_relaxation`` (0.5 by default,
+the exact diagonal; ω = 1 overshoots next to walls as PCISPH's does). Clamping the total rather
+than the increment lets an over-corrected (or over-warm-started) region release pressure.
+Particles that are fully absorbed build no pressure (e is multiplied by 1 − a_i, as in PCISPH).
+
+1. *Divergence-free solve* on the velocity at the start of the step v^n:
+   e_i = (1 − a_i) Δt (Dρ/Dt)_i(v^n + Δt a(p^v)), stopped when the mean of max(e_i, 0)/ρ0_i
+   is ≤ ``cfg.dfsph_divergence_tol``. Only compression is removed (e clamped through p ≥ 0).
+2. *Constant-density solve* on the predicted velocity v* = v^n + Δt a(p^v) + Δt a^np:
+   e_i = (1 − a_i) (ρ_i + Δt (Dρ/Dt)_i(v* + Δt a(p^ρ)) − ρ0_i), ρ_i the step's summed density of
+   §2 (which keeps a soaking particle's own term at its full mass), stopped when the mean of
+   max(e_i, 0)/ρ0_i is ≤ ``cfg.pci_tol`` (PCISPH compares the largest).
+
+With one set of pairs per step, the divergence-free solve of DFSPH (which follows the position
+update and the neighbour search) is the first solve of the next step, on the velocity the
+density solve produced; it is therefore run first here, on v^n.
+
+The step's pressure acceleration is a(p^v + p^ρ) (the integration sets
+v^{n+1} = v^n + Δt (a^np + a^p)), and ``Fluid.pressure`` = p^v + p^ρ (Pa), the pressure of that
+acceleration (absorption's p_h). Warm start: p^v and p^ρ start from the previous step's values
+(``Fluid.kappa_divergence``, ``Fluid.kappa_density``; a state built with
+``pressure_solver="dfsph"`` has them, one built for PCISPH starts every step from zero).
+
+Stops: at least ``cfg.pci_min_iterations`` and at most ``cfg.pci_iterations`` Jacobi updates per
+solve (``lax.while_loop``); with ``cfg.pci_fixed`` exactly ``cfg.pci_iterations`` per solve
+(``lax.fori_loop``, reverse-mode differentiable). Each update costs two passes over the
+fluid–fluid pairs (a gather of p/ρ0² and one of v, no kernel evaluation, no boundary pass).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ..sph.operators import Pairs, gather, gradient_sum
+from .base import Stage, StepContext, StepUpdate
+
+WARM_START = 0.5  # share of the last step's pressure a solve starts from
+FILLED_NEIGHBOURS = {2: 7, 3: 20}  # fewer neighbours (fluid + wall): no divergence source
+
+
+class DFSPHResult(eqx.Module):
+    """DFSPH outcome: the two pressures (Pa), the pressure acceleration a(p^v + p^ρ) (m/s²), the
+    final mean relative errors of the density and divergence solves and their Jacobi updates."""
+    density_pressure: Float[Array, " n"]
+    divergence_pressure: Float[Array, " n"]
+    accel: Float[Array, "n dim"]
+    residual: Float[Array, ""]
+    divergence_residual: Float[Array, ""]
+    iterations: Int[Array, ""]
+    divergence_iterations: Int[Array, ""]
+
+
+def dfsph_factor(ff: Pairs, self_sum: Float[Array, "n dim"], mass_eff: Float[Array, " n"],
+                 rest_density: Float[Array, " n"]) -> Float[Array, " n"]:
+    """α_i = ρ0_i² / (|S_i|² + m_i Σ_j m_j |∇W_ij|²) (m²), 0 where the denominator vanishes
+    (a particle without neighbours)."""
+    grad_sq = jnp.sum(ff.grad_w * ff.grad_w, -1)
+    denom = jnp.sum(self_sum * self_sum, -1) + mass_eff * jnp.sum(gather(mass_eff, ff.j) * grad_sq, 1)
+    ok = denom > 1e-12 * jnp.max(denom, initial=0.0)
+    return jnp.where(ok, rest_density ** 2 / jnp.where(ok, denom, 1.0), 0.0)
+
+
+def _jacobi(apply, response, source, p0, alpha, rest_density, dt, relaxation, tol, iterations, min_iterations,
+            fixed):
+    """Relaxed Jacobi p ← max(p + ω α e(p)/Δt², 0) from ``p0``, with the error
+    e(p) = source + response(a(p)) (kg/m³), ``apply(p)`` = a(p). Returns p, a(p), the mean of
+    max(e, 0)/ρ0 at the returned p, and the updates made."""
+    gain = relaxation * alpha / (dt * dt)
+
+    def evaluate(p):
+        a = apply(p)
+        e = source + response(a)
+        return a, e, jnp.mean(jnp.maximum(e, 0.0) / rest_density)
+
+    def body(carry):
+        p, _, e, _, it = carry
+        p = jnp.maximum(p + gain * e, 0.0)
+        a, e, res = evaluate(p)
+        return p, a, e, res, it + 1
+
+    a0, e0, r0 = evaluate(p0)
+    init = (p0, a0, e0, r0, jnp.zeros((), jnp.int32))
+    if fixed:
+        out = jax.lax.fori_loop(0, iterations, lambda _, c: body(c), init)
+    else:
+        def cond(c):
+            it, res = c[4], c[3]
+            return (it < iterations) & ((it < min_iterations) | (res > tol))
+
+        out = jax.lax.while_loop(cond, body, init)
+    p, a, _, res, it = out
+    return p, a, res, it
+
+
+def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array, "n dim"],
+          rho: Float[Array, " n"], mass_eff: Float[Array, " n"], rest_density: Float[Array, " n"],
+          weight: Float[Array, " n"], boundary_volume: Float[Array, " m"], *, iterations: int, min_iterations: int,
+          tol: float, divergence_tol: float, fixed: bool, relaxation: float = 0.5,
+          kappa_density: Float[Array, " n"] | None = None,
+          kappa_divergence: Float[Array, " n"] | None = None) -> DFSPHResult:
+    """The divergence-free then the constant-density solve of the module docstring over the
+    step's pairs ``ff``/``fb``. ``v`` is the velocity at the start of the step, ``a_np`` the
+    non-pressure acceleration, ``rho`` the summed density (§2), ``weight`` = 1 − a_i; the
+    ``kappa_*`` (Pa) are the warm starts (zero when ``None``)."""
+    n, dim = v.shape
+    inv_rho0_sq = 1.0 / (rest_density * rest_density)
+    # S_i = Σ_j m_j ∇W_ij + ρ0_i Σ_b V_b ∇W_ib and the pair terms m_j ∇W_ij, fixed for the step
+    self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
+    mass_grad = gather(mass_eff, ff.j)[..., None] * ff.grad_w
+    alpha = dfsph_factor(ff, self_sum, mass_eff, rest_density)
+
+    def accel(p):
+        q = p * inv_rho0_sq
+        return -q[:, None] * self_sum - jnp.einsum("nk,nkd->nd", gather(q, ff.j), mass_grad)
+
+    def rate(u):  # (Dρ/Dt)_i = u_i·S_i − Σ_j m_j u_j·∇W_ij (kg/m³/s)
+        return jnp.sum(u * self_sum, -1) - jnp.einsum("nkd,nkd->n", gather(u, ff.j), mass_grad)
+
+    def response(a):  # density change over Δt from the velocity change Δt a
+        return weight * (dt * dt) * rate(a)
+
+    def warm(kappa, source):  # half the last step's pressure, where the source compresses
+        return jnp.zeros((n,), v.dtype) if kappa is None else jnp.where(source > 0, WARM_START * kappa, 0.0)
+
+    common = dict(rest_density=rest_density, dt=dt, relaxation=relaxation, iterations=iterations,
+                  min_iterations=min_iterations, fixed=fixed)
+    # divergence-free solve: only compression is a source, and not at a particle with a
+    # deficient neighbourhood (the free surface), whose density rate is not meaningful
+    filled = jnp.sum(ff.mask, 1) + jnp.sum(fb.mask, 1) >= FILLED_NEIGHBOURS[dim]
+    src_v = weight * jnp.where(filled, jnp.maximum(dt * rate(v), 0.0), 0.0)
+    p_v, a_v, res_v, it_v = _jacobi(accel, response, src_v, warm(kappa_divergence, src_v), alpha,
+                                    tol=divergence_tol, **common)
+    # constant-density solve on v* = v + Δt (a^v + a^np)
+    v_star = v + dt * (a_v + a_np)
+    src_r = weight * (rho - rest_density + dt * rate(v_star))
+    p_r, a_r, res_r, it_r = _jacobi(accel, response, src_r, warm(kappa_density, src_r), alpha, tol=tol, **common)
+    return DFSPHResult(density_pressure=p_r, divergence_pressure=p_v, accel=a_v + a_r, residual=res_r,
+                       divergence_residual=res_v, iterations=it_r, divergence_iterations=it_v)
+
+
+class DFSPH(Stage):
+    """The pressure solve of the module docstring on the non-pressure acceleration of the stages
+    before it (``SimConfig.pressure_solver == "dfsph"``)."""
+
+    phase = "pressure"
+    name = "dfsph"
+
+    @classmethod
+    def needed(cls, cfg) -> bool:
+        return cfg.pressure_solver == "dfsph"
+
+    def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
+        cfg, f = ctx.cfg, ctx.fluid
+        res = dfsph(ctx.dt, ctx.ff, ctx.fb, f.v, update.accel, ctx.rho, ctx.mass, ctx.rest_density, ctx.weight,
+                    ctx.boundary.volume, iterations=cfg.pci_iterations, min_iterations=cfg.pci_min_iterations,
+                    tol=cfg.pci_tol, divergence_tol=cfg.dfsph_divergence_tol, fixed=cfg.pci_fixed,
+                    relaxation=cfg.dfsph_relaxation, kappa_density=f.kappa_density,
+                    kappa_divergence=f.kappa_divergence)
+        fluid = eqx.tree_at(lambda q: q.pressure, update.fluid, res.density_pressure + res.divergence_pressure)
+        if f.kappa_density is not None and f.kappa_divergence is not None:
+            fluid = eqx.tree_at(lambda q: (q.kappa_density, q.kappa_divergence), fluid,
+                                (res.density_pressure, res.divergence_pressure), is_leaf=lambda x: x is None)
+        return eqx.tree_at(lambda u: (u.pressure_accel, u.fluid, u.pressure_residual, u.pressure_iterations), update,
+                           (res.accel, fluid, res.residual, res.iterations + res.divergence_iterations))

@@ -1,0 +1,184 @@
+"""DFSPH pressure stage (jaxpaint/physics/dfsph.py; docs/model.md §3.2): a settled hydrostatic
+tank, momentum on a free block, the 2D dam break, gradients through the fixed-iteration mode, and
+the cost of one solver iteration against PCISPH's."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxpaint as jp
+from jaxpaint.config import SimConfig
+from jaxpaint.inverse.fit import sized_for
+from jaxpaint.physics import DFSPH, PCISPH, stages_for
+from jaxpaint.physics.boundary import box_walls
+from jaxpaint.physics.dfsph import dfsph
+from jaxpaint.physics.pressure import pcisph
+from jaxpaint.scene import build_scene
+from jaxpaint.scenes.engine import DAM_A
+from jaxpaint.scenes.geometry import lattice_block
+from jaxpaint.step import step_context
+
+G = 9.81
+
+
+def test_config_selects_one_pressure_stage():
+    cfg = SimConfig(dim=2, spacing=0.01, dt=1e-3)
+    assert [type(s) for s in stages_for(cfg) if s.phase == "pressure"] == [PCISPH]
+    cfg = dataclasses.replace(cfg, pressure_solver="dfsph")
+    assert [type(s) for s in stages_for(cfg) if s.phase == "pressure"] == [DFSPH]
+    with pytest.raises(ValueError, match="pressure_solver"):
+        SimConfig(dim=2, spacing=0.01, dt=1e-3, pressure_solver="iisph")
+    with pytest.raises(ValueError, match="dfsph_divergence_tol"):
+        SimConfig(dim=2, spacing=0.01, dt=1e-3, dfsph_divergence_tol=0.0)
+    with pytest.raises(ValueError, match="dfsph_relaxation"):
+        SimConfig(dim=2, spacing=0.01, dt=1e-3, dfsph_relaxation=1.5)
+
+
+# ---------------------------------------------------------------- hydrostatic tank
+@pytest.fixture(scope="module")
+def settled_tank():
+    """The 2D tank of tests/test_engine.py (20 × 20 particles, 0.2 m deep) with DFSPH: settled
+    for 0.8 s with a damping viscosity, then 0.1 s with water's, averaging the last 10 samples."""
+    scene = jp.make_scene("hydrostatic", dim=2, dt=1e-3, pressure_solver="dfsph")
+    water = scene.params
+    damped = scene.with_params(water.set("water.viscosity", 0.5))
+    scene = jp.simulate(damped, 800, chunk=200).scene.with_params(water)
+    p, rho = [], []
+    for _ in range(10):
+        scene = jp.simulate(scene, 10, chunk=10).scene
+        p.append(np.asarray(scene.state.fluid.pressure))
+        rho.append(np.asarray(scene.state.fluid.rho))
+    return scene, np.mean(p, 0), np.mean(rho, 0)
+
+
+def test_dfsph_hydrostatic_density_error_below_one_percent(settled_tank):
+    scene, _, rho = settled_tank
+    z = np.asarray(scene.state.fluid.x)[:, 1]
+    interior = z < z.max() - 2 * scene.cfg.support  # the free surface has a kernel deficiency
+    err = np.abs(rho[interior] / 1000.0 - 1.0)
+    assert err.max() < 0.01
+    assert err.mean() < 0.005
+    # the warm start is state, and carries the last step's pressures
+    assert float(jnp.max(scene.state.fluid.kappa_density)) > 0.0
+    assert float(scene.state.health.pci_residual) <= scene.cfg.pci_tol
+
+
+def test_dfsph_hydrostatic_pressure_at_the_bottom_is_rho_g_h(settled_tank):
+    scene, p, _ = settled_tank
+    z = np.asarray(scene.state.fluid.x)[:, 1]
+    sel = (z < z.max() - 2 * scene.cfg.support) & (z > 2 * scene.cfg.spacing)
+    slope, p_floor = np.polyfit(z[sel], p[sel], 1)
+    H = z.max() + scene.cfg.spacing / 2  # the free surface half a spacing above the top particles
+    assert -slope == pytest.approx(1000.0 * G, rel=0.05)
+    assert p_floor == pytest.approx(1000.0 * G * H, rel=0.05)  # the fitted pressure at the floor z = 0
+
+
+# ---------------------------------------------------------------- momentum
+def test_dfsph_conserves_linear_momentum():
+    """Pressure + viscosity with gravity off and no walls: Σ m v constant to round-off (float64)."""
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        x = lattice_block((0.0, 0.0), (12, 12), 0.01) + rng.normal(0, 0.001, (144, 2))
+        v = rng.normal(0, 0.2, (144, 2))
+        cfg = SimConfig(dim=2, spacing=0.01, dt=5e-4, gravity=(0.0, 0.0), pressure_solver="dfsph")
+        params = jp.Materials.create({"water": {"viscosity": 0.05}}, dtype=jnp.float64)
+        scene = build_scene("block", cfg, params, x, np.zeros(144, np.int32), v=v, dtype=jnp.float64)
+        m = np.asarray(scene.state.fluid.mass)[:, None]
+        p0 = np.sum(m * np.asarray(scene.state.fluid.v), 0)
+        out = jp.simulate(scene, 40, chunk=40).state
+        p1 = np.sum(m * np.asarray(out.fluid.v), 0)
+        scale = np.sum(m * np.abs(np.asarray(out.fluid.v)), 0)
+        assert np.all(np.abs(p1 - p0) <= 1e-12 * scale)
+        assert float(out.health.max_speed) > 0.05
+        assert float(jnp.max(out.fluid.pressure)) > 0.0  # the pressure solve really acted
+
+
+# ---------------------------------------------------------------- dam break
+def test_dfsph_dam_break_runs_and_its_front_moves():
+    base = jp.make_scene("dam_break", dim=2)
+    scene = jp.make_scene("dam_break", dim=2, pressure_solver="dfsph")
+    assert scene.state.fluid.kappa_density is not None and base.state.fluid.kappa_density is None
+    res = jp.simulate(scene, 200, chunk=100)  # raises SimulationError on a broken limit
+    x0 = np.asarray(scene.state.fluid.x)[:, 0].max()
+    x = np.asarray(res.state.fluid.x)
+    assert np.all(np.isfinite(x))
+    assert (x[:, 0].max() - x0) / DAM_A > 0.5  # the surge front has run half a column width
+    assert float(res.state.health.max_density_error) < 0.05
+    # a state built for PCISPH runs with DFSPH too (each step starts from zero pressure)
+    cold = dataclasses.replace(base, cfg=dataclasses.replace(base.cfg, pressure_solver="dfsph"))
+    out = jp.simulate(cold, 20, chunk=20).state
+    assert out.fluid.kappa_density is None and np.all(np.isfinite(np.asarray(out.fluid.x)))
+
+
+# ---------------------------------------------------------------- differentiable rollout
+def test_gradient_through_fixed_iteration_dfsph_matches_fd():
+    with jax.enable_x64(True):
+        x = lattice_block((0.0, 0.0), (6, 6), 0.01)
+        cfg = SimConfig(dim=2, spacing=0.01, dt=1e-3, pci_fixed=True, pci_iterations=4, pressure_solver="dfsph")
+        walls = box_walls((0.0, 0.0), (0.06, 0.06), 0.01)
+        params = jp.Materials.create({"water": {"viscosity": 0.05}}, dtype=jnp.float64)
+        scene = build_scene("box", cfg, params, x, np.zeros(36, np.int32), boundary_x=walls, dtype=jnp.float64)
+        scene = sized_for(scene, 20)
+
+        @jax.jit
+        def loss(mu):
+            p = scene.params.set("water.viscosity", mu)
+            s, _ = jp.rollout(scene.cfg, p, scene.state, 20, checkpoint="step")
+            return jnp.sum(s.fluid.mass * jnp.sum(s.fluid.v ** 2, -1))
+
+        g = jax.grad(loss)(0.05)
+        eps = 1e-5
+        fd = (loss(0.05 + eps) - loss(0.05 - eps)) / (2 * eps)
+        assert np.isfinite(g) and g != 0.0
+        assert g == pytest.approx(float(fd), rel=1e-4)
+
+
+# ---------------------------------------------------------------- cost of an iteration
+def _loop_body_counts(fn) -> dict[str, int]:
+    """Counts of gather and kernel-evaluating (sqrt, pow) operations inside the loop bodies of
+    ``fn``'s jaxpr (what one solver iteration does)."""
+    counts = {"gather": 0, "kernel": 0}
+
+    def walk(jaxpr, inside):
+        for eqn in jaxpr.eqns:
+            name = eqn.primitive.name
+            if inside and name == "gather":
+                counts["gather"] += 1
+            if inside and name in ("sqrt", "rsqrt", "pow", "integer_pow", "exp"):
+                counts["kernel"] += 1
+            for sub in _subjaxprs(eqn):
+                walk(sub, inside or name in ("while", "scan"))
+
+    walk(jax.make_jaxpr(fn)().jaxpr, False)
+    return counts
+
+
+def _subjaxprs(eqn):
+    for v in eqn.params.values():
+        for u in (v if isinstance(v, (tuple, list)) else (v,)):
+            if hasattr(u, "jaxpr") and hasattr(u.jaxpr, "eqns"):
+                yield u.jaxpr
+            elif hasattr(u, "eqns"):
+                yield u
+
+
+def test_dfsph_iteration_evaluates_no_kernel_and_fewer_gathers_than_pcisph():
+    scene = jp.make_scene("dam_break", dim=2, spacing=DAM_A / 8)
+    cfg = dataclasses.replace(scene.cfg, pci_fixed=True)
+    ctx = step_context(cfg, scene.params, scene.state)
+    f, b = ctx.fluid, ctx.boundary
+    a_np = jnp.broadcast_to(jnp.asarray(cfg.gravity, f.x.dtype), f.x.shape)
+    kw = dict(iterations=3, min_iterations=1, tol=cfg.pci_tol, fixed=True)
+    pci = _loop_body_counts(lambda: pcisph(ctx.kernel, ctx.box, ctx.pcisph_delta, ctx.dt, ctx.ff, ctx.fb, f.x, f.v,
+                                           a_np, ctx.mass, ctx.rest_density, ctx.weight, b.x, b.volume, **kw).accel)
+    dfs = _loop_body_counts(lambda: dfsph(ctx.dt, ctx.ff, ctx.fb, f.v, a_np, ctx.rho, ctx.mass, ctx.rest_density,
+                                          ctx.weight, b.volume, divergence_tol=0.01, **kw).accel)
+    # PCISPH: predicted positions over both lists, kernel values, then a gather of p/ρ0²;
+    # DFSPH (two loops, one per solve): a gather of p/ρ0² and one of the velocities each
+    assert pci["kernel"] > 0 and dfs["kernel"] == 0
+    assert dfs["gather"] / 2 < pci["gather"]
