@@ -41,6 +41,7 @@ class Features:
     elastic: bool = False
     diffusion: bool = False
     absorption: bool = False
+    surface_tension: bool = False  # cohesion, curvature and adhesion (jaxpaint.physics.surface_tension)
     n_pigments: int = 0
 
     def __post_init__(self):

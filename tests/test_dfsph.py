@@ -21,22 +21,31 @@ from jaxpaint.physics.pressure import pcisph
 from jaxpaint.scene import build_scene
 from jaxpaint.scenes.engine import DAM_A
 from jaxpaint.scenes.geometry import lattice_block
-from jaxpaint.step import step_context
+from jaxpaint.step import step, step_context
 
 G = 9.81
 
 
-def test_config_selects_one_pressure_stage():
-    cfg = SimConfig(dim=2, spacing=0.01, dt=1e-3)
+def test_config_selects_one_pressure_stage_and_builds_its_state():
+    cfg = SimConfig(dim=2, spacing=0.01, dt=1e-3, gravity=(0.0, 0.0))
     assert [type(s) for s in stages_for(cfg) if s.phase == "pressure"] == [PCISPH]
-    cfg = dataclasses.replace(cfg, pressure_solver="dfsph")
-    assert [type(s) for s in stages_for(cfg) if s.phase == "pressure"] == [DFSPH]
+    dcfg = dataclasses.replace(cfg, pressure_solver="dfsph")
+    assert [type(s) for s in stages_for(dcfg) if s.phase == "pressure"] == [DFSPH]
     with pytest.raises(ValueError, match="pressure_solver"):
         SimConfig(dim=2, spacing=0.01, dt=1e-3, pressure_solver="iisph")
     with pytest.raises(ValueError, match="dfsph_divergence_tol"):
         SimConfig(dim=2, spacing=0.01, dt=1e-3, dfsph_divergence_tol=0.0)
     with pytest.raises(ValueError, match="dfsph_relaxation"):
         SimConfig(dim=2, spacing=0.01, dt=1e-3, dfsph_relaxation=1.5)
+    # the warm start exists only in a state built for DFSPH; a PCISPH-built state runs cold
+    x = lattice_block((0.0, 0.0), (4, 4), 0.01) * 0.9
+    water = jp.Materials.create({"water": {"viscosity": 0.05}})
+    pci = build_scene("block", cfg, water, x, np.zeros(16, np.int32))
+    dfs = build_scene("block", dcfg, water, x, np.zeros(16, np.int32))
+    assert pci.state.fluid.kappa_density is None and pci.state.fluid.kappa_divergence is None
+    assert float(jnp.sum(jnp.abs(dfs.state.fluid.kappa_density))) == 0.0
+    cold = jax.jit(lambda s: step(dfs.cfg, water, s))(pci.state)
+    assert cold.fluid.kappa_density is None and float(jnp.max(cold.fluid.pressure)) > 0.0
 
 
 # ---------------------------------------------------------------- hydrostatic tank
@@ -47,7 +56,7 @@ def settled_tank():
     scene = jp.make_scene("hydrostatic", dim=2, dt=1e-3, pressure_solver="dfsph")
     water = scene.params
     damped = scene.with_params(water.set("water.viscosity", 0.5))
-    scene = jp.simulate(damped, 800, chunk=200).scene.with_params(water)
+    scene = jp.simulate(damped, 800, chunk=10).scene.with_params(water)  # one compiled chunk
     p, rho = [], []
     for _ in range(10):
         scene = jp.simulate(scene, 10, chunk=10).scene
@@ -99,20 +108,21 @@ def test_dfsph_conserves_linear_momentum():
 
 
 # ---------------------------------------------------------------- dam break
-def test_dfsph_dam_break_runs_and_its_front_moves():
-    base = jp.make_scene("dam_break", dim=2)
-    scene = jp.make_scene("dam_break", dim=2, pressure_solver="dfsph")
-    assert scene.state.fluid.kappa_density is not None and base.state.fluid.kappa_density is None
-    res = jp.simulate(scene, 200, chunk=100)  # raises SimulationError on a broken limit
+@pytest.fixture(scope="module")
+def dam_break():
+    """The 2D dam break preset with DFSPH (its own state, with the warm start)."""
+    return jp.make_scene("dam_break", dim=2, pressure_solver="dfsph")
+
+
+def test_dfsph_dam_break_runs_and_its_front_moves(dam_break):
+    scene = dam_break
+    assert scene.state.fluid.kappa_density is not None
+    res = jp.simulate(scene, 200, chunk=200)  # raises SimulationError on a broken limit
     x0 = np.asarray(scene.state.fluid.x)[:, 0].max()
     x = np.asarray(res.state.fluid.x)
     assert np.all(np.isfinite(x))
     assert (x[:, 0].max() - x0) / DAM_A > 0.5  # the surge front has run half a column width
     assert float(res.state.health.max_density_error) < 0.05
-    # a state built for PCISPH runs with DFSPH too (each step starts from zero pressure)
-    cold = dataclasses.replace(base, cfg=dataclasses.replace(base.cfg, pressure_solver="dfsph"))
-    out = jp.simulate(cold, 20, chunk=20).state
-    assert out.fluid.kappa_density is None and np.all(np.isfinite(np.asarray(out.fluid.x)))
 
 
 # ---------------------------------------------------------------- differentiable rollout
@@ -125,15 +135,15 @@ def test_gradient_through_fixed_iteration_dfsph_matches_fd():
         scene = build_scene("box", cfg, params, x, np.zeros(36, np.int32), boundary_x=walls, dtype=jnp.float64)
         scene = sized_for(scene, 20)
 
-        @jax.jit
         def loss(mu):
             p = scene.params.set("water.viscosity", mu)
-            s, _ = jp.rollout(scene.cfg, p, scene.state, 20, checkpoint="step")
+            s, _ = jp.rollout(scene.cfg, p, scene.state, 20)
             return jnp.sum(s.fluid.mass * jnp.sum(s.fluid.v ** 2, -1))
 
-        g = jax.grad(loss)(0.05)
+        value_and_grad = jax.jit(jax.value_and_grad(loss))  # one compilation for AD and FD
+        g = value_and_grad(0.05)[1]
         eps = 1e-5
-        fd = (loss(0.05 + eps) - loss(0.05 - eps)) / (2 * eps)
+        fd = (value_and_grad(0.05 + eps)[0] - value_and_grad(0.05 - eps)[0]) / (2 * eps)
         assert np.isfinite(g) and g != 0.0
         assert g == pytest.approx(float(fd), rel=1e-4)
 
@@ -167,8 +177,8 @@ def _subjaxprs(eqn):
                 yield u
 
 
-def test_dfsph_iteration_evaluates_no_kernel_and_fewer_gathers_than_pcisph():
-    scene = jp.make_scene("dam_break", dim=2, spacing=DAM_A / 8)
+def test_dfsph_iteration_evaluates_no_kernel_and_fewer_gathers_than_pcisph(dam_break):
+    scene = dam_break
     cfg = dataclasses.replace(scene.cfg, pci_fixed=True)
     ctx = step_context(cfg, scene.params, scene.state)
     f, b = ctx.fluid, ctx.boundary

@@ -12,9 +12,10 @@ from .dfsph import DFSPH
 from .diffusion import Diffusion
 from .elasticity import Elasticity
 from .pressure import PCISPH
+from .surface_tension import SurfaceTension
 from .viscosity import ExplicitViscosity, ImplicitViscosity
 
-STAGES = (Elasticity, ExplicitViscosity, ImplicitViscosity, PCISPH, DFSPH, Diffusion, Absorption)
+STAGES = (Elasticity, SurfaceTension, ExplicitViscosity, ImplicitViscosity, PCISPH, DFSPH, Diffusion, Absorption)
 
 
 def stages_for(cfg) -> tuple[Stage, ...]:
@@ -25,4 +26,4 @@ def stages_for(cfg) -> tuple[Stage, ...]:
 
 
 __all__ = ["PHASES", "STAGES", "Stage", "StepContext", "StepUpdate", "stages_for", "Absorption", "Diffusion",
-           "Elasticity", "PCISPH", "DFSPH", "ExplicitViscosity", "ImplicitViscosity"]
+           "Elasticity", "PCISPH", "DFSPH", "ExplicitViscosity", "ImplicitViscosity", "SurfaceTension"]

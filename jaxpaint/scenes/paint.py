@@ -65,9 +65,11 @@ VISCOELASTIC_MATERIALS = {
 
 
 def features_for(materials: Mapping[str, Mapping[str, float]], n_pigments: int, has_paper: bool,
-                 viscosity: str, fitted: Iterable[str] = ()) -> Features:
+                 viscosity: str, fitted: Iterable[str] = (), surface_forces: bool = False) -> Features:
     """The stages a scene needs: elastic if any elasticity > 0, absorption if any capillary
-    radius > 0 and there is paper, diffusion if there is pigment and any diffusivity > 0.
+    radius > 0 and there is paper, diffusion if there is pigment and any diffusivity > 0,
+    surface tension and adhesion (:mod:`jaxpaint.physics.surface_tension`) only if
+    ``surface_forces`` and any surface tension > 0 (opt-in: off in every preset).
     ``fitted`` (``"MATERIAL.PARAM"`` keys) forces the stage of each fitted parameter on."""
     fitted = {k.split(".", 1)[-1] for k in fitted}
 
@@ -78,8 +80,9 @@ def features_for(materials: Mapping[str, Mapping[str, float]], n_pigments: int, 
     absorption = has_paper and (any_positive("capillary_radius") or
                                 bool(fitted & {"capillary_radius", "surface_tension", "contact_angle"}))
     diffusion = n_pigments > 0 and (any_positive("diffusivity_weight") or "diffusivity_weight" in fitted)
+    surface = bool(surface_forces) and any_positive("surface_tension")
     return Features(viscosity=viscosity, elastic=elastic, diffusion=diffusion, absorption=absorption,
-                    n_pigments=n_pigments)
+                    surface_tension=surface, n_pigments=n_pigments)
 
 
 def diffusion_substeps(dt: float, support: float, materials: Mapping[str, Mapping[str, float]],
@@ -99,12 +102,14 @@ def diffusion_substeps(dt: float, support: float, materials: Mapping[str, Mappin
 def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[str, Mapping[str, float]],
                 blocks: list, paper_x: np.ndarray | None, steps: int, viscosity: str = "implicit",
                 fitted: Iterable[str] = (), drying: DryingSpec | None = None, view: View | None = None,
-                absorbent: bool = True, rim: bool = True, walls: np.ndarray | None = None, **cfg_kw) -> Scene:
+                absorbent: bool = True, rim: bool = True, walls: np.ndarray | None = None,
+                surface_forces: bool = False, **cfg_kw) -> Scene:
     """Assemble a paint scene from ``blocks`` = [(positions, material name, pigment C, velocity)]
     (m, -, mass fraction, m/s) of ``materials`` (name -> parameter values) on the sheet
     ``paper_x`` (:func:`~jaxpaint.scenes.geometry.paper`; ``absorbent`` False makes it a plate
     that drinks nothing) in a rim 8 spacings high (``rim``), with extra non-absorbing ``walls``
-    (e.g. a tank). The stages follow the materials (:func:`features_for`), the diffusion
+    (e.g. a tank); ``surface_forces`` switches surface tension and adhesion on. The stages
+    follow the materials (:func:`features_for`), the diffusion
     sub-steps :func:`diffusion_substeps`; the speed limit is 10 × (initial + free-fall speed from
     the top) unless ``cfg_kw`` gives one."""
     names = list(materials)
@@ -114,7 +119,7 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[st
     v = np.concatenate([np.broadcast_to(np.asarray(b[3], float), b[0].shape) for b in blocks])
     has_paper = paper_x is not None and len(paper_x) > 0
     has_walls = walls is not None and len(walls) > 0
-    feats = features_for(materials, 1, has_paper and absorbent, viscosity, fitted)
+    feats = features_for(materials, 1, has_paper and absorbent, viscosity, fitted, surface_forces)
     substeps = diffusion_substeps(dt, 2 * dp, materials) if feats.diffusion else 1
     # loud failure on a blow-up: speed limit 10 x (initial + free-fall speed from the top)
     if "speed_limit" not in cfg_kw:

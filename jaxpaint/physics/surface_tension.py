@@ -1,0 +1,235 @@
+"""Surface tension and adhesion (Akinci, Akinci & Teschner 2013), calibrated to the physical γ and θ.
+
+Akinci et al. write the surface force on fluid particle i as a sum over fluid neighbours j of
+cohesion (a spline kernel C(r) that attracts beyond r ≈ 0.28 h and repels inside) and a
+curvature term built from the surface normals n_i = h Σ_j m_j/ρ_j ∇W_ij, both scaled by the
+symmetric correction K_ij = 2ρ0/(ρ_i + ρ_j), and an adhesion to boundary particles b with their
+adhesion kernel A(r). Here, per unit mass (m/s²), with q = r/h, r̂_ij = (x_i − x_j)/r and the
+material's physical surface tension γ (N/m) and contact angle θ (rad):
+
+    a_i = − Σ_j k_ij K_ij [ m_j/(ρ0_ij h^d) ĉ(q) r̂_ij + 2 m_j/(m_i + m_j) (n_i − n_j) ]   (cohesion, curvature)
+          − k_i β_i Σ_b V_b/h^d â(q_ib) r̂_ib                                                  (adhesion)
+
+    k_ij = γ_ij / (ρ0_ij G) (m/s²),  γ_ij, ρ0_ij the pair means,  β_i = (1 + cos θ_i) G / W_a.
+
+* ĉ(q) = c_s s(q) with Akinci's spline s = (1−q)³q³ for ½ < q ≤ 1, 2(1−q)³q³ − 1/64 for
+  0 < q ≤ ½; â(q) = (−4q² + 6q − 2)^{1/4} for ½ < q ≤ 1 (their A). Written with V_j/h^d
+  instead of Akinci's m_j C(r), the weight of cohesion against curvature is one dimensionless
+  number c_s at every resolution and density. c_s = 3200/π (:data:`COHESION_SCALE`) is a tenth
+  of Akinci's weight for water (ρ0 = 1000 kg/m³, 3D); measured in 2D at d_p = 1 mm, h = 2 d_p:
+  with their weight (32000/π) the particles lock into a crystal and a 2:1 block keeps its shape
+  (second-moment anisotropy 3.0 → 2.8–3.3 over 0.4 s at μ = 0.05 and 0.5 Pa s); with a tenth it
+  rounds up (3.0 → 0.2 in 0.12 s); without cohesion the block falls apart.
+* The curvature term carries 2 m_j/(m_i + m_j) (= 1 for equal masses, Akinci's form) and the
+  cohesion the pair mean ρ0_ij, so every pair force is equal and opposite: momentum is conserved.
+  The normals are SPlisHSPlasH's (∇W_ij as is, pointing into the liquid at its surface).
+* **Calibration** G (m²): γ = k ρ0 G. :func:`lattice_constants` computes the flat-surface tension
+  of the discrete model on the lattice: the excess anisotropy of the stage's pair virial in a
+  periodic lattice slab (Kirkwood–Buff / Irving–Kirkwood, γ = (1/2A) Σ_{i<j} (r_z f_z − r_x f_x)
+  over both faces, with the slab's summed densities, normals and K_ij). A relaxed liquid is not
+  the lattice: the tension it shows is :data:`RELAXED_TENSION` times the lattice value, measured
+  in 2D as the slope of the interior PCISPH pressure against 1/R of resting discs (d_p = 1 mm,
+  R = 4.07 and 10.03 d_p, μ = 1 Pa s, 3000 steps of 2e-4 s, the mean pressure inside R/2 over 40
+  instants of the last two thirds): with factor 2.43 the slope was 1.27 γ, with 3.38 it was
+  0.92 γ; both give 3.1. (Factor 1 gave 2.43 γ at 1 mm and 2.53 γ at 0.5 mm, R = 4, 7, 10 d_p,
+  μ = 0.5 Pa s.) :func:`tension_constants` returns the product. 3D is not measured (factor 1,
+  the lattice value).
+* **Bulk tension**: cohesion has a bulk virial, a uniform tension −p_c = −k ρ0 β_bg (β_bg of
+  :func:`lattice_constants`) that the one-sided PCISPH pressure (p ≥ 0, §3.2) carries, so the
+  interior PCISPH pressure of a resting drop is p_0 + γ/R with p_0 ≈ p_c, not the Laplace
+  pressure alone (2D: p_c = 0.73 γ/h on the lattice, 1.45 γ/R at R = 4 d_p; the fit above gave
+  p_0 = 0.55 γ/h). The Laplace pressure is the difference between drops of two radii (p_0
+  cancels). An SPH-pressure offset of p_c (zero in the bulk, outward at a free surface) was tried
+  with Akinci's full cohesion weight and removed: the relaxed drop is not the lattice, and the
+  offset left the interior stretched (ρ ≈ 0.93 ρ0, PCISPH pressure 0).
+* **Contact angle** (Young–Dupré): cohesion and normals see only fluid, so a wall without
+  adhesion costs the liquid its full γ (γ_sl = γ − W, γ_sv = 0); Young γ_sv − γ_sl = γ cos θ then
+  asks for a work of adhesion W = γ (1 + cos θ), which β_i sets: W_a (m²) is the work of adhesion
+  per unit k ρ0 β of a lattice half-space of liquid on a 4-layer lattice wall (minus the pair
+  energy per area, :func:`lattice_constants`). Limits: θ = π gives no adhesion (the wall still
+  holds the liquid by pressure and its density term, so a non-wetting drop's discrete angle is
+  below π); θ → 0 is complete wetting (W = 2γ); the mapping assumes the liquid's structure at a
+  wall is that at a free surface, and walls of lattice volume continuing the fluid lattice (the
+  presets' paper and walls). Not checked against a sessile drop yet.
+
+Time step: a capillary wave of wavelength d_p must be resolved (Brackbill et al. 1992),
+Δt ≤ √(ρ d_p³ / (2π γ)) (``capillary``), and the cohesive tension p_c makes the particle network
+stiff: a tension wave of speed c = √(p_c/ρ0) is resolved as the CFL bound resolves the flow,
+Δt ≤ 0.4 d_p / c (``cohesion``).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ..sph.kernels import Kernel
+from ..sph.operators import Pairs, gather, gradient_sum
+from .base import Stage, StepContext, StepUpdate, largest, limit
+
+COHESION_SCALE = 3200.0 / math.pi  # c_s: ĉ = c_s s(q), a tenth of Akinci's m_j C(r) for water in 3D (module docstring)
+RELAXED_TENSION = {2: 3.1, 3: 1.0}  # tension of the relaxed liquid / the lattice value (module docstring)
+
+
+def cohesion_spline(q):
+    """ĉ(q) of Akinci et al.'s cohesion kernel (dimensionless; q = r/h): c_s × [(1−q)³q³
+    for ½ < q ≤ 1, 2(1−q)³q³ − 1/64 for 0 < q ≤ ½, 0 beyond]."""
+    t = jnp.clip(1.0 - q, 0.0, 1.0)
+    s = t ** 3 * q ** 3
+    s = jnp.where(q <= 0.5, 2.0 * s - 1.0 / 64.0, s)
+    return COHESION_SCALE * jnp.where(q < 1.0, s, 0.0)
+
+
+def adhesion_spline(q):
+    """â(q) of Akinci et al.'s adhesion kernel (dimensionless): (−4q² + 6q − 2)^{1/4} for ½ < q < 1, else 0."""
+    arg = jnp.where((q > 0.5) & (q < 1.0), -4.0 * q * q + 6.0 * q - 2.0, 0.0)
+    return jnp.where(arg > 0, jnp.maximum(arg, 1e-30) ** 0.25, 0.0)
+
+
+def _slab_neighbours(dim: int, dp: float, h: float, layers: int, z_of):
+    """Lattice images around a column (one particle per layer, periodic horizontally):
+    for every layer k, the separations x_k − x_j (m) and the partner layer j of all pairs within h."""
+    n = int(math.ceil(h / dp)) + 1
+    rng = np.arange(-n, n + 1) * dp
+    hor = np.stack(np.meshgrid(*([rng] * (dim - 1)), indexing="ij"), -1).reshape(-1, dim - 1)
+    out = []
+    for k in range(layers):
+        seps, partners = [], []
+        for j in range(layers):
+            dz = z_of(k) - z_of(j)
+            r = np.concatenate([-hor, np.full((len(hor), 1), dz)], 1)
+            d = np.linalg.norm(r, axis=1)
+            keep = (d < h) & (d > 0)
+            seps.append(r[keep])
+            partners.append(np.full(int(keep.sum()), j))
+        out.append((np.concatenate(seps), np.concatenate(partners)))
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def lattice_constants(kernel: Kernel, spacing: float) -> tuple[float, float, float]:
+    """``(G, W_a, β_bg)`` (m², m², m) of the model on the cubic lattice of ``spacing`` (m) with ``kernel``.
+
+    G is the flat-surface tension per unit k ρ0 (γ = k ρ0 G) from the pair-virial anisotropy of a
+    periodic slab of 24 lattice layers; W_a the work of adhesion per unit k ρ0 β of a fluid
+    half-space (16 layers) on a 4-layer wall; β_bg the bulk cohesive tension per unit k ρ0
+    (p_c = k ρ0 β_bg = −(1/2d V) Σ_j r_j·f_j over a full lattice neighbourhood). Host side (NumPy).
+    """
+    dim, h = kernel.dim, kernel.h
+    from ..sph.kernels import lattice_offsets, lattice_volume
+
+    vol = lattice_volume(Kernel(kernel.name, dim, h), spacing)
+    area = spacing ** (dim - 1)
+
+    def ev(f, *a):
+        with jax.ensure_compile_time_eval():
+            return np.asarray(f(*[jnp.asarray(v) for v in a]), np.float64)
+
+    # bulk virial of cohesion (k = ρ0 = 1, m = V): f·r = −V²/h^d ĉ(q) r
+    off = lattice_offsets(dim, spacing, h)
+    rb = np.linalg.norm(off, axis=1)
+    beta_bg = vol / (2 * dim * h ** dim) * float(np.sum(ev(cohesion_spline, rb / h) * rb))
+
+    # periodic slab: densities, normals (vertical), then the pair virial of the stage's forces
+    layers = 24
+    z = lambda k: (k + 0.5) * spacing  # noqa: E731
+    nb = _slab_neighbours(dim, spacing, h, layers, z)
+    rho = np.array([vol * (kernel.w0() + np.sum(ev(kernel.w, np.sum(r * r, 1)))) for r, _ in nb])  # ρ/ρ0
+    grads = [ev(kernel.grad_w, r) for r, _ in nb]
+    normal = np.array([h * np.sum((vol / rho[j])[:, None] * g, 0) for (r, j), g in zip(nb, grads)])
+    total = 0.0
+    for k, (r, j) in enumerate(nb):
+        d = np.linalg.norm(r, axis=1)
+        K = 2.0 / (rho[k] + rho[j])
+        f = -K[:, None] * (vol * vol / h ** dim * ev(cohesion_spline, d / h)[:, None] * r / d[:, None]
+                           + vol * (normal[k] - normal[j]))
+        total += 0.5 * float(np.sum(r[:, -1] * f[:, -1] - r[:, 0] * f[:, 0]))
+    G = total / (2.0 * area)
+
+    # work of adhesion: −(pair energy per area), φ(r) = −V V_b/h^d · h ∫_q^1 â(t) dt (k = ρ0 = β = 1)
+    t = np.linspace(0.5, 1.0, 4001)
+    a = ev(adhesion_spline, t)
+    tail = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
+    tail = tail[-1] - tail  # ∫_t^1 â
+    fluid_layers, wall_layers = 16, 4
+    n = int(math.ceil(h / spacing)) + 1
+    rng = np.arange(-n, n + 1) * spacing
+    hor = np.stack(np.meshgrid(*([rng] * (dim - 1)), indexing="ij"), -1).reshape(-1, dim - 1)
+    energy = 0.0
+    for k in range(fluid_layers):
+        for b in range(wall_layers):
+            dz = (k + 0.5) * spacing + (b + 0.5) * spacing
+            d = np.sqrt(np.sum(hor * hor, 1) + dz * dz)
+            q = d[d < h] / h
+            energy -= vol * vol / h ** dim * h * float(np.sum(np.interp(q, t, tail, left=tail[0])))
+    W_a = -energy / area
+    return float(G), float(W_a), float(beta_bg)
+
+
+def tension_constants(kernel: Kernel, spacing: float) -> tuple[float, float, float]:
+    """``(G, W_a, β_bg)`` of :func:`lattice_constants` with G times :data:`RELAXED_TENSION`:
+    the calibration the stage uses (γ = k ρ0 G)."""
+    G, W_a, beta_bg = lattice_constants(kernel, spacing)
+    return G * RELAXED_TENSION[kernel.dim], W_a, beta_bg
+
+
+def surface_accel(kernel: Kernel, ff: Pairs, fb: Pairs, mass: Float[Array, " n"], rho: Float[Array, " n"],
+                  rest_density: Float[Array, " n"], gamma: Float[Array, " n"], contact_angle: Float[Array, " n"],
+                  boundary_volume: Float[Array, " m"], spacing: float) -> Float[Array, "n dim"]:
+    """The module docstring's a_i (m/s²): cohesion, curvature and bulk-tension offset over the
+    fluid pairs ``ff``, adhesion over the boundary pairs ``fb``; ``mass`` are effective masses (kg),
+    ``rho`` summed densities and ``rest_density`` ρ0 (kg/m³), ``gamma`` γ (N/m) and
+    ``contact_angle`` θ (rad) per particle, ``boundary_volume`` V_b (m³)."""
+    G, W_a, _ = tension_constants(kernel, spacing)
+    h, dim = kernel.h, kernel.dim
+    j = ff.j
+    m_j, rho_j = gather(mass, j), gather(rho, j)
+    rho0_j = gather(rest_density, j)
+    rho0_ij = jnp.where(ff.mask > 0, 0.5 * (rest_density[:, None] + rho0_j), 1.0)
+    k_ij = 0.5 * (gamma[:, None] + gather(gamma, j)) / (rho0_ij * G) * ff.mask
+    K_ij = 2.0 * rho0_ij / (rho[:, None] + jnp.where(ff.mask > 0, rho_j, rho[:, None]))
+    normal = h * gradient_sum(ff, mass / rho)
+    rhat = ff.rij / ff.r[..., None]
+    cohesion = (m_j / (rho0_ij * h ** dim) * cohesion_spline(ff.r / h))[..., None] * rhat
+    m_sum = mass[:, None] + m_j
+    share = jnp.where(m_sum > 0, 2.0 * m_j / jnp.where(m_sum > 0, m_sum, 1.0), 0.0)
+    curvature = share[..., None] * (normal[:, None, :] - gather(normal, j))
+    a = -jnp.einsum("nk,nkd->nd", k_ij * K_ij, cohesion + curvature)
+    k_i = gamma / (rest_density * G)
+    beta_i = (1.0 + jnp.cos(contact_angle)) * G / W_a
+    rhat_b = fb.rij / fb.r[..., None]
+    adh = gather(boundary_volume, fb.j) / h ** dim * adhesion_spline(fb.r / h) * fb.mask
+    return a - (k_i * beta_i)[:, None] * jnp.einsum("nk,nkd->nd", adh, rhat_b)
+
+
+class SurfaceTension(Stage):
+    """Cohesion, curvature and adhesion of Akinci et al. (2013) at the materials' γ and θ
+    (:func:`surface_accel`), added to the non-pressure acceleration. Compiled where
+    ``Features.surface_tension`` is on (opt-in: :func:`jaxpaint.scenes.paint.features_for`'s
+    ``surface_forces``)."""
+
+    phase = "force"
+    name = "surface_tension"
+    feature = "surface_tension"
+
+    def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
+        a = surface_accel(ctx.kernel, ctx.ff, ctx.fb, ctx.mass, ctx.rho, ctx.rest_density,
+                          ctx.per_particle("surface_tension"), ctx.per_particle("contact_angle"),
+                          ctx.boundary.volume, ctx.cfg.spacing)
+        return eqx.tree_at(lambda u: u.accel, update, update.accel + a)
+
+    def dt_bounds(self, cfg, params) -> dict[str, float]:
+        """Capillary bound √(ρ d_p³ / (2π γ)) (Brackbill et al. 1992) and cohesion bound
+        0.4 d_p / √(p_c/ρ0) at the largest γ and the lightest rest density."""
+        rho0 = float(jnp.min(params.rest_density))
+        g = largest(params.surface_tension)
+        G, _, beta_bg = tension_constants(cfg.kern, cfg.spacing)
+        wave = math.sqrt(g * beta_bg / (rho0 * G))  # √(p_c/ρ0), m/s
+        return {"capillary": limit(math.sqrt(rho0 * cfg.spacing ** 3 / (2 * math.pi)), math.sqrt(g) if g > 0 else 0.0),
+                "cohesion": limit(0.4 * cfg.spacing, wave)}
