@@ -1,8 +1,9 @@
 """Speed benchmark: ms per step, particle-steps per second, neighbour rebuild and compile time.
 
-Cases: the comparison block ``db3d`` (n = 17 → 9,826 particles; n = 29 → 48,778) and a 2D
-dam break. Each case is compiled once (timed separately), warmed up, then timed over
-``--steps`` steps in one chunk; the neighbour rebuild is timed on its own.
+Cases: the comparison block ``db3d`` (n = 17 → 9,826 particles; n = 29 → 48,778; n = 17 also
+with the DFSPH pressure stage at the same Δt, ``db3d_n17_dfsph``) and a 2D dam break. Each case
+is compiled once (timed separately), warmed up, then timed over ``--steps`` steps in one chunk;
+the neighbour rebuild is timed on its own.
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ def _without(scene, **off):
 def cases(quick: bool):
     yield "dam_break_2d", lambda: make_scene("dam_break", dim=2, full=True)
     yield "db3d_n17", lambda: make_scene("db3d", dim=3, n=17)
+    yield "db3d_n17_dfsph", lambda: make_scene("db3d", dim=3, n=17, pressure_solver="dfsph")
     if not quick:
         yield "db3d_n29", lambda: make_scene("db3d", dim=3, n=29)
     dims = (2,) if quick else (2, 3)
