@@ -76,16 +76,23 @@ def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: 
     return v_new, residual
 
 
-class ExplicitViscosity(Stage):
+class ViscositySolver(Stage):
+    """The viscosity stages: compiled where ``Features.viscosity`` names their ``solver``."""
+
+    name = "viscosity"
+    solver = "none"
+
+    @classmethod
+    def needed(cls, cfg) -> bool:
+        return cfg.features.viscosity == cls.solver
+
+
+class ExplicitViscosity(ViscositySolver):
     """Eq. (4) evaluated at step n and added to the non-pressure acceleration; limited by the
     viscous bound 0.125 ρ0 h²/μ of §6."""
 
     phase = "force"
-    name = "viscosity"
-
-    @classmethod
-    def needed(cls, cfg) -> bool:
-        return cfg.features.viscosity == "explicit"
+    solver = "explicit"
 
     def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
         b = ctx.boundary
@@ -99,16 +106,12 @@ class ExplicitViscosity(Stage):
         return {"viscous": limit(0.125 * rho0 * cfg.support ** 2, largest(params.viscosity))}
 
 
-class ImplicitViscosity(Stage):
+class ImplicitViscosity(ViscositySolver):
     """Backward Euler of Eq. (4) on the velocity predicted from every explicit force
     (:func:`implicit_viscosity`); replaces the non-pressure acceleration by (v' − v)/Δt. No Δt bound."""
 
     phase = "implicit"
-    name = "viscosity"
-
-    @classmethod
-    def needed(cls, cfg) -> bool:
-        return cfg.features.viscosity == "implicit"
+    solver = "implicit"
 
     def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
         b, cfg, v = ctx.boundary, ctx.cfg, ctx.fluid.v
