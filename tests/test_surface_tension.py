@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import math
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
@@ -58,8 +57,8 @@ def test_block_rounds_up(relaxed):
     a0, c0 = _shape(np.asarray(scene.state.fluid.x))
     a1, c1 = _shape(np.asarray(state.fluid.x))
     assert a0 == pytest.approx(3.0, rel=0.05)  # a 2:1 block
-    assert a1 < 0.2 * a0  # measured 0.34
-    assert c1 > c0 + 0.1
+    assert a1 < 0.2 * a0  # measured 0.48 (from 3.05)
+    assert c1 > c0 + 0.1  # measured 0.68 → 0.97
 
 
 def test_momentum_is_conserved(relaxed):

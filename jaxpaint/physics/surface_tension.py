@@ -19,7 +19,10 @@ material's physical surface tension γ (N/m) and contact angle θ (rad):
   of Akinci's weight for water (ρ0 = 1000 kg/m³, 3D); measured in 2D at d_p = 1 mm, h = 2 d_p:
   with their weight (32000/π) the particles lock into a crystal and a 2:1 block keeps its shape
   (second-moment anisotropy 3.0 → 2.8–3.3 over 0.4 s at μ = 0.05 and 0.5 Pa s); with a tenth it
-  rounds up (3.0 → 0.2 in 0.12 s); without cohesion the block falls apart.
+  rounds up (3.0 → 0.2 in 0.12 s before the calibration factor below; with it, 3.0 → 0.48 and
+  hull circularity 0.68 → 0.97 in 0.2 s at μ = 0.05 Pa s, tests/test_surface_tension.py);
+  without cohesion the block falls apart. At μ = 0.5 Pa s the block rounds its corners and then
+  stays a capsule (anisotropy 2.2 after 0.2 s): the particles still show a yield stress.
 * The curvature term carries 2 m_j/(m_i + m_j) (= 1 for equal masses, Akinci's form) and the
   cohesion the pair mean ρ0_ij, so every pair force is equal and opposite: momentum is conserved.
   The normals are SPlisHSPlasH's (∇W_ij as is, pointing into the liquid at its surface).
@@ -32,8 +35,9 @@ material's physical surface tension γ (N/m) and contact angle θ (rad):
   R = 4.07 and 10.03 d_p, μ = 1 Pa s, 3000 steps of 2e-4 s, the mean pressure inside R/2 over 40
   instants of the last two thirds): with factor 2.43 the slope was 1.27 γ, with 3.38 it was
   0.92 γ; both give 3.1. (Factor 1 gave 2.43 γ at 1 mm and 2.53 γ at 0.5 mm, R = 4, 7, 10 d_p,
-  μ = 0.5 Pa s.) :func:`tension_constants` returns the product. 3D is not measured (factor 1,
-  the lattice value).
+  μ = 0.5 Pa s.) With 3.1 the same protocol measures 0.99 γ at d_p = 1 mm and, at d_p = 0.5 mm
+  (4200 steps of 7e-5 s), 0.91 γ. :func:`tension_constants` returns the product. 3D is not
+  measured (factor 1, the lattice value).
 * **Bulk tension**: cohesion has a bulk virial, a uniform tension −p_c = −k ρ0 β_bg (β_bg of
   :func:`lattice_constants`) that the one-sided PCISPH pressure (p ≥ 0, §3.2) carries, so the
   interior PCISPH pressure of a resting drop is p_0 + γ/R with p_0 ≈ p_c, not the Laplace
@@ -50,12 +54,19 @@ material's physical surface tension γ (N/m) and contact angle θ (rad):
   holds the liquid by pressure and its density term, so a non-wetting drop's discrete angle is
   below π); θ → 0 is complete wetting (W = 2γ); the mapping assumes the liquid's structure at a
   wall is that at a free surface, and walls of lattice volume continuing the fluid lattice (the
-  presets' paper and walls). Not checked against a sessile drop yet.
+  presets' paper and walls). **Not yet right**: a half-disc of R = 8 d_p (d_p = 1 mm) on a
+  two-layer plate, no gravity, μ = 1 Pa s, 0.6 s, spreads its first layer over the plate as a
+  monolayer (the adhesion acts at ½ h < r < h, on the first layer), while the body above keeps
+  about its first shape: 100°–120° from its height and the width of its second layer, for a set
+  θ of 90° and of 60° alike.
 
 Time step: a capillary wave of wavelength d_p must be resolved (Brackbill et al. 1992),
 Δt ≤ √(ρ d_p³ / (2π γ)) (``capillary``), and the cohesive tension p_c makes the particle network
 stiff: a tension wave of speed c = √(p_c/ρ0) is resolved as the CFL bound resolves the flow,
-Δt ≤ 0.4 d_p / c (``cohesion``).
+Δt ≤ 0.4 d_p / c (``cohesion``). Measured: with Akinci's full cohesion weight a 2D block at
+d_p = 1 mm blew up at once at 5.9e-4 s (its cohesion bound, 2.3e-4 s, ran); with the weight and
+calibration here it runs at 7.4e-4 s and 1.4e-3 s (0.5 and 0.95 × the capillary bound, which is
+then the smaller).
 """
 
 from __future__ import annotations
@@ -95,7 +106,7 @@ def adhesion_spline(q):
 def _slab_neighbours(dim: int, dp: float, h: float, layers: int, z_of):
     """Lattice images around a column (one particle per layer, periodic horizontally):
     for every layer k, the separations x_k − x_j (m) and the partner layer j of all pairs within h."""
-    n = int(math.ceil(h / dp)) + 1
+    n = math.ceil(h / dp) + 1
     rng = np.arange(-n, n + 1) * dp
     hor = np.stack(np.meshgrid(*([rng] * (dim - 1)), indexing="ij"), -1).reshape(-1, dim - 1)
     out = []
@@ -138,7 +149,7 @@ def lattice_constants(kernel: Kernel, spacing: float) -> tuple[float, float, flo
 
     # periodic slab: densities, normals (vertical), then the pair virial of the stage's forces
     layers = 24
-    z = lambda k: (k + 0.5) * spacing  # noqa: E731
+    z = lambda k: (k + 0.5) * spacing
     nb = _slab_neighbours(dim, spacing, h, layers, z)
     rho = np.array([vol * (kernel.w0() + np.sum(ev(kernel.w, np.sum(r * r, 1)))) for r, _ in nb])  # ρ/ρ0
     grads = [ev(kernel.grad_w, r) for r, _ in nb]
@@ -158,7 +169,7 @@ def lattice_constants(kernel: Kernel, spacing: float) -> tuple[float, float, flo
     tail = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
     tail = tail[-1] - tail  # ∫_t^1 â
     fluid_layers, wall_layers = 16, 4
-    n = int(math.ceil(h / spacing)) + 1
+    n = math.ceil(h / spacing) + 1
     rng = np.arange(-n, n + 1) * spacing
     hor = np.stack(np.meshgrid(*([rng] * (dim - 1)), indexing="ij"), -1).reshape(-1, dim - 1)
     energy = 0.0
