@@ -183,7 +183,7 @@ def test_dfsph_iteration_evaluates_no_kernel_and_fewer_gathers_than_pcisph(dam_b
     ctx = step_context(cfg, scene.params, scene.state)
     f, b = ctx.fluid, ctx.boundary
     a_np = jnp.broadcast_to(jnp.asarray(cfg.gravity, f.x.dtype), f.x.shape)
-    kw = dict(iterations=3, min_iterations=1, tol=cfg.pci_tol, fixed=True)
+    kw = {"iterations": 3, "min_iterations": 1, "tol": cfg.pci_tol, "fixed": True}
     pci = _loop_body_counts(lambda: pcisph(ctx.kernel, ctx.box, ctx.pcisph_delta, ctx.dt, ctx.ff, ctx.fb, f.x, f.v,
                                            a_np, ctx.mass, ctx.rest_density, ctx.weight, b.x, b.volume, **kw).accel)
     dfs = _loop_body_counts(lambda: dfsph(ctx.dt, ctx.ff, ctx.fb, f.v, a_np, ctx.rho, ctx.mass, ctx.rest_density,

@@ -21,19 +21,24 @@ step's pairs ∇W_ij, the sums S_i and m_j ∇W_ij are fixed for the step; walls
 
     α_i = ρ0_i² / D_i   (m²; 0 where D_i vanishes: a particle with no neighbours).
 
-**Relaxed Jacobi with a clamped total pressure** (each solve): with the error e_i(p) of the
-solve, p_i ← max(p_i + ω α_i e_i / Δt², 0), ω = ``cfg.dfsph_relaxation`` (0.5 by default,
-the exact diagonal; ω = 1 overshoots next to walls as PCISPH's does). Clamping the total rather
-than the increment lets an over-corrected (or over-warm-started) region release pressure.
-Particles that are fully absorbed build no pressure (e is multiplied by 1 − a_i, as in PCISPH).
+**Relaxed Jacobi with a clamped total pressure** (each solve): the error is linear in p,
+e_i(p) = s_i + (1 − a_i) Δt² (Dρ/Dt)_i(a(p)) (kg/m³) with a source s_i fixed for the solve, and
+p_i ← max(p_i + ω α_i e_i / Δt², 0), ω = ``cfg.dfsph_relaxation`` (0.5 by default, as in
+SPlisHSPlasH; measured on the settled tank, the eigenvalues of diag⁻¹ A lie in (0, 2.2], so
+ω = 0.5 converges and ω = 1 need not). Clamping the total rather than the increment lets an
+over-corrected (or over-warm-started) region release pressure. Particles that are fully
+absorbed build no pressure (the weight 1 − a_i, as in PCISPH).
 
-1. *Divergence-free solve* on the velocity at the start of the step v^n:
-   e_i = (1 − a_i) Δt (Dρ/Dt)_i(v^n + Δt a(p^v)), stopped when the mean of max(e_i, 0)/ρ0_i
-   is ≤ ``cfg.dfsph_divergence_tol``. Only compression is removed (e clamped through p ≥ 0).
-2. *Constant-density solve* on the predicted velocity v* = v^n + Δt a(p^v) + Δt a^np:
-   e_i = (1 − a_i) (ρ_i + Δt (Dρ/Dt)_i(v* + Δt a(p^ρ)) − ρ0_i), ρ_i the step's summed density of
-   §2 (which keeps a soaking particle's own term at its full mass), stopped when the mean of
-   max(e_i, 0)/ρ0_i is ≤ ``cfg.pci_tol`` (PCISPH compares the largest).
+1. *Divergence-free solve* on the velocity at the start of the step v^n, with the source
+   s_i = (1 − a_i) max(Δt (Dρ/Dt)_i(v^n), 0) (only compression is removed), and s_i = 0 where a
+   particle has fewer than 7 (2D) / 20 (3D) fluid and wall neighbours within h (the free
+   surface, where the density rate is not meaningful); stopped when the mean of
+   max(e_i, 0)/ρ0_i is ≤ ``cfg.dfsph_divergence_tol``.
+2. *Constant-density solve* on the predicted velocity v* = v^n + Δt a(p^v) + Δt a^np, with
+   s_i = (1 − a_i) (ρ_i + Δt (Dρ/Dt)_i(v*) − ρ0_i), ρ_i the step's summed density of §2 (which
+   keeps a soaking particle's own term at its full mass), so that e_i is the weighted error of
+   ρ*_i = ρ_i + Δt (Dρ/Dt)_i(v* + Δt a(p^ρ)); stopped when the mean of max(e_i, 0)/ρ0_i is
+   ≤ ``cfg.pci_tol`` (PCISPH compares the largest).
 
 With one set of pairs per step, the divergence-free solve of DFSPH (which follows the position
 update and the neighbour search) is the first solve of the next step, on the velocity the
@@ -41,14 +46,17 @@ density solve produced; it is therefore run first here, on v^n.
 
 The step's pressure acceleration is a(p^v + p^ρ) (the integration sets
 v^{n+1} = v^n + Δt (a^np + a^p)), and ``Fluid.pressure`` = p^v + p^ρ (Pa), the pressure of that
-acceleration (absorption's p_h). Warm start: p^v and p^ρ start from the previous step's values
-(``Fluid.kappa_divergence``, ``Fluid.kappa_density``; a state built with
-``pressure_solver="dfsph"`` has them, one built for PCISPH starts every step from zero).
+acceleration (absorption's p_h). Warm start: each solve starts from half the previous step's
+pressure (``Fluid.kappa_divergence``, ``Fluid.kappa_density``) where its source is positive, and
+from 0 elsewhere (as SPlisHSPlasH does); a state built with ``pressure_solver="dfsph"`` has these
+fields, one built for PCISPH starts every step from zero.
 
 Stops: at least ``cfg.pci_min_iterations`` and at most ``cfg.pci_iterations`` Jacobi updates per
 solve (``lax.while_loop``); with ``cfg.pci_fixed`` exactly ``cfg.pci_iterations`` per solve
 (``lax.fori_loop``, reverse-mode differentiable). Each update costs two passes over the
 fluid–fluid pairs (a gather of p/ρ0² and one of v, no kernel evaluation, no boundary pass).
+The step reports the density solve's final mean error as ``pressure_residual`` and the updates
+of both solves together as ``pressure_iterations``.
 """
 
 from __future__ import annotations
@@ -149,8 +157,8 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
     def warm(kappa, source):  # half the last step's pressure, where the source compresses
         return jnp.zeros((n,), v.dtype) if kappa is None else jnp.where(source > 0, WARM_START * kappa, 0.0)
 
-    common = dict(rest_density=rest_density, dt=dt, relaxation=relaxation, iterations=iterations,
-                  min_iterations=min_iterations, fixed=fixed)
+    common = {"rest_density": rest_density, "dt": dt, "relaxation": relaxation, "iterations": iterations,
+              "min_iterations": min_iterations, "fixed": fixed}
     # divergence-free solve: only compression is a source, and not at a particle with a
     # deficient neighbourhood (the free surface), whose density rate is not meaningful
     filled = jnp.sum(ff.mask, 1) + jnp.sum(fb.mask, 1) >= FILLED_NEIGHBOURS[dim]
