@@ -1,4 +1,4 @@
-"""Surface tension and adhesion (Akinci, Akinci & Teschner 2013), calibrated to the physical γ and θ.
+"""Surface tension and adhesion (Akinci, Akinci & Teschner 2013), calibrated to the physical γ and θ (docs/model.md §14, Eq. 30).
 
 Akinci et al. write the surface force on fluid particle i as a sum over fluid neighbours j of
 cohesion (a spline kernel C(r) that attracts beyond r ≈ 0.28 h and repels inside) and a
