@@ -19,6 +19,7 @@ import numpy as np
 
 from ..config import Features, SimConfig, free_fall_speed_limit
 from ..params import PARAMS, Materials
+from ..physics.diffusion import substep_bound, substeps_for
 from ..scene import DryingSpec, Scene, View, build_scene
 from . import geometry as geo
 
@@ -93,10 +94,7 @@ def diffusion_substeps(dt: float, support: float, materials: Mapping[str, Mappin
     ``curvature_coeff`` and κ̂_max = ``kappa_max`` the largest normalised curvature; 1 without
     diffusion."""
     w = max(float(m.get("diffusivity_weight", 0.0)) for m in materials.values())
-    if w <= 0:
-        return 1
-    bound = 0.1 * support * support / (w * (1 + curvature_coeff * kappa_max))
-    return max(1, int(math.ceil(dt / bound)))
+    return substeps_for(dt, substep_bound(support, w, curvature_coeff, kappa_max))
 
 
 def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[str, Mapping[str, float]],
