@@ -283,15 +283,17 @@ def simulate(scene: Scene, steps: int | None = None, *, chunk: int = 50, frames:
     ``adaptive_dt=True`` runs for the simulated time ``t_end`` (default ``steps * cfg.dt``)
     with Δt chosen per chunk of at most ``chunk`` steps by
     :class:`~jaxpaint.timestep.AdaptiveStep` (``dt_safety`` × the smallest bound of
-    :func:`~jaxpaint.timestep.dt_bounds`, growth at most ``DT_GROWTH`` per chunk, ``dt_max``;
-    chunks re-run at half the step when they break the CFL bound of their own step, the
-    ``density_target`` or a health limit, at most ``max_retries`` times in a row).
+    :func:`~jaxpaint.timestep.dt_bounds` at the current largest speed, growth at most
+    ``DT_GROWTH`` per chunk, the density controller, ``dt_max``; chunks re-run smaller when they
+    break the CFL bound of their own step, the ``density_target`` or a health limit, at most
+    ``max_retries`` times in a row; docs/model.md Eq. 15).
     ``RunResult.dt_log`` holds, per accepted chunk: ``t`` (start, s), ``steps``, ``dt``,
-    ``limit`` (the bound that set Δt: ``cfl``, ``viscous``, ``elastic``, ``diffusion``,
-    ``growth``, ``dt_max``, ``retry`` or ``landing``, the last when a chunk is shortened to end
-    on a frame or ``t_end``), ``bounds`` (the four §6 limits at the chunk's start, s),
-    ``v_start`` and ``v_max`` (the largest speed during the chunk, m/s), ``density_error``
-    (largest during the chunk), ``retries``.
+    ``limit`` (what set Δt: ``cfl``, ``viscous``, ``elastic``, ``diffusion`` (or another
+    stage's bound), ``start`` (the scene's own Δt, first chunk), ``growth``, ``density``,
+    ``dt_max``, ``retry`` or ``landing``, the last when a chunk is shortened to end on a frame or
+    ``t_end``), ``bounds`` (the §6 limits at the chunk's start, s), ``v_start`` and ``v_max``
+    (the largest speed during the chunk, m/s), ``density_error`` (largest during the chunk),
+    ``retries`` and ``rejected`` (the tries re-run before it).
     """
     if frames < 0 or frames == 1:
         raise ValueError(f"frames must be 0 or >= 2, got {frames}")
