@@ -105,6 +105,7 @@ TYPO_IN_MATERIAL = GOOD.replace('params = ["solvent.capillary_radius"]', 'params
     (GOOD.replace("dim = 2", "dim = 4"), ["[scene] dim", "4"]),
     (GOOD.replace("dim = 2", "dim = 2\nspacing = '1 mm'"), ["[scene] spacing", "'1 mm'"]),
     (GOOD.replace("dim = 2", "dim = 2\nfrom_target = 1"), ["from_target"]),
+    (GOOD.replace("dim = 2", 'dim = 2\nviscosity = "semi"'), ["[scene] viscosity", "'semi'", "implicit"]),
     (GOOD.replace("dim = 2", "dim = 2\noptions = 3"), ["[scene]", "options must be a table"]),
     (GOOD.replace('preset = "watercolor_stroke"', 'preset = "watercolour_stroke"'),
      ["'watercolour_stroke'", "did you mean 'watercolor_stroke'"]),
@@ -175,3 +176,82 @@ def test_a_fit_on_the_dried_paper_takes_its_drying_settings_from_fit_toml(tmp_pa
     drying, volatile = problem.drying
     assert problem.layer == "dried" and float(drying.settling_velocity) == pytest.approx(3e-7)
     assert volatile == (1.0, 1.0)  # watercolor_stroke: binder and solvent both evaporate
+
+
+
+VISCOUS = GOOD.replace('params = ["solvent.capillary_radius"]', 'params = ["binder.viscosity"]').replace(
+    '"solvent.capillary_radius" = 1e-6', '"binder.viscosity" = 0.05\n[fit.bounds]\n"binder.viscosity" = [1e-3, 10.0]')
+
+
+def _explicit_limit(scene) -> float:
+    """docs/model.md §6: explicit viscosity is stable for μ ≤ 0.125 ρ0 h²/Δt (Pa s)."""
+    return 0.125 * float(np.min(np.asarray(scene.params.rest_density))) * scene.cfg.support ** 2 / scene.cfg.dt
+
+
+@pytest.fixture(scope="module")
+def explicit_fit(tmp_path_factory):
+    """The 2D stroke fit of ``binder.viscosity`` with ``[scene] viscosity = "explicit"``, built
+    once: (fit dir, problem, start, target, the warnings its build gave)."""
+    import warnings
+
+    from jaxpaint.inverse.fitdir import build_problem
+
+    d = _fit_dir(tmp_path_factory.mktemp("explicit"), VISCOUS.replace("dim = 2", 'dim = 2\nviscosity = "explicit"'))
+    with warnings.catch_warnings(record=True) as rec:
+        warnings.simplefilter("always")
+        problem, start, target = build_problem(d, read_fit_toml(d))
+    return d, problem, start, target, rec
+
+
+def test_a_fit_runs_implicit_viscosity_unless_told_and_explicit_is_cut_at_its_limit(tmp_path, explicit_fit):
+    """By default a fit's scene solves viscosity implicitly (no Δt bound: the range [1e-3, 10]
+    stays); ``[scene] viscosity = "explicit"`` keeps the preset's explicit solve and cuts the
+    range at μ = 0.125 ρ0 h²/Δt (0.56 Pa s for the 2D stroke at 1 mm) with a named warning."""
+    from jaxpaint.inverse.fit import StabilityLimitWarning
+    from jaxpaint.inverse.fitdir import build_problem
+
+    d = _fit_dir(tmp_path, VISCOUS)
+    problem, _, _ = build_problem(d, read_fit_toml(d))
+    assert problem.scene.cfg.features.viscosity == "implicit"
+    assert (problem.space.lower, problem.space.upper) == ((1e-3,), (10.0,)) and problem.stability == {}
+    _, explicit, _, _, rec = explicit_fit
+    assert any(isinstance(w.message, StabilityLimitWarning) and "explicit-viscosity stability limit 0.56 Pa s"
+               in str(w.message) for w in rec)
+    assert explicit.scene.cfg.features.viscosity == "explicit"
+    limit = _explicit_limit(explicit.scene)
+    assert explicit.space.lower == (1e-3,) and explicit.space.upper[0] == pytest.approx(limit, rel=1e-5)
+    assert explicit.space.upper[0] <= limit
+
+
+def test_params_json_names_the_bound_a_fit_ends_on(explicit_fit, monkeypatch):
+    """A result on the explicit limit (0.555 Pa s, within 5 % of 0.56) and one inside: params.json
+    keeps each parameter's search range and names the bound ("bound"), with the limit and the
+    solver; a value on a bound is an AtBoundWarning (what the console shows)."""
+    import json
+    import warnings
+
+    from jaxpaint.inverse import fitdir
+    from jaxpaint.inverse.fit import AtBoundWarning, FitResult
+
+    d, problem, start, target, _ = explicit_fit
+    monkeypatch.setattr(fitdir, "_figures", lambda *a, **k: None)  # the figures are not what is tested
+
+    def written(value, out):
+        res = FitResult(values={"binder.viscosity": value}, std={"binder.viscosity": 0.01}, correlation=np.ones((1, 1)),
+                        loss=1.0, iterations=1, history=[], u=problem.space.coords([value]))
+        fitdir.write_results(problem, res, start, target, out, 1.0)
+        return json.loads((out / "params.json").read_text())
+
+    with pytest.warns(AtBoundWarning, match="binder.viscosity = 0.555 ends at the explicit-viscosity stability limit"):
+        out = written(0.555, d / "on")
+    mu = out["binder.viscosity"]
+    assert mu["bound"].startswith("at the explicit-viscosity stability limit 0.56 Pa s")
+    assert mu["bounds"] == [1e-3, pytest.approx(_explicit_limit(problem.scene), rel=1e-5)]
+    assert out["stability_limits"]["binder.viscosity"]["name"] == "explicit-viscosity stability limit"
+    assert out["viscosity_solver"] == "explicit"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        inside = written(0.1, d / "inside")
+    assert inside["binder.viscosity"]["bound"] is None
+    with pytest.warns(AtBoundWarning, match="lower search bound 0.001 Pa s"):
+        assert written(1.02e-3, d / "low")["binder.viscosity"]["bound"] == "at the lower search bound 0.001 Pa s"

@@ -14,6 +14,15 @@ The chain (docs/design.md "data flows one way"): bounded log-space vector ``u`` 
   and ends where an uninterrupted one ends.
 - **Uncertainty**: Gauss–Newton / Laplace at the optimum: J = ∂r/∂u by forward mode, residual
   variance s² = |r|²/(n − p), Cov_u = s² (JᵀJ)⁻¹, mapped to the parameter values.
+- **No unstable value in the search range**: where an explicit stage bounds Δt by a fitted
+  parameter (explicit viscosity: Δt ≤ 0.125 ρ0 h²/μ; the diffusion sub-step 0.1 h²/(ω_D (1 + c_κ
+  κ̂_max)); the elastic wave 0.4 h/√(μ_e/ρ0); docs/model.md §6), :class:`FitProblem` cuts the
+  search range at the value where that bound reaches the scene's Δt (:func:`stability_limits`)
+  and says so (:class:`StabilityLimitWarning`). ``jaxpaint fit`` runs implicit viscosity, which
+  has no such bound (:mod:`jaxpaint.inverse.fitdir`).
+- **Bounds reported**: a fitted value within :data:`AT_BOUND` (relative) of a search bound or
+  a stability limit is named in :attr:`FitResult.bound` (e.g. "at the upper search bound 5 Pa s",
+  "at the explicit-viscosity stability limit 1.58 Pa s") and warned (:class:`AtBoundWarning`).
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
@@ -88,6 +98,150 @@ class ParamSpace:
         return (jnp.log(jnp.asarray(self.upper)) - jnp.log(jnp.asarray(self.lower))) * s * (1 - s)
 
 
+class StabilityLimitWarning(UserWarning):
+    """A fit's search range was cut to a stability limit of its scene (:func:`stability_limits`)."""
+
+
+class AtBoundWarning(UserWarning):
+    """A fitted value ended at (within :data:`AT_BOUND` of) a search bound or a stability limit."""
+
+
+# how close (relative to the value) a fitted value must come to a bound to be reported as on it
+AT_BOUND = 0.05
+
+# the human names of the §6 time-step bounds a fitted parameter can run into
+LIMIT_NAMES = {"viscous": "explicit-viscosity stability limit", "diffusion": "diffusion sub-step stability limit",
+               "elastic": "elastic-wave stability limit", "capillary": "capillary stability limit",
+               "cohesion": "cohesion stability limit"}
+
+
+@dataclass(frozen=True)
+class StabilityLimit:
+    """The value of a fitted parameter (SI) at which a stage's Δt bound (``bound``, the name in
+    :func:`jaxpaint.timestep.dt_bounds`) equals the scene's Δt ``dt`` (s); ``side`` "upper" when
+    larger values are unstable, "lower" when smaller ones are."""
+
+    value: float
+    bound: str
+    side: str
+    dt: float
+
+    @property
+    def name(self) -> str:
+        return LIMIT_NAMES.get(self.bound, f"{self.bound} stability limit")
+
+
+def _stage_bounds(cfg, params) -> dict[str, float]:
+    """The compiled stages' Δt bounds (s) at ``params`` (the CFL bound, which depends on the
+    speed and not on a parameter, left out)."""
+    from ..physics import stages_for
+
+    out: dict[str, float] = {}
+    for stage in stages_for(cfg):
+        for name, value in stage.dt_bounds(cfg, params).items():
+            out[name] = min(out.get(name, math.inf), float(value))
+    return out
+
+
+def stability_limits(scene: Scene, space: ParamSpace) -> dict[str, StabilityLimit]:
+    """For each fitted parameter of ``space`` whose search range holds a value at which one of
+    the scene's stage bounds (docs/model.md §6, the stages' own ``dt_bounds``) falls below the
+    scene's Δt: the value where it reaches Δt, found by bisection in log value (to 1e-9
+    relative, then 1e-6 inside) with the other parameters at the scene's values. Bounds are monotone in each
+    parameter, so the unstable values lie on one side. A range with no stable value is a
+    ValueError naming the bound."""
+    cfg, params = scene.cfg, scene.params
+    dt = float(cfg.dt)
+    out: dict[str, StabilityLimit] = {}
+    for k, lo, hi in zip(space.keys, space.lower, space.upper):
+        def broken(v, k=k):
+            b = _stage_bounds(cfg, params.set(k, v))
+            return sorted(n for n, t in b.items() if t < dt)
+
+        bad_lo, bad_hi = broken(lo), broken(hi)
+        if not bad_lo and not bad_hi:
+            continue
+        if bad_lo and bad_hi:
+            raise ValueError(f"{k}: every value in the search range [{lo:.4g}, {hi:.4g}] breaks the "
+                             f"{LIMIT_NAMES.get(bad_lo[0], bad_lo[0])} at Δt = {dt:.4g} s (docs/model.md §6)")
+        side = "upper" if bad_hi else "lower"
+        a, b = math.log(lo), math.log(hi)  # stable end a, unstable end b (swapped for a lower limit)
+        if side == "lower":
+            a, b = b, a
+        while abs(b - a) > 1e-9:
+            m = 0.5 * (a + b)
+            if broken(math.exp(m)):
+                b = m
+            else:
+                a = m
+        # a hair inside the stable side: the bounds are evaluated on float32 parameters
+        inside = math.exp(a) * (1 - 1e-6 if side == "upper" else 1 + 1e-6)
+        out[k] = StabilityLimit(value=inside, bound=(bad_hi or bad_lo)[0], side=side, dt=dt)
+    return out
+
+
+def guarded_space(scene: Scene, space: ParamSpace) -> tuple[ParamSpace, dict[str, StabilityLimit]]:
+    """``space`` with each search range cut at its :func:`stability_limits` (a
+    :class:`StabilityLimitWarning` names each cut), and the limits."""
+    limits = stability_limits(scene, space)
+    lower, upper = list(space.lower), list(space.upper)
+    for k, lim in limits.items():
+        i = space.keys.index(k)
+        unit = PARAMS[split_key(k)[1]].unit
+        old = (lower[i], upper[i])
+        if lim.side == "upper":
+            upper[i] = lim.value
+        else:
+            lower[i] = lim.value
+        warnings.warn(StabilityLimitWarning(
+            f"{k}: search range [{old[0]:.4g}, {old[1]:.4g}] {unit} cut to [{lower[i]:.4g}, {upper[i]:.4g}] at the "
+            f"{lim.name} {lim.value:.3g} {unit} (Δt = {lim.dt * 1e3:.3g} ms, docs/model.md §6); {_LIMIT_HINTS.get(lim.bound, _LIMIT_HINTS[''])}"),
+            stacklevel=3)
+    if not limits:
+        return space, limits
+    return replace(space, lower=tuple(lower), upper=tuple(upper)), limits
+
+
+_LIMIT_HINTS = {"viscous": "implicit viscosity (Features.viscosity = 'implicit', fit.toml [scene] viscosity = "
+                          "\"implicit\") has no such bound",
+                "diffusion": "more diffusion sub-steps (SimConfig.diffusion_substeps) raise it",
+                "": "a smaller Δt raises it"}
+
+
+def bound_notes(space: ParamSpace, values: dict[str, float], limits: dict[str, StabilityLimit] | None = None,
+                rel: float = AT_BOUND) -> dict[str, str | None]:
+    """Per fitted parameter, None, or the bound its value sits on (within ``rel`` of it, relative):
+    "at the explicit-viscosity stability limit 1.58 Pa s" (a :class:`StabilityLimit` of
+    ``limits``) before "at the upper search bound 5 Pa s" / "at the lower search bound …"."""
+    limits = limits or {}
+    out: dict[str, str | None] = {}
+    for k, lo, hi in zip(space.keys, space.lower, space.upper):
+        v = float(values[k])
+        unit = PARAMS[split_key(k)[1]].unit
+        lim = limits.get(k)
+        near_hi, near_lo = v >= hi * (1 - rel), v <= lo * (1 + rel)
+        if lim is not None and (near_hi if lim.side == "upper" else near_lo):
+            out[k] = f"at the {lim.name} {lim.value:.3g} {unit} (Δt = {lim.dt * 1e3:.3g} ms)"
+        elif near_hi:
+            out[k] = f"at the upper search bound {hi:.3g} {unit}"
+        elif near_lo:
+            out[k] = f"at the lower search bound {lo:.3g} {unit}"
+        else:
+            out[k] = None
+    return out
+
+
+def report_bounds(problem: FitProblem, values: dict[str, float]) -> dict[str, str | None]:
+    """:func:`bound_notes` of ``values`` on ``problem``, with an :class:`AtBoundWarning` per
+    parameter on a bound."""
+    notes = bound_notes(problem.space, values, problem.stability)
+    for k, note in notes.items():
+        if note:
+            warnings.warn(AtBoundWarning(f"{k} = {values[k]:.4g} ends {note}: the fit did not find an interior "
+                                         "optimum; its value and std are those of the bound"), stacklevel=3)
+    return notes
+
+
 @dataclass
 class FitProblem:
     """A scene to run, the parameters to fit, and the target to match (density kg/m², [H, W])."""
@@ -115,6 +269,8 @@ class FitProblem:
     # grow the neighbour capacities to what a rollout at the start needs, with headroom
     # (:func:`sized_for`); a rollout that still overflows gives a NaN loss, never a wrong image
     size_lists: bool = True
+    # the stability limits the search range was cut at (:func:`guarded_space`; set on creation)
+    stability: dict = field(default_factory=dict)
 
     def __post_init__(self):
         t = np.asarray(self.target)
@@ -124,6 +280,9 @@ class FitProblem:
             raise ValueError(f"steps must be >= 1, got {self.steps}")
         for k in self.space.keys:
             self.scene.params.get(k)  # unknown material or parameter → ValueError
+        # never search where an explicit stage is unstable at this Δt (explicit viscosity above
+        # 0.125 ρ0 h²/Δt, ...): cut the range there, with a named warning
+        self.space, self.stability = guarded_space(self.scene, self.space)
         if self.layer not in LAYERS:
             raise ValueError(f"layer must be one of {LAYERS}, got {self.layer!r}")
         if self.layer == "dried" and self.drying is None:
@@ -255,6 +414,18 @@ def differentiable(scene: Scene, pci_iterations: int = 4) -> Scene:
     return replace(scene, cfg=replace(scene.cfg, pci_fixed=True, pci_iterations=pci_iterations))
 
 
+def with_viscosity(scene: Scene, solver: str) -> Scene:
+    """The scene with viscosity (Eq. 4) solved by ``solver``: "implicit" (backward Euler, CG;
+    no Δt bound) or "explicit" (Δt ≤ 0.125 ρ0 h²/μ, docs/model.md §6). A scene without
+    viscosity (``"none"``) is returned as it is."""
+    if solver not in ("explicit", "implicit"):
+        raise ValueError(f"viscosity must be 'explicit' or 'implicit', got {solver!r}")
+    feats = scene.cfg.features
+    if feats.viscosity in ("none", solver):
+        return scene
+    return replace(scene, cfg=replace(scene.cfg, features=replace(feats, viscosity=solver)))
+
+
 @dataclass
 class FitResult:
     values: dict[str, float]
@@ -264,6 +435,8 @@ class FitResult:
     iterations: int
     history: list[dict]
     u: np.ndarray
+    # per parameter None, or the search bound / stability limit its value ends on (:func:`bound_notes`)
+    bound: dict = field(default_factory=dict)
 
 
 def adam(lr: float, clip: float) -> optax.GradientTransformation:
@@ -407,7 +580,7 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
     if uncertainty and it >= iterations:
         std, corr = gauss_newton_std(problem, u)
     return FitResult(values=values, std=std, correlation=corr, loss=final_loss, iterations=it, history=history,
-                     u=np.asarray(u))
+                     u=np.asarray(u), bound=report_bounds(problem, values))
 
 
 def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir, resume, progress, uncertainty,
@@ -482,7 +655,7 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
     if uncertainty and it >= iterations:
         std, corr = gauss_newton_std(problem, u)
     return FitResult(values=values, std=std, correlation=corr, loss=final_loss, iterations=it, history=history,
-                     u=np.asarray(u))
+                     u=np.asarray(u), bound=report_bounds(problem, values))
 
 
 def _cached(problem: FitProblem, name: str, make):
@@ -561,4 +734,6 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
 
 
 __all__ = ["ParamSpace", "FitProblem", "FitResult", "run_fit", "gauss_newton_std", "differentiable", "adam",
-           "adam_step", "iteration_record", "observe_state", "overflowed", "PARAMS"]
+           "adam_step", "iteration_record", "observe_state", "overflowed", "PARAMS", "StabilityLimit",
+           "StabilityLimitWarning", "AtBoundWarning", "AT_BOUND", "stability_limits", "guarded_space", "bound_notes",
+           "report_bounds", "with_viscosity"]

@@ -9,6 +9,7 @@
     spacing = 2e-3          # optional: metres
     dt = 1e-3               # optional: seconds
     from_target = true      # strokes: length, width, angle, bend and dry-brush load from the target
+    viscosity = "implicit"  # optional: "implicit" (default; no Δt bound) | "explicit"
     options = {}            # optional: further preset keywords
 
     [target]                # jaxpaint.inverse.targets.load_target keys
@@ -43,8 +44,16 @@ key or name is reported with the closest valid one, the fitted ``params`` agains
 table (docs/model.md §8.1) and the scene's materials (known from the scene registry without
 building it) before ``[fit.init]`` and ``[fit.bounds]`` are checked against ``params``.
 
-Results: ``params.json`` (value and std per parameter, correlation, final loss, wall time),
-``history.jsonl`` and ``checkpoint.npz`` (resumable), ``compare.png`` and ``loss.png``.
+Every fit runs implicit viscosity (backward Euler, docs/model.md Eq. 4; no Δt bound) unless
+``[scene] viscosity = "explicit"``, whose search range is then cut at the explicit limit
+μ ≤ 0.125 ρ0 h²/Δt (§6) with a :class:`~jaxpaint.inverse.fit.StabilityLimitWarning`
+(:class:`~jaxpaint.inverse.fit.FitProblem`): a fit never visits a value that blows up.
+
+Results: ``params.json`` (per parameter its value, std, start, search ``bounds`` and ``bound``:
+null, or the search bound or stability limit the value ends on, e.g. "at the upper search bound
+5 Pa s"; correlation, final loss, wall time), ``history.jsonl`` and ``checkpoint.npz``
+(resumable), ``compare.png`` and ``loss.png``. A value on a bound is also an
+:class:`~jaxpaint.inverse.fit.AtBoundWarning` on the console.
 """
 
 from __future__ import annotations
@@ -57,7 +66,8 @@ from pathlib import Path
 
 import numpy as np
 
-SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options"}
+SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options", "viscosity"}
+VISCOSITY_SOLVERS = ("implicit", "explicit")  # [scene] viscosity; a fit's default is the first
 TARGET_EXTRA = {"pixels"}
 FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying"}
 STAT_LOSSES = {"spectrum", "edge"}
@@ -119,6 +129,9 @@ def _check_scene(sc: dict) -> tuple[str, ...]:
     for key in ("spacing", "dt"):
         if key in sc:
             _number(sc[key], f"[scene] {key}")
+    if sc.get("viscosity", VISCOSITY_SOLVERS[0]) not in VISCOSITY_SOLVERS:
+        raise ValueError(f"fit.toml [scene] viscosity must be one of {', '.join(VISCOSITY_SOLVERS)}, "
+                         f"got {sc['viscosity']!r}")
     if not isinstance(sc.get("from_target", False), bool):
         raise ValueError(f"fit.toml [scene] from_target must be true or false, got {sc['from_target']!r}")
     _table(sc, "options", "[scene]")  # the builder's keywords: it names an unknown one before building
@@ -315,8 +328,10 @@ def _drying(scene, ft: dict):
 
 
 def _make(sc: dict, dim: int, ft: dict, kw: dict):
+    """The preset of [scene] with [scene] ``viscosity`` (default implicit: no Δt bound, so no
+    fitted viscosity can blow the rollout up), differentiable (fixed-count PCISPH)."""
     from ..scenes import make_scene
-    from .fit import differentiable
+    from .fit import differentiable, with_viscosity
 
     name = sc["preset"]
     try:
@@ -325,7 +340,7 @@ def _make(sc: dict, dim: int, ft: dict, kw: dict):
         if "unexpected keyword" not in str(e):
             raise
         raise ValueError(f"fit.toml [scene] options: {name} {str(e).split(' ', 1)[-1]}") from None
-    return differentiable(scene)
+    return differentiable(with_viscosity(scene, sc.get("viscosity", VISCOSITY_SOLVERS[0])))
 
 
 def _start_and_space(scene, ft: dict):
@@ -381,11 +396,22 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
 
 
 def write_results(problem, res, start: dict, target, out_dir: Path, wall: float) -> dict:
-    """``out_dir/params.json``, ``compare.png`` and ``loss.png`` of a finished fit ``res``."""
+    """``out_dir/params.json``, ``compare.png`` and ``loss.png`` of a finished fit ``res``; each
+    parameter's entry names the search bound or stability limit its value ends on (``bound``,
+    :func:`~jaxpaint.inverse.fit.bound_notes`; warned when ``res`` does not carry it yet)."""
     from ..io import write_json
+    from .fit import report_bounds
 
     keys = problem.space.keys
-    out = {k: {"value": res.values[k], "std": res.std[k], "start": start[k]} for k in keys}
+    space = problem.space
+    notes = res.bound or report_bounds(problem, res.values)
+    out = {k: {"value": res.values[k], "std": res.std[k], "start": start[k],
+               "bounds": [space.lower[i], space.upper[i]], "bound": notes.get(k)} for i, k in enumerate(keys)}
+    limits = {k: {"value": lim.value, "name": lim.name, "side": lim.side, "dt_s": lim.dt}
+              for k, lim in problem.stability.items()}
+    if limits:
+        out["stability_limits"] = limits
+    out["viscosity_solver"] = problem.scene.cfg.features.viscosity
     out["loss"] = res.loss
     out["iterations"] = res.iterations
     out["correlation"] = {"params": list(keys), "matrix": np.asarray(res.correlation).tolist()}

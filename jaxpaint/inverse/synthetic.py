@@ -57,7 +57,8 @@ def recovery_problem(keys=tuple(TRUTH), steps: int = 100, pixels: int = 64, nois
     rows = 2 if layer == "layers" else 1
     problem = FitProblem(scene=scene, space=space, steps=steps, target=np.zeros((rows, pixels)), extent=ext,
                          layer=layer, size_lists=False)
-    clean = np.asarray(problem.jitted("observe")(jax.numpy.asarray(space.coords([truth[k] for k in keys]))))
+    # (problem.space: the range as FitProblem cut it at a stability limit, not the space given)
+    clean = np.asarray(problem.jitted("observe")(jax.numpy.asarray(problem.space.coords([truth[k] for k in keys]))))
     problem.target = blur_and_noise(clean, noise, blur, seed, rows)
     return problem, truth
 
