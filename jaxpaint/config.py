@@ -42,6 +42,7 @@ class Features:
     diffusion: bool = False
     absorption: bool = False
     surface_tension: bool = False  # cohesion, curvature and adhesion (jaxpaint.physics.surface_tension)
+    wicking: bool = False  # liquid spreading inside the paper's pores (jaxpaint.physics.wicking)
     n_pigments: int = 0
 
     def __post_init__(self):
@@ -95,9 +96,10 @@ class SimConfig:
     diffusion_harmonic: bool = True
     plastic_smooth: float = 0.0  # softplus temperature of the yield switch (0 → exact max)
     contact_distance: float = 0.0  # d_c (m); 0 → 1.5 d_p
-    absorb_length: float = 0.0  # l_abs (m); 0 → d_p (porosity 1)
-    absorb_width: float = 0.0  # w of the smooth absorbed fraction (m); 0 → 0.25 d_p
-    deposit_fraction: float = 1.0  # f_dep
+    paper_thickness: float = 2e-4  # H of the porous paper layer (m), §5
+    paper_porosity: float = 0.5  # φ of the paper (pore volume per paper volume), §5
+    deposit_fraction: float = 1.0  # f_dep: share of the pigment carried in that is filtered at the surface
+    wicking_substeps: int = 1  # explicit sub-steps of the wicking exchange per step (§5.2)
     speed_limit: float = math.inf  # m/s; a rollout faster than this fails loudly
     density_limit: float = 0.5  # relative compression past which a rollout fails loudly
     solver_limit: float = 0.1  # relative residual of an implicit solve past which a rollout fails loudly
@@ -117,9 +119,16 @@ class SimConfig:
             object.__setattr__(self, "support", 2.0 * self.spacing)
         if self.skin == 0.0:
             object.__setattr__(self, "skin", 0.1 * self.support)
-        for name, default in (("contact_distance", 1.5), ("absorb_length", 1.0), ("absorb_width", 0.25)):
-            if getattr(self, name) == 0.0:
-                object.__setattr__(self, name, default * self.spacing)
+        if self.contact_distance == 0.0:
+            object.__setattr__(self, "contact_distance", 1.5 * self.spacing)
+        for name, low, high in (("paper_thickness", 0.0, math.inf), ("paper_porosity", 0.0, 1.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and low < v <= high and math.isfinite(v)):
+                raise ValueError(f"{name} must be in ({low}, {high}], got {v!r}")
+        if not (isinstance(self.deposit_fraction, (int, float)) and 0.0 <= self.deposit_fraction <= 1.0):
+            raise ValueError(f"deposit_fraction is a share in [0, 1], got {self.deposit_fraction!r}")
+        if not (isinstance(self.wicking_substeps, int) and self.wicking_substeps >= 1):
+            raise ValueError(f"wicking_substeps must be a positive integer, got {self.wicking_substeps!r}")
         if not self.gravity:
             g = (0.0, -9.81) if self.dim == 2 else (0.0, 0.0, -9.81)
             object.__setattr__(self, "gravity", g)

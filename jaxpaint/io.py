@@ -27,11 +27,13 @@ def state_arrays(state: State) -> dict[str, np.ndarray]:
         "penetration_length": np.asarray(f.penetration),
         "paper_x": np.asarray(b.x)[paper], "paper_pigment": np.asarray(b.pigment)[paper],
         "absorbed_mass": np.asarray(b.absorbed_mass)[paper],
+        "paper_saturation": np.asarray(b.saturation)[paper], "paper_pore_pigment": np.asarray(b.pore_pigment)[paper],
     }
 
 
 def conservation(state: State) -> dict[str, object]:
-    """Budgets of docs/model.md §10: fluid + absorbed mass, pigment in fluid + paper + internal, momentum."""
+    """Budgets of docs/model.md §10: fluid + absorbed mass, pigment in fluid + paper (surface and
+    pores) + internal, the liquid volume in the paper's pores per material, momentum."""
     f, b = state.fluid, state.boundary
     m = np.asarray(f.mass, np.float64)
     a = np.asarray(f.absorbed, np.float64)
@@ -39,13 +41,14 @@ def conservation(state: State) -> dict[str, object]:
     fluid_mass = float(np.sum(m * (1 - a)))
     absorbed = float(np.sum(np.asarray(b.absorbed_mass, np.float64)))
     pig_fluid = (m * (1 - a)) @ pig if pig.size else np.zeros(pig.shape[1])
-    pig_paper = np.asarray(b.pigment, np.float64).sum(0)
+    pig_paper = np.asarray(b.pigment, np.float64).sum(0) + np.asarray(b.pore_pigment, np.float64).sum(0)
     pig_int = np.asarray(state.pigment_internal, np.float64)
     mom = (m[:, None] * (1 - a)[:, None] * np.asarray(f.v, np.float64)).sum(0)
     return {
         "fluid_mass_kg": fluid_mass, "absorbed_mass_kg": absorbed, "total_liquid_mass_kg": fluid_mass + absorbed,
         "pigment_fluid_kg": pig_fluid.tolist(), "pigment_paper_kg": pig_paper.tolist(),
         "pigment_internal_kg": pig_int.tolist(), "pigment_total_kg": (pig_fluid + pig_paper + pig_int).tolist(),
+        "pore_liquid_m3": np.asarray(b.pore_liquid, np.float64).sum(0).tolist(),
         "momentum_kg_m_per_s": mom.tolist(),
     }
 

@@ -21,11 +21,12 @@ so that every particle touches a pixel (no 0/0 and no lost particle on coarse im
 
 What is drawn
 -------------
-- deposited pigment: ``boundary.pigment [M, P]`` (kg) at the boundary particles' positions;
+- deposited pigment: ``boundary.pigment + boundary.pore_pigment [M, P]`` (kg) at the boundary
+  particles' positions (filtered at the paper's surface, and carried into its pores with the
+  liquid: a paper 0.1–0.3 mm thick shows what its pores hold; :func:`paper_pigment`);
 - wet pigment: ``mass·(1 − absorbed)·pigment [N, P]`` (kg) of every fluid particle, projected
   along z onto the paper plane (the column density σ_wet of docs/model.md §9.1);
-- pigment that entered the paper with the liquid (``state.pigment_internal``) is not visible
-  and is not drawn.
+- pigment booked to no paper column (``state.pigment_internal``) is not drawn.
 
 Every fluid particle is projected, whatever its height: the column integral of docs/model.md §9.1
 over φ < 0 is, for particle amounts, the sum over the non-absorbed particles, and their
@@ -110,7 +111,7 @@ def image_extent(state: State, margin: float | None = None, include_paper: bool 
     pts = [x]
     xb = np.asarray(state.boundary.x, np.float64)
     if xb.shape[0]:
-        dep = np.asarray(state.boundary.pigment).sum(-1) > 0 if state.boundary.pigment.shape[-1] else np.zeros(len(xb), bool)
+        dep = np.asarray(paper_pigment(state)).sum(-1) > 0 if state.boundary.pigment.shape[-1] else np.zeros(len(xb), bool)
         pts.append(xb[dep])
         if include_paper:
             pts.append(xb[np.asarray(state.boundary.paper)])
@@ -237,6 +238,11 @@ def fluid_pigment_mass(state: State) -> Float[Array, "n p"]:
     return (f.mass * (1.0 - f.absorbed))[:, None] * f.pigment
 
 
+def paper_pigment(state: State) -> Float[Array, "m p"]:
+    """Pigment the paper holds at each boundary particle (kg): on its surface and in its pores."""
+    return state.boundary.pigment + state.boundary.pore_pigment
+
+
 def density_layers(state: State, extent: Extent, shape: tuple[int, int], radius: float | None = None
                    ) -> tuple[Float[Array, "h w p"], Float[Array, "h w p"]]:
     """``(deposited, wet)`` areal pigment densities ``[H, W, P]`` (kg/m²): pigment on the paper
@@ -244,7 +250,7 @@ def density_layers(state: State, extent: Extent, shape: tuple[int, int], radius:
     σ_wet), each splatted with the 2D poly6 profile of radius ``radius`` (m; default
     :func:`default_radius`). In 2D scenes ``[1, W, P]`` (module docstring)."""
     r = _radius(state, radius)
-    dep = splat(_plane(state.boundary.x), state.boundary.pigment, extent, shape, r)
+    dep = splat(_plane(state.boundary.x), paper_pigment(state), extent, shape, r)
     wet = splat(_plane(state.fluid.x), fluid_pigment_mass(state), extent, shape, r)
     return dep, wet
 
@@ -257,13 +263,13 @@ def density_image(state: State, extent: Extent, shape: tuple[int, int], radius: 
     2D scenes give ``[1, W, P]`` (kg/m², per unit depth)."""
     r = _radius(state, radius)
     u = jnp.concatenate([_plane(state.boundary.x), _plane(state.fluid.x)])
-    amount = jnp.concatenate([state.boundary.pigment, fluid_pigment_mass(state)])
+    amount = jnp.concatenate([paper_pigment(state), fluid_pigment_mass(state)])
     return splat(u, amount, extent, shape, r)
 
 
 def total_pigment(state: State) -> Float[Array, " p"]:
     """Fluid plus deposited pigment (kg; kg/m in 2D): what :func:`density_image` integrates to."""
-    return jnp.sum(fluid_pigment_mass(state), 0) + jnp.sum(state.boundary.pigment, 0)
+    return jnp.sum(fluid_pigment_mass(state), 0) + jnp.sum(paper_pigment(state), 0)
 
 
 def liquid_volume(state: State, rest_density=None) -> Float[Array, " n"]:
@@ -329,7 +335,7 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
     pig = fluid_pigment_mass(state)
     vol = liquid_volume(state, rest_density)[:, None]
     if paper_deposit is None:
-        paper_deposit = splat(_plane(state.boundary.x), state.boundary.pigment, extent, shape, r)
+        paper_deposit = splat(_plane(state.boundary.x), paper_pigment(state), extent, shape, r)
     # one splat of [volatile volume, staying volume, volatile pigment, staying pigment]
     layers = splat(u, jnp.concatenate([vol * share, vol * (1 - share), pig * share, pig * (1 - share)], axis=1),
                    extent, shape, r)

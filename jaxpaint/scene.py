@@ -16,6 +16,7 @@ import numpy as np
 
 from .config import SimConfig
 from .params import Materials
+from .physics.absorption import pore_layout
 from .physics.boundary import akinci_volume
 from .film.drying import Drying
 from .sph.neighbors import NeighborSpec, allocate, build_cells, make_grid
@@ -187,14 +188,20 @@ def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, bo
     cfg = replace(cfg, fluid_neighbors=ff_spec, boundary_neighbors=fb_spec)
 
     xb_j = _as_float(xb, dtype)
+    paper_mask = np.zeros((m,), bool) if paper is None else np.asarray(paper, bool).reshape(m)
+    pore_volume, pore_neighbors = pore_layout(xb, paper_mask, cfg.spacing, cfg.paper_thickness, cfg.paper_porosity)
     boundary = Boundary(
         x=xb_j,
         volume=_as_float(vb, dtype),
         velocity=_as_float(np.zeros((m, dim)) if boundary_velocity is None else boundary_velocity, dtype),
-        paper=jnp.asarray(np.zeros((m,), bool) if paper is None else np.asarray(paper, bool)),
+        paper=jnp.asarray(paper_mask),
         pigment=jnp.zeros((m, n_pig), dtype),
         absorbed_mass=jnp.zeros((m,), dtype),
         cells=build_cells(xb_j, fb_spec.grid),
+        pore_volume=_as_float(pore_volume, dtype),
+        pore_liquid=jnp.zeros((m, params.n), dtype),
+        pore_pigment=jnp.zeros((m, n_pig), dtype),
+        pore_neighbors=jnp.asarray(pore_neighbors, jnp.int32),
     )
     xj = _as_float(x, dtype)
     fluid = Fluid(

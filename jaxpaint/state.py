@@ -16,8 +16,10 @@ from .sph.neighbors import CellList, NeighborList
 class Fluid(eqx.Module):
     """Fluid particles (binder, solvent, water …). SI units.
 
-    ``absorbed`` is the soft absorbed fraction a_i ∈ [0, 1] (docs/model.md §7): the particle's
-    effective mass in every sum is ``(1 - a_i) m_i``. ``kappa_density`` and ``kappa_divergence``
+    ``absorbed`` is the fraction a_i ∈ [0, 1] of the particle's liquid that the paper has drawn
+    in (docs/model.md §5): the particle's effective mass in every sum is ``(1 - a_i) m_i``;
+    ``penetration`` (m) is the depth the liquid has reached in the paper under the particle at
+    its last contact (a diagnostic, l = s H of §5). ``kappa_density`` and ``kappa_divergence``
     (Pa) are DFSPH's pressures of the last step, its warm start (``None`` unless
     ``SimConfig.pressure_solver == "dfsph"``; :mod:`jaxpaint.physics.dfsph`).
     """
@@ -51,8 +53,16 @@ class Boundary(eqx.Module):
 
     ``volume`` is V_b = 1/Σ_b' W_bb' (m³); the boundary mass seen by fluid particle i is
     ρ0_i V_b. ``velocity`` is the prescribed wall velocity (for the viscous wall term).
-    ``paper`` marks absorbent paper particles; ``pigment`` [M, P] (kg) and ``absorbed_mass``
-    [M] (kg) are what the paper received.
+    ``paper`` marks absorbent paper particles; ``pigment`` [M, P] (kg) is the pigment filtered
+    at the paper's surface and ``absorbed_mass`` [M] (kg) the liquid the paper holds.
+
+    The paper is a porous layer (docs/model.md §5): ``pore_volume`` [M] (m³; m² in 2D) is the pore
+    volume φ H A_b of the column under each surface paper particle (0 elsewhere),
+    ``pore_liquid`` [M, K] (m³) the volume of each of the K materials' liquid in it (saturation
+    s_b = Σ_k pore_liquid / pore_volume), ``pore_pigment`` [M, P] (kg) the pigment carried into
+    the pores with the liquid (mobile: wicking moves it), and ``pore_neighbors`` [M, q] the
+    lattice neighbours of each pore column in the paper's plane (index M = none), along which
+    wicking exchanges liquid (:mod:`jaxpaint.physics.wicking`).
     """
 
     x: Float[Array, "m dim"]
@@ -62,6 +72,16 @@ class Boundary(eqx.Module):
     pigment: Float[Array, "m p"]
     absorbed_mass: Float[Array, " m"]
     cells: CellList
+    pore_volume: Float[Array, " m"]
+    pore_liquid: Float[Array, "m k"]
+    pore_pigment: Float[Array, "m p"]
+    pore_neighbors: Int[Array, "m q"]
+
+    @property
+    def saturation(self) -> Float[Array, " m"]:
+        """Pore saturation s_b ∈ [0, 1] of each paper column (0 where there are no pores)."""
+        held = jnp.sum(self.pore_liquid, axis=-1)
+        return jnp.where(self.pore_volume > 0, held / jnp.where(self.pore_volume > 0, self.pore_volume, 1.0), 0.0)
 
     @property
     def n(self) -> int:

@@ -1,4 +1,4 @@
-"""Absorption (docs/model.md §5, Eqs. 9–10; soft contact and absorbed fraction of §7)."""
+"""Absorption into the porous paper (docs/model.md §5, Eqs. 9–10 and 9a–9d; soft contact of §7)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxpaint.physics.absorption import (absorbed_fraction, contact_fraction, deposit, penetration_update,
+from jaxpaint.physics.absorption import (contact_fraction, deposition_weights, penetration_update, uptake,
                                          washburn_coefficient)
 from jaxpaint.sph.kernels import Kernel
 from jaxpaint.sph.neighbors import allocate, make_grid, update
@@ -116,27 +116,6 @@ def test_zero_capillary_radius_and_gradients(x64):
     assert math.isfinite(float(gchi))
 
 
-def test_absorbed_fraction(x64):
-    l_abs, w = 5e-3, 1e-3
-    l = jnp.linspace(0.0, 1e-2, 2001)
-    a = np.asarray(absorbed_fraction(l, l_abs, w))
-    ln = np.asarray(l)
-    assert np.all(a[ln <= l_abs - w] == 0.0) and np.all(a[ln >= l_abs + w] == 1.0)
-    assert np.all(np.diff(a) >= 0)
-    inside = (ln > l_abs - w) & (ln < l_abs + w)
-    assert np.all((a[inside] > 0) & (a[inside] < 1))
-    u = (ln[inside] - l_abs + w) / (2 * w)
-    np.testing.assert_allclose(a[inside], 3 * u**2 - 2 * u**3, rtol=1e-12)
-    assert float(absorbed_fraction(jnp.asarray(l_abs), l_abs, w)) == pytest.approx(0.5, abs=1e-12)
-    # C¹: zero slope at both ends; finite gradient everywhere
-    da = jax.vmap(jax.grad(lambda s: absorbed_fraction(s, l_abs, w)))
-    d = np.asarray(da(jnp.array([l_abs - w, l_abs + w, l_abs, 0.0])))
-    assert np.all(np.isfinite(d)) and d[0] == 0.0 and d[1] == 0.0
-    assert d[2] == pytest.approx(1.5 / (2 * w), rel=1e-12)
-    # w = 0: the hard event of §5
-    np.testing.assert_array_equal(np.asarray(absorbed_fraction(l, l_abs, 0.0)), (ln >= l_abs).astype(float))
-
-
 def _paper_scene(dp=1e-3):
     """A paper line at y = 0 (x in [0, 30 dp]), non-paper wall particles at x < 0, fluid above."""
     xb_paper = np.stack([np.arange(31) * dp, np.zeros(31)], -1)
@@ -185,67 +164,102 @@ def poly6_2d(r2, h):
     return np.where(r2 < h * h, 4.0 / (math.pi * h**8) * (h * h - r2) ** 3, 0.0)
 
 
-@pytest.mark.parametrize("f_dep", [1.0, 0.7, "per-particle"])
-def test_deposit_budgets(x64, f_dep):
-    """Σ paper pigment + internal = Σ Δa m C and Σ paper liquid + unplaced = Σ Δa m, exactly."""
+def _film_over_paper(dp, n_layers=2):
+    """Fluid lattice rows above the paper line of :func:`_paper_scene` (x in [5, 25] dp)."""
+    xs = np.arange(5, 26) * dp
+    return np.concatenate([np.stack([xs, np.full(len(xs), (k + 0.7) * dp)], -1) for k in range(n_layers)])
+
+
+@pytest.mark.parametrize("f_dep", [1.0, 0.7])
+def test_uptake_budgets_and_washburn_depth(x64, f_dep):
+    """Σ pore liquid = what the particles gave, pigment split f_dep : 1 − f_dep, walls get nothing,
+    and a covered column's depth advances exactly by sqrt(l² + 2KΔt) (Eq. 9c)."""
+    dp, H, phi = 1e-3, 5e-3, 0.5
+    kernel = Kernel("muller", 2, 2 * dp)
+    xb, paper = _paper_scene(dp)
+    x = _film_over_paper(dp)
+    fb = boundary_pairs(kernel, x, xb, radius=1.5 * kernel.h)
+    n, m = len(x), len(xb)
+    pore_volume = jnp.asarray(np.where(paper, phi * H * dp, 0.0))
+    V = jnp.full(n, dp * dp)
+    rng = np.random.default_rng(3)
+    pig = jnp.asarray(rng.uniform(0, 0.4, (n, 2)))
+    material = jnp.asarray(rng.integers(0, 2, n))
+    rho0 = jnp.where(material == 0, 1000.0, 1200.0)
+    chi = contact_fraction(fb, pore_volume > 0, 1.5 * dp, 0.1 * dp)
+    K, dt = jnp.full(n, 2e-5), 1e-3
+    sat0 = jnp.asarray(np.where(paper, 0.2, 0.0))
+    a0 = jnp.zeros(n)
+    out = uptake(fb, pore_volume, sat0, V, a0, chi, K, rho0, pig, material, 2, dp, H, phi, dt, f_dep)
+    gave = (np.asarray(out.absorbed) - 0) * dp * dp  # m³ per particle
+    np.testing.assert_allclose(np.asarray(out.pore_liquid).sum(0),
+                               [gave[np.asarray(material) == k].sum() for k in (0, 1)], rtol=1e-12)
+    mass = gave * np.asarray(rho0)
+    np.testing.assert_allclose(np.asarray(out.absorbed_mass).sum(), mass.sum(), rtol=1e-12)
+    pin = (mass[:, None] * np.asarray(pig)).sum(0)
+    np.testing.assert_allclose(np.asarray(out.surface_pigment).sum(0), f_dep * pin, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(out.pore_pigment).sum(0), (1 - f_dep) * pin, rtol=1e-12, atol=1e-30)
+    assert np.all(np.asarray(out.absorbed_mass)[~paper] == 0)
+    # a column well inside the film is covered: its depth follows Eq. (9c) to round-off
+    l0 = 0.2 * H
+    inner = np.flatnonzero(paper & (xb[:, 0] > 10 * dp) & (xb[:, 0] < 20 * dp))
+    np.testing.assert_allclose(np.asarray(out.depth)[inner], np.sqrt(l0 ** 2 + 2 * 2e-5 * dt), rtol=1e-6)
+    # no particle gave more than it offered (its contact share of its liquid)
+    assert np.all(np.asarray(out.absorbed) <= np.asarray(chi) * (1 + 1e-12))
+
+
+def test_a_saturated_column_takes_nothing(x64):
+    dp, H, phi = 1e-3, 5e-3, 0.5
+    kernel = Kernel("muller", 2, 2 * dp)
+    xb, paper = _paper_scene(dp)
+    x = _film_over_paper(dp)
+    fb = boundary_pairs(kernel, x, xb)
+    n = len(x)
+    pore_volume = jnp.asarray(np.where(paper, phi * H * dp, 0.0))
+    chi = contact_fraction(fb, pore_volume > 0, 1.5 * dp, 0.1 * dp)
+    out = uptake(fb, pore_volume, jnp.asarray(paper, float), jnp.full(n, dp * dp), jnp.zeros(n), chi,
+                 jnp.full(n, 2e-5), jnp.full(n, 1000.0), jnp.zeros((n, 1)), jnp.zeros(n, int), 1, dp, H, phi, 1e-3)
+    assert float(jnp.max(out.absorbed)) == 0.0 and float(jnp.sum(out.pore_liquid)) == 0.0
+
+
+def test_deposition_weights_are_normalised_poly6(x64):
     dp = 1e-3
     h = 2 * dp
     kernel = Kernel("muller", 2, h)
     xb, paper = _paper_scene(dp)
-    rng = np.random.default_rng(7)
-    n = 80
-    x = np.stack([rng.uniform(0, 30 * dp, n), rng.uniform(0.2 * dp, 3 * dp, n)], -1)
-    x[0] = [-2.5 * dp, 2.0 * dp]  # only the non-paper wall in reach
-    x[1] = [15 * dp, 2.5 * dp]  # paper listed (list radius 1.5h) but beyond h: nearest fallback
+    x = np.array([[10.3 * dp, 0.8 * dp], [15 * dp, 2.5 * dp], [-2.5 * dp, 2.0 * dp]])
     fb = boundary_pairs(kernel, x, xb, radius=1.5 * h)
-    mass = rng.uniform(0.5, 1.5, n) * 1e-6
-    pig = rng.uniform(0, 0.4, (n, 3))
-    da = rng.uniform(0, 1, n) * (rng.uniform(size=n) < 0.8)
-    da[:2] = [0.6, 0.9]
-    f = rng.uniform(0, 1, n) if f_dep == "per-particle" else f_dep
-    out = deposit(fb, jnp.asarray(paper), jnp.asarray(da), jnp.asarray(mass), jnp.asarray(pig), f)
-    Pp, Mp, Pi, Mu = (np.asarray(o) for o in out)
-    q = da[:, None] * mass[:, None] * pig
-    np.testing.assert_allclose(Pp.sum(0) + Pi, q.sum(0), rtol=1e-12, atol=0)
-    np.testing.assert_allclose(Mp.sum() + Mu, (da * mass).sum(), rtol=1e-12, atol=0)
-    assert np.all(Pp[~paper] == 0) and np.all(Mp[~paper] == 0)  # walls receive nothing
-    assert np.all(Pp >= 0) and np.all(Mp >= 0)
-    # particle 0 has no paper at all: its liquid is unplaced and its pigment internal
-    assert Mu == pytest.approx(da[0] * mass[0], rel=1e-12)
-    fv = np.broadcast_to(np.asarray(f, float), (n,))
-    has = np.ones(n, bool)
-    has[0] = False
-    np.testing.assert_allclose(Pi, (q * (1 - fv[:, None] * has[:, None])).sum(0), rtol=1e-12)
-
-    # per-particle placement against poly6 weights computed here (particle 2 alone, then particle 1)
-    for i in (2, 1):
-        only = np.zeros(n)
-        only[i] = da[i]
-        Pp_i, Mp_i, _, _ = (np.asarray(o) for o in deposit(fb, jnp.asarray(paper), jnp.asarray(only),
-                                                           jnp.asarray(mass), jnp.asarray(pig), f))
+    w, has = deposition_weights(fb, jnp.asarray(paper))
+    j, w = np.asarray(fb.j), np.asarray(w)
+    for i in (0, 1):
+        full = np.zeros(len(xb) + 1)
+        np.add.at(full, j[i], w[i])
         r2 = np.sum((xb - x[i]) ** 2, 1)
-        w = poly6_2d(r2, h) * paper
-        if w.sum() > 0:
-            w = w / w.sum()
-        else:  # nearest paper particle within the list
-            w = np.zeros(len(xb))
-            w[np.argmin(np.where(paper, r2, np.inf))] = 1.0
-        np.testing.assert_allclose(Mp_i, w * da[i] * mass[i], rtol=1e-12, atol=1e-30)
-        np.testing.assert_allclose(Pp_i, fv[i] * w[:, None] * da[i] * mass[i] * pig[i], rtol=1e-12, atol=1e-30)
+        ref = poly6_2d(r2, h) * paper
+        if ref.sum() > 0:
+            ref = ref / ref.sum()
+        else:  # only beyond h: the nearest paper particle in the list
+            ref = np.zeros(len(xb))
+            ref[np.argmin(np.where(paper, r2, np.inf))] = 1.0
+        np.testing.assert_allclose(full[:-1], ref, rtol=1e-12, atol=1e-15)
+    assert list(np.asarray(has)) == [True, True, False] and np.all(w[2] == 0)
 
 
-def test_deposit_differentiable():
-    """Deposited pigment is differentiable in Δa and C (float32 default)."""
-    dp = 1e-3
+def test_uptake_is_differentiable_in_the_washburn_coefficient():
+    """From the first contact (l = 0) the drawn liquid depends on K (r_c) smoothly (float32)."""
+    dp, H, phi = 1e-3, 5e-3, 0.5
     kernel = Kernel("muller", 2, 2 * dp)
     xb, paper = _paper_scene(dp)
-    x = np.array([[5 * dp, 0.5 * dp], [9 * dp, 1.0 * dp]])
-    fb = boundary_pairs(kernel, x, xb)
+    x = _film_over_paper(dp, 1)
+    fb = boundary_pairs(kernel, x.astype(np.float32), xb.astype(np.float32))
+    n = len(x)
+    pv = jnp.asarray(np.where(paper, phi * H * dp, 0.0), jnp.float32)
+    chi = contact_fraction(fb, pv > 0, 1.5 * dp, 0.1 * dp)
 
-    def loss(da, pig):
-        out = deposit(fb, jnp.asarray(paper), da, jnp.full(2, 1e-6), pig, 1.0)
-        return jnp.sum(out.paper_pigment[:, 0] * jnp.arange(len(xb)))
+    def drawn(K):
+        out = uptake(fb, pv, jnp.zeros_like(pv), jnp.full(n, dp * dp), jnp.zeros(n), chi, jnp.full(n, K),
+                     jnp.full(n, 1000.0), jnp.full((n, 1), 0.3), jnp.zeros(n, int), 1, dp, H, phi, 1e-3)
+        return jnp.sum(out.surface_pigment)
 
-    g = jax.grad(loss, argnums=(0, 1))(jnp.array([0.3, 0.4]), jnp.full((2, 1), 0.3))
-    assert all(np.all(np.isfinite(np.asarray(gi))) for gi in g)
-    assert np.all(np.asarray(g[0]) > 0)
+    g = float(jax.grad(drawn)(2e-5))
+    assert math.isfinite(g) and g > 0

@@ -18,12 +18,14 @@ DP = 1e-3
 
 
 def _wet_paper_scene(capillary_radius: float, elastic: bool = False, dtype=jnp.float32):
-    """A 2D film of solvent, 12 × 3 particles, half of it pigmented, resting on two layers of paper."""
+    """A 2D film of solvent, 12 × 3 particles, half of it pigmented, resting on two layers of
+    paper 2 mm thick (its pores hold a third of the film), with wicking in the paper."""
     x = lattice_block((0.0, 0.0), (12, 3), DP)
     paper = plane((-3 * DP,), (15 * DP,), DP, height=-DP / 2, layers=2)
     pigment = np.where(x[:, 0] < 6 * DP, 0.3, 0.0)[:, None]
-    feats = Features(viscosity="explicit", elastic=elastic, diffusion=True, absorption=True, n_pigments=1)
-    cfg = SimConfig(dim=2, spacing=DP, dt=1e-4, features=feats)
+    feats = Features(viscosity="explicit", elastic=elastic, diffusion=True, absorption=True, wicking=True,
+                     n_pigments=1)
+    cfg = SimConfig(dim=2, spacing=DP, dt=1e-4, features=feats, paper_thickness=2e-3)
     params = jp.Materials.create({"solvent": {"viscosity": 1e-3, "capillary_radius": capillary_radius,
                                               "diffusivity_weight": 1e-6, "elasticity": 10.0 if elastic else 0.0}},
                                  dtype=dtype)

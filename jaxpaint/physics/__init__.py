@@ -14,8 +14,10 @@ from .elasticity import Elasticity
 from .pressure import PCISPH
 from .surface_tension import SurfaceTension
 from .viscosity import ExplicitViscosity, ImplicitViscosity
+from .wicking import Wicking
 
-STAGES = (Elasticity, SurfaceTension, ExplicitViscosity, ImplicitViscosity, PCISPH, DFSPH, Diffusion, Absorption)
+STAGES = (Elasticity, SurfaceTension, ExplicitViscosity, ImplicitViscosity, PCISPH, DFSPH, Diffusion, Absorption,
+          Wicking)
 
 
 def stages_for(cfg) -> tuple[Stage, ...]:
@@ -26,4 +28,4 @@ def stages_for(cfg) -> tuple[Stage, ...]:
 
 
 __all__ = ["PHASES", "STAGES", "Stage", "StepContext", "StepUpdate", "stages_for", "Absorption", "Diffusion",
-           "Elasticity", "PCISPH", "DFSPH", "ExplicitViscosity", "ImplicitViscosity", "SurfaceTension"]
+           "Elasticity", "PCISPH", "DFSPH", "ExplicitViscosity", "ImplicitViscosity", "SurfaceTension", "Wicking"]

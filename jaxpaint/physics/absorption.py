@@ -1,14 +1,19 @@
-"""Absorption into the paper (docs/model.md §5, Eqs. 9–10, and the soft form of §7).
+"""Absorption into a porous paper layer (docs/model.md §5, Eqs. 9–10 and 9a–9d).
 
-A fluid particle in contact with paper draws liquid into the pores at the Lucas–Washburn
-rate (Eq. 9 with the capillary pressure of Eq. 10), written as d(l²)/dt = 2 χ K with
+The paper is a layer of thickness H and porosity φ; each surface paper particle b stands for
+the column of pores under its footprint A_b, of volume V_b^pore = φ H A_b, holding
+``Boundary.pore_liquid`` (saturation s_b = V_b^liq / V_b^pore). Liquid enters a column from its
+first contact with fluid at the Lucas–Washburn rate (Eq. 9 with the capillary pressure of
+Eq. 10) of the liquid on it, with the column's equivalent penetration depth l_b = s_b H as the
+depth already wet:
 
-    K = (r_c² p_h + 2 γ_s cosθ r_c) / (8 η_LW)    [m²/s]
+    l_b ← min(H, sqrt(l_b² + 2 c_b K_b Δt)),   K = (r_c² p_h + 2 γ_s cosθ r_c) / (8 η)   [m²/s]
 
-(docs/model.md §5 "implementation form": no division by r_c, so r_c = 0 gives K = 0). The
-penetration length l (m) is non-decreasing; the soft absorbed fraction a = S((l - l_abs + w)/2w)
-(§7) rises from 0 to 1 around l_abs, and each step's increase Δa moves Δa·m of liquid and
-Δa·m·C of pigment from the particle into the paper (:func:`deposit`).
+(c_b ∈ [0, 1] is how much of the column's top is covered by liquid, Eq. 9b). The volume
+φ A_b Δl_b is drawn from the fluid particles in contact, in proportion to the liquid each
+offers, and never more than they hold; a saturated column (l_b = H) drinks nothing, so liquid
+then stays on top. Nothing here depends on the particle size except through the contact
+geometry: absorption starts at first contact, not when a particle's own length reaches d_p.
 
 All functions are pure, jittable and differentiable in the continuous parameters.
 """
@@ -20,12 +25,13 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
 
 from ..sph.operators import Pairs, gather
 from .base import Stage, StepContext, StepUpdate
 
-
+COVER_DEPTH = 0.1  # c_b = 1 once the liquid in contact with a column is this many d_p deep (Eq. 9b)
 def washburn_coefficient(capillary_radius: Float[Array, " n"], surface_tension: Float[Array, " n"],
                          contact_angle: Float[Array, " n"], viscosity: Float[Array, " n"],
                          hydrostatic_pressure: Float[Array, " n"], eta_floor: float = 1e-12) -> Float[Array, " n"]:
@@ -93,34 +99,6 @@ def contact_fraction(fb: Pairs, paper_mask: Bool[Array, " m"], contact_distance,
     return jnp.where(any_paper, chi, 0.0)
 
 
-def absorbed_fraction(l: Float[Array, " n"], l_abs, w) -> Float[Array, " n"]:
-    """Soft absorbed fraction a = S(u), S(u) = 3u² - 2u³, u = clip((l - l_abs + w)/(2w), 0, 1) (§7).
-
-    Exactly 0 for l ≤ l_abs - w, exactly 1 for l ≥ l_abs + w, C¹ and non-decreasing in l.
-    ``w = 0`` (Python number) is the hard event of §5: a = [l ≥ l_abs].
-    """
-    if isinstance(w, (int, float)) and w == 0:
-        return (l >= l_abs).astype(l.dtype)
-    u = jnp.clip((l - l_abs + w) / (2.0 * w), 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
-
-
-class Deposit(NamedTuple):
-    """What one step's absorption moves into the paper (kg).
-
-    ``paper_pigment`` [m, P] and ``paper_mass`` [m] are increments of ``Boundary.pigment`` and
-    ``Boundary.absorbed_mass``; ``internal_pigment`` [P] is the increment of the global store
-    P_int; ``unplaced_mass`` (scalar) is liquid of particles that had no paper source at all in
-    their list (0 in a consistent step, since χ = 0 there; reported so that the liquid budget
-    Σ paper_mass + unplaced_mass = Σ Δa m stays exact and a wiring error is visible).
-    """
-
-    paper_pigment: Float[Array, "m p"]
-    paper_mass: Float[Array, " m"]
-    internal_pigment: Float[Array, " p"]
-    unplaced_mass: Float[Array, ""]
-
-
 def deposition_weights(fb: Pairs, paper_mask: Bool[Array, " m"]) -> tuple[Float[Array, "n k"], Bool[Array, " n"]]:
     """Normalised weights w_ib (Σ_b w_ib = 1 where defined) and whether i has any paper source.
 
@@ -143,61 +121,160 @@ def deposition_weights(fb: Pairs, paper_mask: Bool[Array, " m"]) -> tuple[Float[
     return weights, any_paper
 
 
-def deposit(fb: Pairs, paper_mask: Bool[Array, " m"], delta_a: Float[Array, " n"], mass: Float[Array, " n"],
-            pigment: Float[Array, "n p"], f_dep=1.0) -> Deposit:
-    """Move this step's absorbed liquid and pigment into the paper (docs/model.md §5 and §7).
+def pore_layout(x: np.ndarray, paper: np.ndarray, spacing: float, thickness: float,
+                porosity: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pore volumes and in-plane lattice neighbours of a paper made of boundary particles (host side).
 
-    Particle i absorbs Δa_i m_i of liquid (``mass`` is the full particle mass m_i, kg) and
-    Δa_i m_i C_i^k of pigment k; its C_i is unchanged (its effective mass (1 - a_i) m_i drops
-    instead). With the weights of :func:`deposition_weights`:
+    The pore columns are the surface paper particles: those with no paper particle above them
+    (along the last axis, within 1.5 d_p and half a spacing sideways). Each holds the pores of
+    its footprint, V^pore = φ H d_p^(dim-1) (m³; m² in a 2D scene, per unit depth), Eq. 9a.
+    Neighbours are the other pore columns within 1.2 d_p in the paper's plane and half a spacing
+    in height (the 2 (dim-1) lattice neighbours of a flat sheet); rows are padded with M.
 
-    - ``paper_pigment[b] += f_dep w_ib Δa_i m_i C_i``, ``internal_pigment += (1 - f_dep) Δa_i m_i C_i``;
-    - ``paper_mass[b] += w_ib Δa_i m_i``;
-    - a particle with no paper source in its list puts all its pigment into ``internal_pigment``
-      and its liquid into ``unplaced_mass`` (documented fallback; never happens when Δa comes
-      from l driven by :func:`contact_fraction` on the same list, since χ = 0 there).
-
-    Budgets hold to round-off: Σ paper_pigment + internal_pigment = Σ_i Δa_i m_i C_i and
-    Σ paper_mass + unplaced_mass = Σ_i Δa_i m_i. ``f_dep`` is a scalar or per particle [n].
+    Returns ``(pore_volume [M], pore_neighbors [M, q])``.
     """
-    m = paper_mask.shape[0]
-    weights, any_paper = deposition_weights(fb, paper_mask)
-    liquid = delta_a * mass  # [n] kg
-    pig = liquid[:, None] * pigment  # [n,p] kg
-    f = jnp.asarray(f_dep, pig.dtype)
-    f = f[:, None] if f.ndim == 1 else f
-    placed = jnp.where(any_paper[:, None], f * pig, 0.0)  # [n,p] to the paper surface
-    internal = jnp.sum(pig - placed, axis=0)
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(x, np.float64)
+    m, dim = x.shape if x.ndim == 2 else (0, 1)
+    paper = np.asarray(paper, bool).reshape(m)
+    volume = np.zeros(m)
+    if m == 0 or not paper.any():
+        return volume, np.full((m, 1), m, np.int32)
+    ids = np.flatnonzero(paper)
+    tree = cKDTree(x[ids])
+    surface = np.ones(len(ids), bool)
+    for a, near in enumerate(tree.query_ball_point(x[ids], 1.5 * spacing)):
+        d = x[ids[near]] - x[ids[a]]
+        above = (d[:, -1] > 0.5 * spacing) & (np.linalg.norm(d[:, :-1], axis=1) < 0.5 * spacing)
+        surface[a] = not above.any()
+    cols = ids[surface]
+    volume[cols] = porosity * thickness * spacing ** (dim - 1)
+    tree = cKDTree(x[cols])
+    rows = []
+    for a, near in enumerate(tree.query_ball_point(x[cols], 1.2 * spacing)):
+        d = x[cols[near]] - x[cols[a]]
+        keep = (np.abs(d[:, -1]) < 0.5 * spacing) & (np.linalg.norm(d, axis=1) > 0.5 * spacing)
+        rows.append(cols[np.asarray(near, int)[keep]])
+    q = max(1, max(len(r) for r in rows))
+    neighbors = np.full((m, q), m, np.int32)
+    for c, r in zip(cols, rows):
+        neighbors[c, :len(r)] = r
+    return volume, neighbors
+
+
+def soft_min(a: Array, b: Array, p: float = 4.0) -> Array:
+    """``a b / (a^p + b^p)^(1/p)`` for a, b ≥ 0 (0 where both are 0): never more than either,
+    within (min/max)^p / p of the smaller, and smooth where the plain minimum has a kink."""
+    big = jnp.maximum(a, b)
+    ok = big > 0
+    scale = jnp.where(ok, big, 1.0)
+    x, y = jnp.where(ok, a / scale, 1.0), jnp.where(ok, b / scale, 1.0)  # (finite gradients at 0, 0)
+    return jnp.where(ok, scale * x * y / (x ** p + y ** p) ** (1.0 / p), 0.0)
+
+
+class Uptake(NamedTuple):
+    """One step's uptake (docs/model.md §5, Eqs. 9a–9d).
+
+    ``absorbed`` [n] is each fluid particle's new absorbed share a_i; ``pore_liquid`` [m, K] (m³),
+    ``absorbed_mass`` [m] (kg), ``surface_pigment`` [m, P] and ``pore_pigment`` [m, P] (kg) are
+    the increments of the paper's stores; ``depth`` [m] the new penetration depth l_b (m).
+    """
+
+    absorbed: Float[Array, " n"]
+    pore_liquid: Float[Array, "m k"]
+    absorbed_mass: Float[Array, " m"]
+    surface_pigment: Float[Array, "m p"]
+    pore_pigment: Float[Array, "m p"]
+    depth: Float[Array, " m"]
+
+
+def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, " m"],
+           volume: Float[Array, " n"], absorbed: Float[Array, " n"], chi: Float[Array, " n"], K: Float[Array, " n"],
+           rest_density: Float[Array, " n"], pigment: Float[Array, "n p"], material: Int[Array, " n"],
+           n_materials: int, spacing: float, thickness: float, porosity: float, dt,
+           f_dep=1.0) -> Uptake:
+    """Liquid and pigment drawn into the pore columns in one step Δt (Eqs. 9a–9d, §5).
+
+    ``volume`` is each fluid particle's volume V_i = m_i / ρ0_i (m³) and ``absorbed`` the share
+    a_i of it the paper already holds, ``chi`` its contact χ_i (:func:`contact_fraction`), ``K``
+    its Washburn coefficient (m²/s). Particle i
+    offers o_ib = χ_i w_ib V_i (1 − a_i) to column b (w_ib of :func:`deposition_weights`);
+    column b sees L_b = Σ_i o_ib, covered to c_b = 1 − exp(−L_b / (0.1 d_p A_b)) (Eq. 9b), with
+    the offer-weighted K_b; its depth advances l_b = s_b H → min(H, sqrt(l_b² + 2 c_b K_b Δt))
+    (Eq. 9c) and it takes U_b = softmin(φ A_b Δl_b, L_b) (:func:`soft_min`: smooth, never more
+    than either), drawn from each i in proportion to o_ib (Eq. 9d). Of the pigment that comes in (mass fraction C_i of the liquid's mass), the share
+    ``f_dep`` is filtered at the surface, the rest enters the pores with the liquid.
+
+    The particles' new a_i = min(a_i + ΔV_i / V_i, 1) is rounded once, and the paper is booked
+    exactly what the rounded a_i gave ((a_i' − a_i) V_i), so that float32 round-off in a_i does
+    not build up into a liquid budget error. Budgets hold to round-off: Σ_b pore_liquid =
+    Σ_i (a_i' − a_i) V_i (per material), Σ absorbed_mass = Σ_i ρ0_i (a_i' − a_i) V_i, Σ (surface +
+    pore) pigment = Σ_i ρ0_i (a_i' − a_i) V_i C_i.
+    """
+    liquid = volume * (1.0 - absorbed)
+    m = pore_volume.shape[0]
+    dtype = liquid.dtype
+    pores = pore_volume > 0
+    weights, _ = deposition_weights(fb, pores)
+    offer = chi[:, None] * weights * liquid[:, None]  # [n,k] m³
     ids = fb.j.reshape(-1)
-    pig_pairs = (weights[..., None] * placed[:, None, :]).reshape(-1, pig.shape[1])
-    mass_pairs = (weights * liquid[:, None]).reshape(-1)
-    paper_pigment = jax.ops.segment_sum(pig_pairs, ids, num_segments=m)
-    paper_mass = jax.ops.segment_sum(mass_pairs, ids, num_segments=m)
-    unplaced = jnp.sum(jnp.where(any_paper, 0.0, liquid))
-    return Deposit(paper_pigment, paper_mass, internal, unplaced)
+    seen = jax.ops.segment_sum(offer.reshape(-1), ids, num_segments=m)  # L_b
+    k_seen = jax.ops.segment_sum((offer * K[:, None]).reshape(-1), ids, num_segments=m)
+    has = seen > 0
+    K_b = jnp.where(has, k_seen / jnp.where(has, seen, 1.0), 0.0)
+    area = pore_volume / (porosity * thickness)  # A_b (m²; m in 2D)
+    cover = jnp.where(pores, -jnp.expm1(-seen / jnp.where(pores, COVER_DEPTH * spacing * area, 1.0)), 0.0)
+    depth = saturation * thickness
+    new_depth = jnp.minimum(thickness, penetration_update(depth, K_b, cover, dt))
+    demand = porosity * area * jnp.maximum(new_depth - depth, 0.0)
+    taken = soft_min(demand, seen)
+    share = jnp.where(has, taken / jnp.where(has, seen, 1.0), 0.0)  # [m]
+    drawn = offer * gather(share, fb.j)  # [n,k] m³ (gather gives 0 at the pad index)
+    given = jnp.sum(drawn, axis=1)
+    new_absorbed = jnp.minimum(absorbed + given / volume, 1.0)
+    booked = (new_absorbed - absorbed) * volume  # what the rounded a_i really gave
+    gave = given > 0
+    drawn = drawn * jnp.where(gave, booked / jnp.where(gave, given, 1.0), 0.0)[:, None]
+    mass_pairs = drawn * rest_density[:, None]
+    pig_pairs = mass_pairs[..., None] * pigment[:, None, :]  # [n,k,p]
+    p = pigment.shape[1]
+    f = jnp.asarray(f_dep, dtype)
+    pig_in = jax.ops.segment_sum(pig_pairs.reshape(-1, p), ids, num_segments=m)
+    mat_ids = (fb.j * n_materials + material[:, None]).reshape(-1)
+    pore_liquid = jax.ops.segment_sum(drawn.reshape(-1), mat_ids, num_segments=m * n_materials)
+    return Uptake(absorbed=new_absorbed, pore_liquid=pore_liquid.reshape(m, n_materials),
+                  absorbed_mass=jax.ops.segment_sum(mass_pairs.reshape(-1), ids, num_segments=m),
+                  surface_pigment=f * pig_in, pore_pigment=(1.0 - f) * pig_in,
+                  depth=depth + taken / jnp.where(pores, porosity * area, 1.0))
 
 
 class Absorption(Stage):
-    """Lucas–Washburn uptake into the paper (§5, §7): K from Eqs. (9)–(10) with the PCISPH pressure
-    of this step as p_h, the penetration length, the soft absorbed fraction, and this step's
-    liquid and pigment moved into the paper (:func:`deposit`). Compiled where the scene has
-    paper and a material with r_c > 0 (or a fitted r_c)."""
+    """Lucas–Washburn uptake into the porous paper (§5, Eqs. 9–10, 9a–9d): K from Eqs. (9)–(10)
+    with this step's pressure as p_h, each pore column's depth advanced from its saturation, and
+    the liquid and pigment drawn from the fluid particles in contact (:func:`uptake`). Compiled
+    where the scene has paper and a material with r_c > 0 (or a fitted r_c)."""
 
     phase = "transport"
     name = "absorption"
     feature = "absorption"
 
     def __call__(self, ctx: StepContext, update: StepUpdate) -> StepUpdate:
-        cfg, f, b, new = ctx.cfg, ctx.fluid, ctx.boundary, update.fluid
+        cfg, f, new, paper = ctx.cfg, ctx.fluid, update.fluid, update.boundary
         K = washburn_coefficient(ctx.per_particle("capillary_radius"), ctx.per_particle("surface_tension"),
                                  ctx.per_particle("contact_angle"), ctx.viscosity, jnp.maximum(new.pressure, 0.0))
-        chi = contact_fraction(ctx.fb, b.paper, cfg.contact_distance, 0.1 * cfg.spacing)
-        penetration = penetration_update(f.penetration, K, chi, ctx.dt)
-        absorbed = jnp.maximum(absorbed_fraction(penetration, cfg.absorb_length, cfg.absorb_width), f.absorbed)
-        dep = deposit(ctx.fb, b.paper, absorbed - f.absorbed, f.mass, new.pigment, cfg.deposit_fraction)
-        paper = update.boundary
-        paper = eqx.tree_at(lambda q: (q.pigment, q.absorbed_mass), paper,
-                            (paper.pigment + dep.paper_pigment, paper.absorbed_mass + dep.paper_mass))
+        pores = paper.pore_volume > 0
+        chi = contact_fraction(ctx.fb, pores, cfg.contact_distance, 0.1 * cfg.spacing)
+        volume = f.mass / ctx.rest_density  # V_i (m³)
+        got = uptake(ctx.fb, paper.pore_volume, paper.saturation, volume, new.absorbed, chi, K,
+                     ctx.rest_density, new.pigment, f.material, paper.pore_liquid.shape[1], cfg.spacing,
+                     cfg.paper_thickness, cfg.paper_porosity, ctx.dt, cfg.deposit_fraction)
+        absorbed = got.absorbed
+        weights, _ = deposition_weights(ctx.fb, pores)
+        depth_here = jnp.sum(weights * gather(got.depth, ctx.fb.j), axis=1)
+        penetration = jnp.where(chi > 0, depth_here, new.penetration)
+        paper = eqx.tree_at(lambda q: (q.pigment, q.absorbed_mass, q.pore_liquid, q.pore_pigment), paper,
+                            (paper.pigment + got.surface_pigment, paper.absorbed_mass + got.absorbed_mass,
+                             paper.pore_liquid + got.pore_liquid, paper.pore_pigment + got.pore_pigment))
         new = eqx.tree_at(lambda q: (q.absorbed, q.penetration), new, (absorbed, penetration))
-        return eqx.tree_at(lambda u: (u.fluid, u.boundary, u.pigment_internal), update,
-                           (new, paper, update.pigment_internal + dep.internal_pigment))
+        return eqx.tree_at(lambda u: (u.fluid, u.boundary), update, (new, paper))

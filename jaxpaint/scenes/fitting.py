@@ -60,7 +60,7 @@ def recovery_scene(dim: int = 2, spacing: float = 1e-3, dt: float | None = None,
     paper = geo.paper(dim, -H - 4 * dp, H + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
     scene = paint_scene("recovery", dim, dp, dt, {"paint": mat},
                         [(left, "paint", 0.0, 0.0), (right, "paint", 0.0, 0.0), (paint, "paint", PAINT_C0, 0.0)],
-                        paper, steps=100, viscosity="explicit", fitted=fitted, absorb_width=dp)
+                        paper, steps=100, viscosity="explicit", fitted=fitted)
     return _room_to_fit(scene, mat["diffusivity_weight"])
 
 
@@ -103,7 +103,7 @@ def wash_scene(dim: int = 3, spacing: float | None = None, dt: float | None = No
     paper = geo.paper(3, -H - 4 * dp, H + 4 * dp, dp, -H - 4 * dp, H + 4 * dp)
     scene = paint_scene("mottled_wash", 3, dp, dt, {"paint": mat},
                         [(film, "paint", 0.0, 0.0), (paint, "paint", PAINT_C0, 0.0)], paper, steps=40,
-                        viscosity="explicit", fitted=tuple(fitted) or tuple(TRUTH), absorb_width=dp,
+                        viscosity="explicit", fitted=tuple(fitted) or tuple(TRUTH),
                         view=View(extent=(-H, H, -H, H)))
     return _room_to_fit(scene, mat["diffusivity_weight"])
 

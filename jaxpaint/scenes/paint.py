@@ -20,6 +20,8 @@ import numpy as np
 from ..config import Features, SimConfig, free_fall_speed_limit
 from ..params import PARAMS, Materials
 from ..physics.diffusion import substep_bound, substeps_for
+from ..physics.wicking import substep_bound as wicking_bound
+from ..physics.wicking import wicking_diffusivity
 from ..scene import DryingSpec, Scene, View, build_scene
 from . import geometry as geo
 
@@ -68,8 +70,8 @@ VISCOELASTIC_MATERIALS = {
 def features_for(materials: Mapping[str, Mapping[str, float]], n_pigments: int, has_paper: bool,
                  viscosity: str, fitted: Iterable[str] = (), surface_forces: bool = False) -> Features:
     """The stages a scene needs: elastic if any elasticity > 0, absorption if any capillary
-    radius > 0 and there is paper, diffusion if there is pigment and any diffusivity > 0,
-    surface tension and adhesion (:mod:`jaxpaint.physics.surface_tension`) only if
+    radius > 0 and there is paper (with wicking in the paper's pores), diffusion if there is
+    pigment and any diffusivity > 0, surface tension and adhesion (:mod:`jaxpaint.physics.surface_tension`) only if
     ``surface_forces`` and any surface tension > 0 (opt-in: off in every preset).
     ``fitted`` (``"MATERIAL.PARAM"`` keys) forces the stage of each fitted parameter on."""
     fitted = {k.split(".", 1)[-1] for k in fitted}
@@ -83,7 +85,7 @@ def features_for(materials: Mapping[str, Mapping[str, float]], n_pigments: int, 
     diffusion = n_pigments > 0 and (any_positive("diffusivity_weight") or "diffusivity_weight" in fitted)
     surface = bool(surface_forces) and any_positive("surface_tension")
     return Features(viscosity=viscosity, elastic=elastic, diffusion=diffusion, absorption=absorption,
-                    surface_tension=surface, n_pigments=n_pigments)
+                    surface_tension=surface, wicking=absorption, n_pigments=n_pigments)
 
 
 def diffusion_substeps(dt: float, support: float, materials: Mapping[str, Mapping[str, float]],
@@ -95,6 +97,14 @@ def diffusion_substeps(dt: float, support: float, materials: Mapping[str, Mappin
     diffusion."""
     w = max(float(m.get("diffusivity_weight", 0.0)) for m in materials.values())
     return substeps_for(dt, substep_bound(support, w, curvature_coeff, kappa_max))
+
+
+def wicking_substeps(dt: float, dp: float, dim: int, params: Materials) -> int:
+    """Sub-steps of the explicit wicking exchange (Eq. 9f) per time step ``dt`` (s) at the
+    materials ``params``: Δt / n within 0.25 d_p² / ((dim − 1) D_w) (docs/model.md §5.2)."""
+    d = float(np.max(np.asarray(wicking_diffusivity(params.capillary_radius, params.surface_tension,
+                                                    params.contact_angle, params.viscosity))))
+    return substeps_for(dt, wicking_bound(dp, dim, d))
 
 
 def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[str, Mapping[str, float]],
@@ -125,8 +135,10 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[st
                  float(np.min(np.asarray(walls)[:, -1])) if has_walls else float(x[:, -1].min()))
         cfg_kw["speed_limit"] = free_fall_speed_limit(float(np.max(np.linalg.norm(v, axis=1), initial=0.0)),
                                                       max(float(x[:, -1].max()) - floor, dp))
-    cfg = SimConfig(dim=dim, spacing=dp, dt=dt, features=feats, diffusion_substeps=substeps, **cfg_kw)
     params = Materials.create(materials)
+    if feats.wicking and "wicking_substeps" not in cfg_kw:
+        cfg_kw["wicking_substeps"] = wicking_substeps(dt, dp, dim, params)
+    cfg = SimConfig(dim=dim, spacing=dp, dt=dt, features=feats, diffusion_substeps=substeps, **cfg_kw)
     parts, drinks = [], []
     if has_paper:
         parts.append(np.asarray(paper_x))
