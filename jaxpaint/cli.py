@@ -368,6 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--compare", action="store_true",
                    help="speed only: the db3d block side by side with an installed peer (pysplishsplash, jax_sph) "
                         "at matched particle and neighbour count; skipped with a message if none is installed")
+    b.add_argument("--profile", action="store_true",
+                   help="speed only: where a step's time goes on db3d (n = 13 with --quick, else 17): each stage "
+                        "timed alone, per pressure-solver iteration, neighbour-rebuild amortisation")
     b.set_defaults(func=cmd_bench)
     return p
 

@@ -3,7 +3,8 @@
 Cases: the comparison block ``db3d`` (n = 17 → 9,826 particles; n = 29 → 48,778; n = 17 also
 with the DFSPH pressure stage at the same Δt, ``db3d_n17_dfsph``) and a 2D dam break. Each case
 is compiled once (timed separately), warmed up, then timed over ``--steps`` steps in one chunk;
-the neighbour rebuild is timed on its own.
+the neighbour rebuild is timed on its own. ``--profile`` times the parts of a step instead
+(:mod:`jaxpaint.bench.profile`).
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ def cases(quick: bool):
         for name in PAINT:
             yield f"{name}_{dim}d", (lambda n=name, d=dim: make_scene(n, dim=d))
     # stage skipping: the same scene with each stage removed, and elasticity forced on
-    base = lambda: make_scene("watercolor_drop", dim=3)  # noqa: E731
+    base = lambda: make_scene("watercolor_drop", dim=3)
     yield "stages/watercolor_drop_3d_all", base
     yield "stages/no_diffusion", lambda: _without(base(), diffusion=False)
     yield "stages/no_absorption", lambda: _without(base(), absorption=False)
@@ -132,7 +133,8 @@ def run_splishsplash(n: int, steps: int, dt: float, method: int, timeout: float 
     import sys
 
     script = os.path.join(os.path.dirname(__file__), "peer_splishsplash.py")
-    proc = subprocess.run([sys.executable, script, str(n), str(steps), repr(dt), str(method)], capture_output=True,
+    proc = subprocess.run([sys.executable, script, str(n), str(steps), repr(dt), str(method)], check=False,
+                          capture_output=True,
                           text=True, timeout=timeout, env=_peer_env())
     for line in proc.stdout.splitlines():
         if line.startswith("JAXPAINT_PEER "):
@@ -198,6 +200,10 @@ def _fmt_nb(v) -> str:
 def main(args) -> int:
     if getattr(args, "compare", False):
         return compare(args)
+    if getattr(args, "profile", False):
+        from .profile import main as profile
+
+        return profile(args)
     records = []
     print(f"{'case':<34}{'dim':>4}{'N':>8}{'nbrs':>6}{'dt ms':>8}{'ms/step':>10}{'Mpart-st/s':>11}"
           f"{'wall/sim':>10}{'rebuild ms':>11}{'compile s':>10}{'max rho err':>12}")
