@@ -126,7 +126,8 @@ class AdaptiveStep:
     particle speed v of the chunk's start state (CFL 0.4 d_p / v, no free-fall term, and every
     compiled stage's own bound); ``DT_GROWTH`` × the previous step (``growth``); the density
     controller Δt_prev · 0.8 √(``density_target`` / e_prev) of the previous chunk's density error
-    e_prev (``density``: PCISPH's error grows about as Δt², so this aims at 0.64 × the target);
+    e_prev (``density``: Δt stops changing where e_prev = 0.64 × the target, whatever the power
+    p of e ∝ Δt^p; the square root is p = 2, measured p ≈ 1.15–1.3 on the 2D stroke);
     ``dt_max``; and, for the first chunk, the scene's own ``cfg.dt`` (``start``). The chunk is
     shortened (``max_steps``) where the previous chunk's growth rate of the largest speed
     a = (v_max − v_start) / T would take v to 0.4 d_p / Δt before its end; the last chunk
