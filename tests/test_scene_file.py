@@ -53,6 +53,10 @@ def test_example_from_python_has_what_the_file_says(example):
     assert scene.cfg.features.absorption and scene.cfg.features.diffusion
     assert scene.default_steps == math.ceil(0.3 / scene.cfg.dt - 1e-9)  # time = 0.3 s
     assert scene.drying.volatile == ("paint",) and dict(scene.drying.settings) == {"settling_velocity": 2e-7}
+    # its paper: 0.2 mm thick, porosity 0.5, one pore column per surface paper particle (50 mm / 1 mm)
+    assert scene.cfg.paper_thickness == 2e-4 and scene.cfg.paper_porosity == 0.5
+    pores = np.asarray(scene.state.boundary.pore_volume)
+    assert np.sum(pores > 0) == 50 and pores.max() == pytest.approx(0.5 * 2e-4 * 1e-3, rel=1e-6)
     # the drop: C ρ0 V per particle (V the lattice volume, docs/model.md §1) over the disc's π r² / d_p²
     # particles, to the lattice's resolution of a disc of radius 4 d_p
     per_area = drop.pigment * 1000.0 * scene.cfg.particle_volume / scene.cfg.spacing ** 2
@@ -149,6 +153,10 @@ MALFORMED = [
     ("ball below the paper", VALID.replace('[[drops]]\nmaterial = "paint"\nradius',
                                            '[[balls]]\nmaterial = "paint"\ncentre = [0.0, 0.001]\nradius'),
      "balls[0]: reaches below the paper's surface"),
+    ("porosity above one", VALID.replace("size = [0.04]", "size = [0.04]\nporosity = 1.5"),
+     "paper.porosity: must be <= 1"),
+    ("negative paper thickness", VALID.replace("size = [0.04]", "size = [0.04]\nthickness = -1e-4"),
+     "paper.thickness: must be > 0"),
     ("unknown drying setting", VALID + "[drying]\nsettling_speed = 1e-7\n", "drying.settling_speed: unknown key"),
     ("bad drying value", VALID + "[drying]\nevaporation_rate = -1e-7\n", "Drying.evaporation_rate must be > 0"),
 ]

@@ -226,13 +226,16 @@ class Shape:
 class Surface:
     """The sheet the fluid lies on, top at z = 0: ``absorbent`` (paper) or not (plate), its
     ``size`` and ``centre`` (horizontal, m; None: the fluid's footprint plus 8 spacings on every
-    side), with a low rim around it (``rim``)."""
+    side), with a low rim around it (``rim``); a paper's ``thickness`` (m) and ``porosity`` are
+    its porous layer (docs/model.md §5.1)."""
 
     kind: str
     absorbent: bool
     size: tuple[float, ...] | None
     centre: tuple[float, ...] | None
     rim: bool
+    thickness: float = 2e-4
+    porosity: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -291,15 +294,16 @@ class SceneFile:
         dt = dt or self.dt or default_dt(dp, x, np.concatenate([np.broadcast_to(b[3], b[0].shape) for b in blocks]),
                                          self.floor)
         steps = self.steps if self.steps is not None else int(math.ceil((self.time or DEFAULT_TIME) / dt - 1e-9))
-        paper_x, walls, absorbent, rim = None, None, True, True
+        paper_x, walls, absorbent, rim, porous = None, None, True, True, {}
         if self.surface is not None:
             paper_x = self._sheet(x, dp)
             absorbent, rim = self.surface.absorbent, self.surface.rim
+            porous = {"paper_thickness": self.surface.thickness, "paper_porosity": self.surface.porosity}
         if self.tank is not None:
             walls = box_walls(self.tank.lower, self.tank.upper, dp, layers=2, open_top=self.tank.open_top)
         return paint_scene(self.name, self.dim, dp, dt, self.materials, blocks, paper_x, steps=steps,
                            viscosity=self.solver, fitted=fitted, drying=self.drying, absorbent=absorbent, rim=rim,
-                           walls=walls)
+                           walls=walls, **porous)
 
     def _sheet(self, x: np.ndarray, dp: float) -> np.ndarray:
         """The paper or plate particles: two layers, top half a spacing below z = 0."""
@@ -414,14 +418,18 @@ def _support(top: _Table, dim: int) -> tuple[Surface | None, Tank | None]:
     if given[0] == "tank":
         t.only(("lower", "upper", "open_top"))
         return None, Tank(*_box(t, dim), t.boolean("open_top", True))
-    keys = ("size", "centre", "rim") + (("absorbent",) if given[0] == "paper" else ())
+    keys = ("size", "centre", "rim") + (("absorbent", "thickness", "porosity") if given[0] == "paper" else ())
     t.only(keys)
     size = t.vector("size", dim - 1, None, what="horizontal size, m")
     if size is not None and min(size) <= 0:
         raise t.error("size", f"must be > 0, got {size}")
     centre = t.vector("centre", dim - 1, None, what="horizontal centre, m")
     absorbent = t.boolean("absorbent", True) if given[0] == "paper" else False
-    return Surface(given[0], absorbent, size, centre, t.boolean("rim", True)), None
+    porous = {}
+    if given[0] == "paper":
+        porous = {"thickness": t.number("thickness", 2e-4, "paper thickness H, m", lower=0.0),
+                  "porosity": t.number("porosity", 0.5, "pore volume per paper volume", lower=0.0, upper=1.0)}
+    return Surface(given[0], absorbent, size, centre, t.boolean("rim", True), **porous), None
 
 
 _GEOMETRY = {"blocks": ("lower", "upper"), "balls": ("centre", "radius"), "drops": ("at", "radius", "height"),
