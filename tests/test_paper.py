@@ -180,3 +180,21 @@ def test_wicking_conserves_liquid_and_pigment_and_carries_pigment_to_the_front()
     # tinted liquid wicks out equally tinted: the pigment went with the liquid to its front
     np.testing.assert_allclose(np.asarray(out_p)[wet, 0] / held[wet], conc, rtol=1e-4)
     assert np.all(np.asarray(out_p)[held == 0] == 0)
+
+
+def test_a_scene_without_a_drinking_paper_compiles_no_paper_stage():
+    from jaxpaint.physics import stages_for
+
+    x = geo.layer(2, 0.0, WIDTH, 0.0, DEPTH, 0.5e-3)
+    paper = geo.paper(2, 0.0, WIDTH, 0.5e-3)
+    plate = paint_scene("plate", 2, 0.5e-3, DT, {"water": WATER}, [(x, "water", 0.3, 0.0)], paper, steps=1,
+                        viscosity="explicit", absorbent=False)
+    dry_water = dict(WATER, capillary_radius=0.0)
+    sealed = paint_scene("sealed", 2, 0.5e-3, DT, {"water": dry_water}, [(x, "water", 0.3, 0.0)], paper, steps=1,
+                         viscosity="explicit")
+    drinking = resting_film(0.5e-3)
+    names = {sc.name: {s.name for s in stages_for(sc.cfg)} for sc in (plate, sealed, drinking)}
+    assert not names["plate"] & {"absorption", "wicking"}
+    assert not names["sealed"] & {"absorption", "wicking"}
+    assert {"absorption", "wicking"} <= names["film"]
+    assert float(np.sum(np.asarray(plate.state.boundary.pore_volume))) == 0.0  # a plate has no pores
