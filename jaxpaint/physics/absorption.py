@@ -193,18 +193,18 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
            volume: Float[Array, " n"], absorbed: Float[Array, " n"], chi: Float[Array, " n"], K: Float[Array, " n"],
            rest_density: Float[Array, " n"], pigment: Float[Array, "n p"], material: Int[Array, " n"],
            n_materials: int, spacing: float, thickness: float, porosity: float, dt,
-           f_dep=1.0) -> Uptake:
+           f_dep=1.0, weights: Float[Array, "n k"] | None = None) -> Uptake:
     """Liquid and pigment drawn into the pore columns in one step Δt (Eqs. 9a–9d, §5).
 
     ``volume`` is each fluid particle's volume V_i = m_i / ρ0_i (m³) and ``absorbed`` the share
     a_i of it the paper already holds, ``chi`` its contact χ_i (:func:`contact_fraction`), ``K``
-    its Washburn coefficient (m²/s). Particle i
-    offers o_ib = χ_i w_ib V_i (1 − a_i) to column b (w_ib of :func:`deposition_weights`);
-    column b sees L_b = Σ_i o_ib, covered to c_b = 1 − exp(−L_b / (0.1 d_p A_b)) (Eq. 9b), with
+    its Washburn coefficient (m²/s). Particle i offers o_ib = χ_i w_ib V_i (1 − a_i) to column b
+    (w_ib of :func:`deposition_weights`, or ``weights`` if the caller has them); column b sees L_b = Σ_i o_ib, covered to c_b = 1 − exp(−L_b / (0.1 d_p A_b)) (Eq. 9b), with
     the offer-weighted K_b; its depth advances l_b = s_b H → min(H, sqrt(l_b² + 2 c_b K_b Δt))
     (Eq. 9c) and it takes U_b = softmin(φ A_b Δl_b, L_b) (:func:`soft_min`: smooth, never more
-    than either), drawn from each i in proportion to o_ib (Eq. 9d). Of the pigment that comes in (mass fraction C_i of the liquid's mass), the share
-    ``f_dep`` is filtered at the surface, the rest enters the pores with the liquid.
+    than either), drawn from each i in proportion to o_ib (Eq. 9d). Of the pigment that comes in
+    (mass fraction C_i of the liquid's mass), the share ``f_dep`` is filtered at the surface, the
+    rest enters the pores with the liquid.
 
     The particles' new a_i = min(a_i + ΔV_i / V_i, 1) is rounded once, and the paper is booked
     exactly what the rounded a_i gave ((a_i' − a_i) V_i), so that float32 round-off in a_i does
@@ -216,7 +216,8 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     m = pore_volume.shape[0]
     dtype = liquid.dtype
     pores = pore_volume > 0
-    weights, _ = deposition_weights(fb, pores)
+    if weights is None:
+        weights, _ = deposition_weights(fb, pores)
     offer = chi[:, None] * weights * liquid[:, None]  # [n,k] m³
     ids = fb.j.reshape(-1)
     seen = jax.ops.segment_sum(offer.reshape(-1), ids, num_segments=m)  # L_b
@@ -266,11 +267,11 @@ class Absorption(Stage):
         pores = paper.pore_volume > 0
         chi = contact_fraction(ctx.fb, pores, cfg.contact_distance, 0.1 * cfg.spacing)
         volume = f.mass / ctx.rest_density  # V_i (m³)
+        weights, _ = deposition_weights(ctx.fb, pores)
         got = uptake(ctx.fb, paper.pore_volume, paper.saturation, volume, new.absorbed, chi, K,
                      ctx.rest_density, new.pigment, f.material, paper.pore_liquid.shape[1], cfg.spacing,
-                     cfg.paper_thickness, cfg.paper_porosity, ctx.dt, cfg.deposit_fraction)
+                     cfg.paper_thickness, cfg.paper_porosity, ctx.dt, cfg.deposit_fraction, weights)
         absorbed = got.absorbed
-        weights, _ = deposition_weights(ctx.fb, pores)
         depth_here = jnp.sum(weights * gather(got.depth, ctx.fb.j), axis=1)
         penetration = jnp.where(chi > 0, depth_here, new.penetration)
         paper = eqx.tree_at(lambda q: (q.pigment, q.absorbed_mass, q.pore_liquid, q.pore_pigment), paper,
