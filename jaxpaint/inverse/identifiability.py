@@ -1,0 +1,133 @@
+"""What an image determines: per fitted parameter, a verdict in plain words (issue 15, item 1).
+
+A fitted value is a result only with its verdict. For each parameter p_k of a
+:class:`~jaxpaint.inverse.fit.FitProblem` at coordinates u this module measures
+
+- the **finite-difference sensitivity** s_FD = |S(ln p + δ) − S(ln p − δ)| / (2 δ |S|): the
+  relative change of the compared image S per unit ln p, at a step δ (default 0.3, a 35 %
+  change) large enough that the roughness of an SPH image at 1–2 mm spacing does not dominate;
+- the **AD sensitivity** s_AD = |∂S/∂ln p| / |S| (forward mode), the slope Adam and the
+  Laplace std use;
+- with the Laplace std σ_k (:func:`~jaxpaint.inverse.fit.gauss_newton_std`) and the bound or
+  stability limit the value sits on (:func:`~jaxpaint.inverse.fit.report_bounds`),
+
+and says **determined**, **weakly determined** or **not determined** by this image, and why:
+
+- not determined: s_FD < :data:`INVISIBLE` (the image changes less than 1 % per unit ln p), or
+  σ_k infinite, or σ_k > the value itself;
+- weakly determined: s_FD < :data:`VISIBLE` (10 %), or σ_k > :data:`LOOSE` × the value, or the
+  value on a search bound or stability limit, or s_AD and s_FD differ by more than
+  :data:`ROUGH`× (the gradient measures roughness, not the trend);
+- determined otherwise.
+
+Norms are Euclidean over the image's pixels. Host-side; each sensitivity costs two forward
+rollouts and one forward-mode pass per parameter.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+INVISIBLE = 0.01  # s_FD below this: the image does not see the parameter
+VISIBLE = 0.1  # s_FD at least this: the image sees it clearly (issue 14's identifiability floor)
+LOOSE = 0.25  # σ / value above this: only weakly pinned down
+ROUGH = 3.0  # s_AD / s_FD outside [1/ROUGH, ROUGH]: the image is rough in the parameter
+STEP = 0.3  # δ in ln p of the finite difference
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The verdict on one fitted parameter (see the module docstring for the rule)."""
+
+    key: str
+    value: float
+    sensitivity_fd: float
+    sensitivity_ad: float
+    std: float
+    bound: str | None
+    verdict: str
+    reason: str
+
+    def as_dict(self) -> dict:
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
+
+
+def sensitivities(problem, u, step: float = STEP) -> dict[str, tuple[float, float]]:
+    """``{key: (s_FD, s_AD)}`` at coordinates ``u``: relative image change per unit ln p by
+    central differences of ±``step`` in ln p, and by forward-mode AD."""
+    observe = problem.jitted("observe") if not problem.normalise else jax.jit(problem.compared)
+    u = jnp.asarray(u)
+    base = np.asarray(observe(u), np.float64)
+    norm = float(np.linalg.norm(base)) or 1.0
+    dlog = np.asarray(problem.space.dlogv_du(u), np.float64)  # d ln p / du
+    jvp = jax.jit(lambda uu, d: jax.jvp(problem.compared, (uu,), (d,))[1])
+    out = {}
+    for k, key in enumerate(problem.space.keys):
+        e = np.zeros(len(problem.space.keys))
+        e[k] = 1.0
+        if dlog[k] <= 0:
+            out[key] = (0.0, 0.0)
+            continue
+        # (the coordinates are a sigmoid of ln p: a step of δ in ln p near a bound is clipped there)
+        lo = _coords_step(problem, u, k, -step)
+        hi = _coords_step(problem, u, k, +step)
+        span = float(np.log(problem.space.values(hi)[k]) - np.log(problem.space.values(lo)[k]))
+        diff = np.asarray(observe(hi), np.float64) - np.asarray(observe(lo), np.float64)
+        fd = float(np.linalg.norm(diff)) / (max(span, 1e-12) * norm)
+        tangent = np.asarray(jvp(u, jnp.asarray(e, u.dtype)), np.float64) / dlog[k]
+        ad = float(np.linalg.norm(tangent)) / norm
+        out[key] = (fd if math.isfinite(fd) else math.nan, ad if math.isfinite(ad) else math.nan)
+    return out
+
+
+def _coords_step(problem, u, k: int, step: float):
+    """Coordinates with parameter k moved by ``step`` in ln p (held just inside its bounds)."""
+    values = np.asarray(problem.space.values(u), np.float64).copy()
+    values[k] *= math.exp(step)
+    return jnp.asarray(problem.space.coords(values), jnp.asarray(u).dtype)
+
+
+def judge(key: str, value: float, fd: float, ad: float, std: float, bound: str | None) -> Verdict:
+    """The verdict for one parameter from its sensitivities, Laplace std and bound note."""
+    rel = std / value if value > 0 and math.isfinite(std) else math.inf
+    weak = []
+    if not math.isfinite(fd) or fd < INVISIBLE:
+        return Verdict(key, value, fd, ad, std, bound, "not determined",
+                       f"the image changes {100 * fd:.2g} % per unit ln {key} (below {100 * INVISIBLE:g} %)")
+    if not math.isfinite(rel) or rel > 1.0:
+        what = "infinite" if not math.isfinite(std) else f"{rel:.2g}× the value"
+        return Verdict(key, value, fd, ad, std, bound, "not determined", f"its std is {what}")
+    if fd < VISIBLE:
+        weak.append(f"the image changes only {100 * fd:.2g} % per unit ln {key}")
+    if rel > LOOSE:
+        weak.append(f"its std is {rel:.2g}× the value")
+    if bound:
+        weak.append(f"it ends {bound}")
+    if math.isfinite(ad) and fd > 0 and not (1.0 / ROUGH <= ad / fd <= ROUGH):
+        weak.append(f"the gradient's slope is {ad / fd:.2g}× the finite-difference slope over ±{STEP:g} in ln p "
+                    "(the image is rough in it)")
+    if weak:
+        return Verdict(key, value, fd, ad, std, bound, "weakly determined", "; ".join(weak))
+    return Verdict(key, value, fd, ad, std, bound, "determined",
+                   f"the image changes {100 * fd:.2g} % per unit ln {key}, std {100 * rel:.2g} % of the value")
+
+
+def verdicts(problem, u, std: dict[str, float], bounds: dict[str, str | None] | None = None,
+             step: float = STEP) -> dict[str, Verdict]:
+    """The verdict of every fitted parameter at coordinates ``u`` (the fit's end), from the
+    Laplace stds ``std`` and the bound notes ``bounds`` (key → note or None)."""
+    bounds = bounds or {}
+    sens = sensitivities(problem, u, step)
+    values = np.asarray(problem.space.values(jnp.asarray(u)), np.float64)
+    return {key: judge(key, float(values[k]), *sens[key], float(std.get(key, math.inf)), bounds.get(key))
+            for k, key in enumerate(problem.space.keys)}
+
+
+def summary_lines(found: dict[str, Verdict]) -> list[str]:
+    """One console line per parameter: ``key = value: verdict (reason)``."""
+    return [f"{v.key} = {v.value:.4g}: {v.verdict} ({v.reason})" for v in found.values()]

@@ -1,0 +1,64 @@
+"""What an image determines (jaxpaint.inverse.identifiability): the verdict rule, and the
+verdict on a parameter the image cannot see (a capillary radius over a plate that drinks nothing)."""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable, gauss_newton_std
+from jaxpaint.inverse.identifiability import judge, verdicts
+from jaxpaint.scenes import geometry as geo
+from jaxpaint.scenes.paint import paint_scene
+
+
+def test_a_clear_and_tight_parameter_is_determined():
+    v = judge("paint.viscosity", 0.1, fd=0.4, ad=0.5, std=0.01, bound=None)
+    assert v.verdict == "determined" and "40 %" in v.reason
+
+
+def test_a_parameter_the_image_does_not_see_is_not_determined_whatever_its_std():
+    v = judge("paint.capillary_radius", 1e-6, fd=0.003, ad=0.0, std=1e-9, bound=None)
+    assert v.verdict == "not determined" and "0.3 %" in v.reason
+
+
+def test_an_infinite_or_larger_than_value_std_is_not_determined():
+    assert judge("k", 1.0, fd=0.5, ad=0.5, std=math.inf, bound=None).verdict == "not determined"
+    assert judge("k", 1.0, fd=0.5, ad=0.5, std=1.5, bound=None).verdict == "not determined"
+
+
+def test_on_a_bound_faint_loose_or_rough_is_weakly_determined():
+    bound = "at the upper search bound 5 Pa·s"
+    on_bound = judge("k", 5.0, fd=0.5, ad=0.5, std=0.1, bound=bound)
+    assert on_bound.verdict == "weakly determined" and bound in on_bound.reason
+    assert judge("k", 1.0, fd=0.05, ad=0.05, std=0.01, bound=None).verdict == "weakly determined"
+    assert judge("k", 1.0, fd=0.5, ad=0.5, std=0.5, bound=None).verdict == "weakly determined"
+    rough = judge("k", 1.0, fd=0.5, ad=20.0, std=0.01, bound=None)
+    assert rough.verdict == "weakly determined" and "rough" in rough.reason
+
+
+def test_the_capillary_radius_over_a_plate_is_not_determined_and_the_viscosity_is_seen():
+    dp = 1e-3
+    x = geo.layer(2, -6 * dp, 6 * dp, 0.0, 3 * dp, dp)
+    plate = geo.paper(2, -12 * dp, 12 * dp, dp)
+    mat = {"viscosity": 0.1, "capillary_radius": 3e-6, "diffusivity_weight": 1e-6}
+    scene = paint_scene("block_on_plate", 2, dp, 1e-3, {"paint": mat}, [(x, "paint", 0.3, 0.0)], plate, steps=1,
+                        viscosity="implicit", absorbent=False,
+                        fitted=("paint.viscosity", "paint.capillary_radius"))
+    scene = differentiable(scene)
+    keys = ("paint.viscosity", "paint.capillary_radius")
+    space = ParamSpace.create(keys, around={"paint.viscosity": 0.1, "paint.capillary_radius": 3e-6})
+    problem = FitProblem(scene=scene, space=space, steps=30, target=np.zeros((1, 24)),
+                         extent=(-12 * dp, 12 * dp, -0.5, 0.5))
+    u = jnp.asarray(space.coords([0.1, 3e-6]), jnp.float32)
+    problem.target = np.asarray(problem.jitted("observe")(u)) * 1.01 + 1e-3  # a target near the image
+    std, _ = gauss_newton_std(problem, u)
+    found = verdicts(problem, u, std)
+    rc = found["paint.capillary_radius"]
+    assert rc.verdict == "not determined" and rc.sensitivity_fd == 0.0
+    mu = found["paint.viscosity"]
+    assert mu.sensitivity_fd > 0.01 and mu.verdict != "not determined"
+    assert math.isfinite(mu.sensitivity_ad) and mu.sensitivity_ad > 0.0
