@@ -1,7 +1,7 @@
-"""Surface tension and adhesion (jaxpaint.physics.surface_tension): a block of liquid without
-gravity rounds up with momentum conserved, resting discs show the Young–Laplace pressure
-difference γ (1/R1 − 1/R2) at a resolution other than the calibration's, the stage is opt-in and
-compiled only when asked, and its Δt bounds."""
+"""Surface tension and adhesion (jaxpaint.physics.surface_tension, docs/model.md §14): a block of
+liquid without gravity rounds up with momentum conserved, resting discs show the Young–Laplace
+pressure difference γ (1/R1 − 1/R2), a sessile drop settles at its material's contact angle
+(30°, 60°, 90°), the stage is opt-in and compiled only when asked, and its Δt bounds."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.optimize import brentq
 from scipy.spatial import ConvexHull
 
 import jaxpaint as jp
@@ -16,7 +17,7 @@ from jaxpaint.config import Features, SimConfig
 from jaxpaint.physics import SurfaceTension, stages_for
 from jaxpaint.physics.surface_tension import tension_constants
 from jaxpaint.scene import build_scene
-from jaxpaint.scenes.geometry import ball, lattice_block
+from jaxpaint.scenes.geometry import ball, lattice_block, paper
 from jaxpaint.scenes.paint import features_for
 from jaxpaint.timestep import dt_bounds
 
@@ -123,7 +124,75 @@ def test_time_step_bounds():
     scene = _block()
     b = dt_bounds(scene.cfg, scene.params)
     assert b["capillary"] == pytest.approx(math.sqrt(1000.0 * DP ** 3 / (2 * math.pi * GAMMA)), rel=1e-6)
-    G, _, beta = tension_constants(scene.cfg.kern, DP)
+    G, beta = tension_constants(scene.cfg.kern, DP)
     assert b["cohesion"] == pytest.approx(0.4 * DP / math.sqrt(GAMMA * beta / (1000.0 * G)), rel=1e-6)
     assert b["cohesion"] > scene.cfg.dt  # the test's own step is inside it
     assert "capillary" not in dt_bounds(_block(False).cfg, scene.params)
+
+
+# ---- sessile drops: the contact angle -------------------------------------------------------
+
+DROP_AREA = 0.5 * math.pi * 10 ** 2  # d_p²: the area of a half-disc of 10 spacings (158 particles)
+
+
+def _cap(theta0: float, area: float = DROP_AREA, dp: float = DP) -> np.ndarray:
+    """Lattice particles of a circular cap of ``area`` (d_p²) meeting the plane z = 0 at ``theta0``
+    (rad), its lowest layer at z = d_p/2 (2D)."""
+    rc = math.sqrt(area / (theta0 - math.sin(theta0) * math.cos(theta0)))
+    x = ball(2, (0.0, -rc * math.cos(theta0) * dp), rc * dp, dp)
+    x = x[x[:, 1] > 0]
+    x[:, 1] -= x[:, 1].min() - 0.5 * dp
+    return x
+
+
+def cap_angle(x, dp: float = DP) -> float:
+    """The contact angle (deg) of the circular cap (2D) with the drop's area N d_p² and its height
+    (top particle + d_p/2) above the wall's surface z = 0: A/H² = (θ − sin θ cos θ)/(1 − cos θ)²."""
+    ratio = len(x) * dp * dp / (float(np.max(x[:, 1])) + 0.5 * dp) ** 2
+    return math.degrees(brentq(lambda t: (t - math.sin(t) * math.cos(t)) / (1 - math.cos(t)) ** 2 - ratio,
+                               1e-3, math.pi - 1e-6))
+
+
+def test_cap_angle_measures_a_lattice_cap():
+    """The measure reads the angle a lattice cap was cut at (within the lattice's rounding)."""
+    for theta in (30, 60, 90, 120):
+        assert cap_angle(_cap(math.radians(theta))) == pytest.approx(theta, abs=6)
+
+
+@pytest.fixture(scope="module")
+def sessile():
+    """settle(θ_deg) -> the drop's contact angle (deg): a drop of 158 particles (d_p = 1 mm, γ of
+    water, μ = 0.05 Pa s, no gravity) set down as a near-disc (a cap at 150°) on a two-layer
+    lattice plate (free-slip: the angle is static, the wall's viscous friction only slows the
+    contact line), 800 steps of 1 ms (the capillary bound is 1.5 ms), then the mean
+    :func:`cap_angle` over 4 instants of the next 400. One compiled chunk serves every angle: θ is
+    a material parameter (data), the neighbour capacities are grown once for the spread drop."""
+    cfg = SimConfig(dim=2, spacing=DP, dt=1e-3, gravity=(0.0, 0.0), pci_tol=1e-3, pci_iterations=30,
+                    boundary_friction=False, features=Features(viscosity="explicit", surface_tension=True))
+    params = jp.Materials.create({"liquid": {"viscosity": 0.05, "surface_tension": GAMMA}})
+    x = _cap(math.radians(150.0))
+    wall = paper(2, -35 * DP, 35 * DP, DP)
+
+    def build(cfg):
+        return build_scene("sessile", cfg, params, x, np.zeros(len(x), np.int32), boundary_x=wall)
+
+    scene = build(cfg)
+
+    def settle(theta_deg: float) -> float:
+        sc = scene.with_params(params.set("liquid.contact_angle", math.radians(theta_deg)))
+        angles = []
+        for k in range(9):
+            sc = jp.simulate(sc, 100, chunk=100).scene
+            if k >= 5:
+                angles.append(cap_angle(np.asarray(sc.state.fluid.x)))
+        print(f"set {theta_deg}: {np.round(angles, 1)}")
+        return float(np.mean(angles))
+
+    return settle
+
+
+@pytest.mark.parametrize("theta", [30.0, 60.0, 90.0])
+def test_sessile_drop_contact_angle(sessile, theta):
+    """A sessile drop settles within 10° of its material's contact angle (issue 13). Measured
+    (this protocol, 2D, d_p = 1 mm): 30° → 32.5°, 60° → 53.5°, 90° → 95.4°."""
+    assert sessile(theta) == pytest.approx(theta, abs=10.0)

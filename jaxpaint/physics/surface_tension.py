@@ -86,6 +86,8 @@ from .base import Stage, StepContext, StepUpdate, largest, limit
 
 COHESION_SCALE = 3200.0 / math.pi  # c_s: ĉ = c_s s(q), a tenth of Akinci's m_j C(r) for water in 3D (module docstring)
 RELAXED_TENSION = {2: 3.1, 3: 1.0}  # tension of the relaxed liquid / the lattice value (module docstring)
+# (s, W₀/γ): the measured work of adhesion of the wall at weight w is γ (s w + W₀/γ) (module docstring)
+ADHESION_CALIBRATION = {2: (1.864, -0.023), 3: (1.864, -0.023)}
 
 
 def cohesion_spline(q):
@@ -95,12 +97,6 @@ def cohesion_spline(q):
     s = t ** 3 * q ** 3
     s = jnp.where(q <= 0.5, 2.0 * s - 1.0 / 64.0, s)
     return COHESION_SCALE * jnp.where(q < 1.0, s, 0.0)
-
-
-def adhesion_spline(q):
-    """â(q) of Akinci et al.'s adhesion kernel (dimensionless): (−4q² + 6q − 2)^{1/4} for ½ < q < 1, else 0."""
-    arg = jnp.where((q > 0.5) & (q < 1.0), -4.0 * q * q + 6.0 * q - 2.0, 0.0)
-    return jnp.where(arg > 0, jnp.maximum(arg, 1e-30) ** 0.25, 0.0)
 
 
 def _slab_neighbours(dim: int, dp: float, h: float, layers: int, z_of):
@@ -124,12 +120,11 @@ def _slab_neighbours(dim: int, dp: float, h: float, layers: int, z_of):
 
 
 @functools.lru_cache(maxsize=64)
-def lattice_constants(kernel: Kernel, spacing: float) -> tuple[float, float, float]:
-    """``(G, W_a, β_bg)`` (m², m², m) of the model on the cubic lattice of ``spacing`` (m) with ``kernel``.
+def lattice_constants(kernel: Kernel, spacing: float) -> tuple[float, float]:
+    """``(G, β_bg)`` (m², m) of the model on the cubic lattice of ``spacing`` (m) with ``kernel``.
 
     G is the flat-surface tension per unit k ρ0 (γ = k ρ0 G) from the pair-virial anisotropy of a
-    periodic slab of 24 lattice layers; W_a the work of adhesion per unit k ρ0 β of a fluid
-    half-space (16 layers) on a 4-layer wall; β_bg the bulk cohesive tension per unit k ρ0
+    periodic slab of 24 lattice layers; β_bg the bulk cohesive tension per unit k ρ0
     (p_c = k ρ0 β_bg = −(1/2d V) Σ_j r_j·f_j over a full lattice neighbourhood). Host side (NumPy).
     """
     dim, h = kernel.dim, kernel.h
@@ -163,60 +158,55 @@ def lattice_constants(kernel: Kernel, spacing: float) -> tuple[float, float, flo
         total += 0.5 * float(np.sum(r[:, -1] * f[:, -1] - r[:, 0] * f[:, 0]))
     G = total / (2.0 * area)
 
-    # work of adhesion: −(pair energy per area), φ(r) = −V V_b/h^d · h ∫_q^1 â(t) dt (k = ρ0 = β = 1)
-    t = np.linspace(0.5, 1.0, 4001)
-    a = ev(adhesion_spline, t)
-    tail = np.concatenate([[0.0], np.cumsum(0.5 * (a[1:] + a[:-1]) * np.diff(t))])
-    tail = tail[-1] - tail  # ∫_t^1 â
-    fluid_layers, wall_layers = 16, 4
-    n = math.ceil(h / spacing) + 1
-    rng = np.arange(-n, n + 1) * spacing
-    hor = np.stack(np.meshgrid(*([rng] * (dim - 1)), indexing="ij"), -1).reshape(-1, dim - 1)
-    energy = 0.0
-    for k in range(fluid_layers):
-        for b in range(wall_layers):
-            dz = (k + 0.5) * spacing + (b + 0.5) * spacing
-            d = np.sqrt(np.sum(hor * hor, 1) + dz * dz)
-            q = d[d < h] / h
-            energy -= vol * vol / h ** dim * h * float(np.sum(np.interp(q, t, tail, left=tail[0])))
-    W_a = -energy / area
-    return float(G), float(W_a), float(beta_bg)
+    return float(G), float(beta_bg)
 
 
-def tension_constants(kernel: Kernel, spacing: float) -> tuple[float, float, float]:
-    """``(G, W_a, β_bg)`` of :func:`lattice_constants` with G times :data:`RELAXED_TENSION`:
+def tension_constants(kernel: Kernel, spacing: float) -> tuple[float, float]:
+    """``(G, β_bg)`` of :func:`lattice_constants` with G times :data:`RELAXED_TENSION`:
     the calibration the stage uses (γ = k ρ0 G)."""
-    G, W_a, beta_bg = lattice_constants(kernel, spacing)
-    return G * RELAXED_TENSION[kernel.dim], W_a, beta_bg
+    G, beta_bg = lattice_constants(kernel, spacing)
+    return G * RELAXED_TENSION[kernel.dim], beta_bg
+
+
+def wetting(contact_angle, dim: int):
+    """The wall's weight w(θ) as liquid (dimensionless; module docstring): the work of adhesion
+    of Young–Dupré, W = γ (1 + cos θ), solved from the measured W = γ (s w + W₀/γ) with
+    s, W₀/γ = :data:`ADHESION_CALIBRATION` — w = (1 + cos θ − W₀/γ) / s, clipped to [0, w(0)]."""
+    s, w0 = ADHESION_CALIBRATION[dim]
+    return jnp.clip((1.0 + jnp.cos(contact_angle) - w0) / s, 0.0, (2.0 - w0) / s)
 
 
 def surface_accel(kernel: Kernel, ff: Pairs, fb: Pairs, mass: Float[Array, " n"], rho: Float[Array, " n"],
                   rest_density: Float[Array, " n"], gamma: Float[Array, " n"], contact_angle: Float[Array, " n"],
                   boundary_volume: Float[Array, " m"], spacing: float) -> Float[Array, "n dim"]:
-    """The module docstring's a_i (m/s²): cohesion, curvature and bulk-tension offset over the
-    fluid pairs ``ff``, adhesion over the boundary pairs ``fb``; ``mass`` are effective masses (kg),
-    ``rho`` summed densities and ``rest_density`` ρ0 (kg/m³), ``gamma`` γ (N/m) and
-    ``contact_angle`` θ (rad) per particle, ``boundary_volume`` V_b (m³)."""
-    G, W_a, _ = tension_constants(kernel, spacing)
+    """The module docstring's a_i (m/s², Eq. 30 of docs/model.md §14): cohesion and curvature
+    over the fluid pairs ``ff``, the wall as liquid of weight w(θ_i) over the boundary pairs
+    ``fb``; ``mass`` are effective masses (kg), ``rho`` summed densities and ``rest_density``
+    ρ0 (kg/m³), ``gamma`` γ (N/m) and ``contact_angle`` θ (rad) per particle,
+    ``boundary_volume`` V_b (m³)."""
+    G, _ = tension_constants(kernel, spacing)
     h, dim = kernel.h, kernel.dim
+    w_i = wetting(contact_angle, dim)
     j = ff.j
     m_j, rho_j = gather(mass, j), gather(rho, j)
     rho0_j = gather(rest_density, j)
     rho0_ij = jnp.where(ff.mask > 0, 0.5 * (rest_density[:, None] + rho0_j), 1.0)
     k_ij = 0.5 * (gamma[:, None] + gather(gamma, j)) / (rho0_ij * G) * ff.mask
     K_ij = 2.0 * rho0_ij / (rho[:, None] + jnp.where(ff.mask > 0, rho_j, rho[:, None]))
-    normal = h * gradient_sum(ff, mass / rho)
+    normal = h * (gradient_sum(ff, mass / rho) + w_i[:, None] * gradient_sum(fb, boundary_volume))
     rhat = ff.rij / ff.r[..., None]
     cohesion = (m_j / (rho0_ij * h ** dim) * cohesion_spline(ff.r / h))[..., None] * rhat
     m_sum = mass[:, None] + m_j
     share = jnp.where(m_sum > 0, 2.0 * m_j / jnp.where(m_sum > 0, m_sum, 1.0), 0.0)
     curvature = share[..., None] * (normal[:, None, :] - gather(normal, j))
     a = -jnp.einsum("nk,nkd->nd", k_ij * K_ij, cohesion + curvature)
+    # the wall as bulk liquid of weight w_i (mass ρ0_i V_b, density ρ0_i, normal 0)
     k_i = gamma / (rest_density * G)
-    beta_i = (1.0 + jnp.cos(contact_angle)) * G / W_a
+    K_ib = 2.0 * rest_density / (rho + rest_density)
     rhat_b = fb.rij / fb.r[..., None]
-    adh = gather(boundary_volume, fb.j) / h ** dim * adhesion_spline(fb.r / h) * fb.mask
-    return a - (k_i * beta_i)[:, None] * jnp.einsum("nk,nkd->nd", adh, rhat_b)
+    coh_b = gather(boundary_volume, fb.j) / h ** dim * cohesion_spline(fb.r / h) * fb.mask
+    wall = jnp.einsum("nk,nkd->nd", coh_b, rhat_b) + jnp.sum(fb.mask, 1)[:, None] * normal
+    return a - (k_i * K_ib * w_i)[:, None] * wall
 
 
 class SurfaceTension(Stage):
@@ -240,7 +230,7 @@ class SurfaceTension(Stage):
         0.4 d_p / √(p_c/ρ0) at the largest γ and the lightest rest density."""
         rho0 = float(jnp.min(params.rest_density))
         g = largest(params.surface_tension)
-        G, _, beta_bg = tension_constants(cfg.kern, cfg.spacing)
+        G, beta_bg = tension_constants(cfg.kern, cfg.spacing)
         wave = math.sqrt(g * beta_bg / (rho0 * G))  # √(p_c/ρ0), m/s
         return {"capillary": limit(math.sqrt(rho0 * cfg.spacing ** 3 / (2 * math.pi)), math.sqrt(g) if g > 0 else 0.0),
                 "cohesion": limit(0.4 * cfg.spacing, wave)}
