@@ -4,16 +4,18 @@ Akinci et al. write the surface force on fluid particle i as a sum over fluid ne
 cohesion (a spline kernel C(r) that attracts beyond r ≈ 0.28 h and repels inside) and a
 curvature term built from the surface normals n_i = h Σ_j m_j/ρ_j ∇W_ij, both scaled by the
 symmetric correction K_ij = 2ρ0/(ρ_i + ρ_j), and an adhesion to boundary particles b with their
-adhesion kernel A(r). Here, per unit mass (m/s²), with q = r/h, r̂_ij = (x_i − x_j)/r and the
+adhesion kernel A(r). Here the adhesion is replaced by the wall acting as liquid of weight
+w_i = w(θ_i) (below). Per unit mass (m/s²), with q = r/h, r̂_ij = (x_i − x_j)/r and the
 material's physical surface tension γ (N/m) and contact angle θ (rad):
 
     a_i = − Σ_j k_ij K_ij [ m_j/(ρ0_ij h^d) ĉ(q) r̂_ij + 2 m_j/(m_i + m_j) (n_i − n_j) ]   (cohesion, curvature)
-          − k_i β_i Σ_b V_b/h^d â(q_ib) r̂_ib                                                  (adhesion)
+          − k_i K_ib w_i Σ_b [ V_b/h^d ĉ(q_ib) r̂_ib + n_i ]                                  (the wall)
 
-    k_ij = γ_ij / (ρ0_ij G) (m/s²),  γ_ij, ρ0_ij the pair means,  β_i = (1 + cos θ_i) G / W_a.
+    n_i = h [ Σ_j m_j/ρ_j ∇W_ij + w_i Σ_b V_b ∇W_ib ],   k_ij = γ_ij / (ρ0_ij G) (m/s²),
+    γ_ij, ρ0_ij the pair means,  k_i = γ_i/(ρ0_i G),  K_ib = 2ρ0_i/(ρ_i + ρ0_i).
 
 * ĉ(q) = c_s s(q) with Akinci's spline s = (1−q)³q³ for ½ < q ≤ 1, 2(1−q)³q³ − 1/64 for
-  0 < q ≤ ½; â(q) = (−4q² + 6q − 2)^{1/4} for ½ < q ≤ 1 (their A). Written with V_j/h^d
+  0 < q ≤ ½. Written with V_j/h^d
   instead of Akinci's m_j C(r), the weight of cohesion against curvature is one dimensionless
   number c_s at every resolution and density. c_s = 3200/π (:data:`COHESION_SCALE`) is a tenth
   of Akinci's weight for water (ρ0 = 1000 kg/m³, 3D); measured in 2D at d_p = 1 mm, h = 2 d_p:
@@ -46,19 +48,28 @@ material's physical surface tension γ (N/m) and contact angle θ (rad):
   cancels). An SPH-pressure offset of p_c (zero in the bulk, outward at a free surface) was tried
   with Akinci's full cohesion weight and removed: the relaxed drop is not the lattice, and the
   offset left the interior stretched (ρ ≈ 0.93 ρ0, PCISPH pressure 0).
-* **Contact angle** (Young–Dupré): cohesion and normals see only fluid, so a wall without
-  adhesion costs the liquid its full γ (γ_sl = γ − W, γ_sv = 0); Young γ_sv − γ_sl = γ cos θ then
-  asks for a work of adhesion W = γ (1 + cos θ), which β_i sets: W_a (m²) is the work of adhesion
-  per unit k ρ0 β of a lattice half-space of liquid on a 4-layer lattice wall (minus the pair
-  energy per area, :func:`lattice_constants`). Limits: θ = π gives no adhesion (the wall still
-  holds the liquid by pressure and its density term, so a non-wetting drop's discrete angle is
-  below π); θ → 0 is complete wetting (W = 2γ); the mapping assumes the liquid's structure at a
-  wall is that at a free surface, and walls of lattice volume continuing the fluid lattice (the
-  presets' paper and walls). **Not yet right**: a half-disc of R = 8 d_p (d_p = 1 mm) on a
-  two-layer plate, no gravity, μ = 1 Pa s, 0.6 s, spreads its first layer over the plate as a
-  monolayer (the adhesion acts at ½ h < r < h, on the first layer), while the body above keeps
-  about its first shape: 100°–120° from its height and the width of its second layer, for a set
-  θ of 90° and of 60° alike.
+* **Contact angle** (Young–Dupré, W = γ (1 + cos θ)). A boundary particle b enters as a
+  particle of the liquid itself (mass ρ0_i V_b, density ρ0_i, inside the bulk: normal 0) with
+  weight w_i: in the cohesion sum, in the normals and in the curvature sum (there as
+  n_i − n_b = n_i). At w = 1 a lattice wall is liquid to the liquid (its work of adhesion is
+  the work of cohesion 2γ, complete wetting); at w = 0 the wall only holds the liquid by the
+  pressure (no wetting). For pure pair forces Young–Dupré would give W = 2γ w (cos θ = 2w − 1);
+  measured, the model gives W/γ = s w + W₀/γ with s = 1.864 and W₀/γ = −0.023
+  (:data:`ADHESION_CALIBRATION`, least squares on cos θ over 9 drops, w = 0.33–1.05, residuals
+  −7…+6°), and :func:`wetting` inverts it: w = (1 + cos θ − W₀/γ)/s (θ = 90°: 0.548; 60°: 0.817;
+  30°: 1.013). W₀ ≈ 0: the PCISPH pressure and Akinci's boundary density term neither wet nor
+  repel measurably on their own (at w = 0 a drop set on the plate rounds up and leaves it). Protocol: 2D,
+  d_p = 1 mm, h = 2 d_p, a cap of 158 particles set down at 150° on a two-layer lattice plate,
+  γ of water, μ = 0.05 Pa s, free-slip wall, no gravity, Δt = 1 ms, the angle of the circular
+  cap with the drop's area and height (tests/test_surface_tension.py). Measured with it: set 30°
+  → 32.5°, 60° → 53.5°, 90° → 95.4° (mean over 0.6–0.9 s). Why not Akinci's adhesion kernel
+  A(r): it acts only on ½ h < r < h, at h = 2 d_p on the first fluid layer alone, and pulled a
+  monolayer out over the plate while the body stayed at 100°–120° for a set 60° and 90°
+  alike. **Not yet right**: the angle is the *advancing* one and the contact line has a
+  hysteresis of about 30°: the same drops set down flat (a 45° cap, 140 particles) stop at 66°
+  for a set 90° and spread on to 36° for a set 60°. Within the advancing protocol the settled
+  angle varies by about ±6° with round-off (90° measured 96° and 107° with other neighbour-list
+  capacities). 3D uses the 2D calibration, not measured.
 
 Time step: a capillary wave of wavelength d_p must be resolved (Brackbill et al. 1992),
 Δt ≤ √(ρ d_p³ / (2π γ)) (``capillary``), and the cohesive tension p_c makes the particle network
