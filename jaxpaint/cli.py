@@ -367,7 +367,11 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--readme", metavar="FILE", help="report: rewrite the tables between the bench markers of FILE")
     b.add_argument("--compare", action="store_true",
                    help="speed only: the db3d block side by side with an installed peer (pysplishsplash, jax_sph) "
-                        "at matched particle and neighbour count; skipped with a message if none is installed")
+                        "at matched particle and neighbour count, each at its own adaptive dt over --t-end simulated s "
+                        "(jaxpaint PCISPH and DFSPH, SPlisHSPlasH DFSPH; jaxpaint alone with a message if none is installed)")
+    b.add_argument("--n", type=int, help="--compare: db3d block size (n x 2n x n particles; default 29, 17 with --quick)")
+    b.add_argument("--t-end", type=float, default=0.3, help="--compare: simulated seconds (default 0.3)")
+    b.add_argument("--fixed-dt", action="store_true", help="--compare: per step at jaxpaint's fixed dt instead")
     b.add_argument("--profile", action="store_true",
                    help="speed only: where a step's time goes on db3d (n = 13 with --quick, else 17): each stage "
                         "timed alone, per pressure-solver iteration, neighbour-rebuild amortisation")

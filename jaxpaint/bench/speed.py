@@ -143,8 +143,148 @@ def run_splishsplash(n: int, steps: int, dt: float, method: int, timeout: float 
     raise RuntimeError(f"SPlisHSPlasH run failed (exit {proc.returncode}): {tail}")
 
 
+def run_splishsplash_adaptive(n: int, t_end: float, method: int = 4, timeout: float = 3600.0) -> dict:
+    """The db3d block in SPlisHSPlasH at its own CFL-adaptive Δt to ``t_end`` (s), in a subprocess
+    (:func:`jaxpaint.bench.peer_splishsplash.run_adaptive`)."""
+    import os
+    import subprocess
+    import sys
+
+    script = os.path.join(os.path.dirname(__file__), "peer_splishsplash.py")
+    proc = subprocess.run([sys.executable, script, "adaptive", str(n), repr(t_end), str(method)], check=False,
+                          capture_output=True, text=True, timeout=timeout, env=_peer_env())
+    for line in proc.stdout.splitlines():
+        if line.startswith("JAXPAINT_PEER "):
+            return json.loads(line[len("JAXPAINT_PEER "):])
+    tail = (proc.stdout + proc.stderr)[-800:]
+    raise RuntimeError(f"SPlisHSPlasH run failed (exit {proc.returncode}): {tail}")
+
+
+def run_adaptive_case(n: int, t_end: float, solver: str, chunk: int = 25) -> dict:
+    """db3d at ``n`` with ``solver`` ("pcisph" or "dfsph") for ``t_end`` simulated seconds at
+    jaxpaint's adaptive Δt (:class:`~jaxpaint.timestep.AdaptiveStep`, docs/model.md Eq. 15).
+    A 10-step run first compiles the chunk and grows the lists (its time is ``compile_s`` with the
+    compilations of the timed run); ``wall_s`` is the timed run less its compile time (rejected and
+    re-run chunks included: they are the controller's cost)."""
+    scene = make_scene("db3d", dim=3, n=n, pressure_solver=solver)
+    t0 = time.perf_counter()
+    warm = simulate(scene, 10, chunk=10)
+    startup = time.perf_counter() - t0
+    res = simulate(scene, t_end=t_end, adaptive_dt=True, chunk=chunk)
+    log = res.dt_log or []
+    dts = [r["dt"] for r in log]
+    limited: dict[str, int] = {}
+    for r in log:
+        limited[r["limit"]] = limited.get(r["limit"], 0) + 1
+    rejected = [q for r in log for q in r["rejected"]]
+    h = res.scene.state.health
+    return {
+        "code": f"jaxpaint {solver.upper()} (XLA CPU, float32)", "solver": solver, "time_step": "AdaptiveStep",
+        "n_particles": scene.n_fluid, "t_end": float(res.scene.state.time), "steps": res.steps,
+        "dt_mean": t_end / res.steps if res.steps else None, "dt_min": min(dts) if dts else None,
+        "dt_max": max(dts) if dts else None, "chunks": len(log), "limited_by": limited,
+        "rejected_chunks": len(rejected), "rejected_steps": int(sum(q["steps"] for q in rejected)),
+        "wall_s": res.wall_s, "sim_s_timed": t_end, "wall_s_per_sim_s": res.wall_s / t_end,
+        "ms_per_step": res.wall_s / res.steps * 1e3 if res.steps else None,
+        "compile_s": warm.compile_s + res.compile_s, "startup_s": startup,
+        "max_density_error": max((r["density_error"] for r in log), default=None),
+        "density_error_note": "compression max(rho - rho0, 0) / rho0, largest over every step (Health)",
+        "max_speed": max((r["v_max"] for r in log), default=None),
+        "solver_iterations_max": int(h.pci_iterations), "reallocations": res.reallocations,
+        "support_radius": scene.cfg.support, "dtype": str(res.scene.state.fluid.x.dtype),
+        "device": jax.devices()[0].device_kind,
+    }
+
+
+def _load() -> list[float]:
+    import os
+
+    return [round(v, 2) for v in os.getloadavg()]
+
+
+COMPARE_SOLVERS = ("pcisph", "dfsph")  # jaxpaint's rows of ``bench speed --compare``
+
+
+def compare_adaptive(n: int, t_end: float, solvers=COMPARE_SOLVERS, json_path: str | None = None,
+                     txt_path: str | None = None, chunk: int = 25) -> tuple[int, list[dict]]:
+    """``bench speed --compare``: the db3d block at ``n`` in jaxpaint (each of ``solvers``) and in
+    SPlisHSPlasH DFSPH (if ``pysplishsplash`` is importable), each at its own adaptive Δt over
+    the same ``t_end`` simulated seconds, in one run. Reports per code: steps, mean Δt, wall
+    seconds (compile and start-up excluded, given apart), wall seconds per simulated second,
+    the largest density error, and jaxpaint / SPlisHSPlasH of the wall per simulated second."""
+    rows: list[dict] = []
+    status = 0
+    meta = {"machine": platform.platform(), "processor": platform.processor(), "jax": jax.__version__,
+            "cpus": __import__("os").cpu_count()}
+    for solver in solvers:
+        before = _load()
+        r = run_adaptive_case(n, t_end, solver, chunk)
+        r["load_before_after"] = [before, _load()]
+        rows.append(r)
+        print(f"  {r['code']}: {r['steps']} steps, {r['wall_s']:.1f} s wall (load {before[0]} -> {_load()[0]})",
+              flush=True)
+    peer_note = None
+    if "pysplishsplash" in find_peers():
+        before = _load()
+        try:
+            p = run_splishsplash_adaptive(n, t_end, 4)
+        except (RuntimeError, OSError) as e:
+            print(f"error: {e}")
+            status, p = 1, None
+        if p is not None:
+            p["code"] = f"{p['peer']} {p['method']} (C++ OpenMP, float32)"
+            p["load_before_after"] = [before, _load()]
+            if p["n_particles"] != rows[0]["n_particles"]:
+                print(f"error: SPlisHSPlasH sampled {p['n_particles']} particles, jaxpaint {rows[0]['n_particles']}")
+                status = 1
+            rows.append(p)
+    else:
+        peer_note = ("peer missing: pysplishsplash is not installed, so SPlisHSPlasH was not run and there is no "
+                     "ratio; install it in a separate environment (`pip install pysplishsplash`) to compare. "
+                     "jaxpaint never depends on it.")
+    peer = next((r for r in rows if r["code"].startswith("SPlisHSPlasH")), None)
+    for r in rows:
+        r["ratio_to_splishsplash"] = r["wall_s_per_sim_s"] / peer["wall_s_per_sim_s"] if peer else None
+        r["machine"] = meta
+    head = (f"db3d block, n = {n}: {rows[0]['n_particles']} fluid particles, d_p = {0.5 / n * 1e3:.3g} mm, "
+            f"h = {rows[0]['support_radius'] * 1e3:.3g} mm, {t_end:g} s simulated, each code at its own adaptive dt; "
+            "wall excludes compile/start-up")
+    cols = (f"{'code':<48}{'steps':>6}{'dt mean ms':>11}{'wall s':>9}{'wall/sim':>10}{'max rho err':>12}"
+            f"{'startup s':>10}{'ratio':>7}")
+    lines = [head, cols]
+    for r in rows:
+        ratio = "-" if r["ratio_to_splishsplash"] is None else f"{r['ratio_to_splishsplash']:.2f}"
+        err = "-" if r.get("max_density_error") is None else f"{r['max_density_error'] * 100:.2f} %"
+        start = r.get("compile_s", r.get("startup_s"))
+        lines.append(f"{r['code']:<48}{r['steps']:>6}{r['dt_mean'] * 1e3:>11.3f}{r['wall_s']:>9.1f}"
+                     f"{r['wall_s_per_sim_s']:>10.1f}{err:>12}{start:>10.1f}{ratio:>7}")
+    lines.append("ratio: wall seconds per simulated second of the row / SPlisHSPlasH DFSPH's; startup s: "
+                 "jaxpaint's compile time, SPlisHSPlasH's scene set-up and first step")
+    if peer_note:
+        lines.append(peer_note)
+    text = "\n".join(lines)
+    print(text)
+    if json_path:
+        with open(json_path, "w") as fh:
+            json.dump({"n": n, "t_end": t_end, "peer_note": peer_note, "rows": rows}, fh, indent=2)
+    if txt_path:
+        with open(txt_path, "w") as fh:
+            fh.write(text + "\n")
+    return status, rows
+
+
 def compare(args) -> int:
-    """``bench speed --compare``: the db3d block (n = 17, or 29 without --quick) in jaxpaint and
+    """``bench speed --compare``: the adaptive comparison (:func:`compare_adaptive`), or with
+    ``--fixed-dt`` the per-step comparison at jaxpaint's fixed Δt (:func:`compare_fixed`)."""
+    if not getattr(args, "fixed_dt", False):
+        n = args.n or (17 if args.quick else 29)
+        txt = args.json[:-5] + ".txt" if args.json and args.json.endswith(".json") else None
+        return compare_adaptive(n, args.t_end, COMPARE_SOLVERS, json_path=args.json, txt_path=txt)[0]
+    return compare_fixed(args)
+
+
+def compare_fixed(args) -> int:
+    """``bench speed --compare --fixed-dt``: the db3d block (n = 17, or 29 without --quick) in jaxpaint and
     in every importable peer, same particle count, spacing, support radius (2 d_p, hence the
     same neighbour count) and time step; prints the per-step ratio from one run each."""
     peers = find_peers()
@@ -153,7 +293,7 @@ def compare(args) -> int:
               f"{', '.join(PEERS)}). Install one in a separate environment, e.g. `pip install pysplishsplash`, "
               "to run the side-by-side comparison; jaxpaint never depends on it.")
         return 0
-    n = 17 if args.quick else 29
+    n = args.n or (17 if args.quick else 29)
     steps = args.steps
     scene = make_scene("db3d", dim=3, n=n)
     rec = time_case(f"db3d_n{n}", scene, steps)
