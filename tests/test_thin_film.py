@@ -83,7 +83,9 @@ def huppert(volume, c):
     return front, profile
 
 
-def test_gravity_current_spreads_as_huppert_1982_over_a_decade():
+@pytest.mark.parametrize("controller", [tf.Controller(), tf.Controller(doubling=True, change=0.01)],
+                         ids=["change_per_step", "step_doubling"])
+def test_gravity_current_spreads_as_huppert_1982_over_a_decade(controller):
     mu, rho, g, volume, hp = 0.1, 1000.0, 9.81, 5e-6, 1e-6
     c = rho * g / (3 * mu)
     front, profile = huppert(volume, c)
@@ -95,7 +97,7 @@ def test_gravity_current_spreads_as_huppert_1982_over_a_decade():
     x = centres(n, dx) - half
     h_init = jnp.asarray(np.maximum(profile(x, t0), hp)[None, :])
     film = tf.ThinFilm(viscosity=mu, surface_tension=0.0, density=rho, gravity=g, precursor=hp)
-    run = jax.jit(lambda h, t: tf.simulate(h, t, film, dx, dt0=1e-3, max_steps=600))
+    run = jax.jit(lambda h, t: tf.simulate(h, t, film, dx, dt0=1e-3, controller=controller, max_steps=600))
     ratio = 3.0 / 11.0  # ⟨x²⟩ / x_f² of the similarity profile: B(3/2, 4/3) / B(1/2, 4/3)
     h, t = h_init, t0
     for t_next in (2 * t0, 5 * t0, 10 * t0):

@@ -29,7 +29,9 @@ column); H = 1 is a 1D (plane) film. The walls of the grid carry no flux.
 - **Eq. 35**, step size: a change-per-step controller (:class:`Controller`, separate from the
   solver): a step is accepted if ``max |h' − h| ≤ δ max h`` and ``min h' ≥ h_p/2`` and the solve
   converged; the next Δt is the last one times ``clip(0.9 δ max h / max|Δh|, shrink, growth)``,
-  within ``[dt_min, dt_max]``. A rejected step is data: the state is kept and Δt shrinks
+  within ``[dt_min, dt_max]``. Or step doubling (``Controller(doubling=True)``): two half steps
+  against one full step, their difference held within ``δ max h`` (an error control, 3 solves
+  per try). A rejected step is data: the state is kept and Δt shrinks
   (diffrax-style, so the rollout is a fixed-length ``lax.scan`` that reverse mode can traverse).
 
 Optional terms (separate functions, used by the film phase to come): :func:`washburn_uptake`
@@ -60,8 +62,11 @@ class ThinFilm(eqx.Module):
     - ``viscosity`` μ (Pa s); ``surface_tension`` γ (N/m); ``density`` ρ (kg/m³); ``gravity`` g
       (m/s²; 0 for a capillary-only film);
     - ``precursor`` h_p (m): the precursor film on the dry paper (Eq. 33);
-    - ``solver_tolerance``: relative residual at which the conjugate gradients of Eq. 34 stop;
-      ``solver_iterations``: their cap.
+    - ``solver_tolerance``: relative residual at which the conjugate gradients of Eq. 34 stop
+      (None: 1e-9 in float64, 1e-5 in float32); ``solver_iterations``: their cap;
+    - ``preconditioner``: ``"spectral"`` (Eq. 34's operator with the largest face mobility,
+      diagonal in the DCT) or ``"mixed"`` (that, blended per cell with S where the film is so
+      thin that its mobility is negligible against S⁻¹ at the grid scale).
     """
 
     viscosity: float | Array = 0.1
@@ -69,7 +74,8 @@ class ThinFilm(eqx.Module):
     density: float | Array = 1000.0
     gravity: float | Array = GRAVITY
     precursor: float | Array = 2e-6
-    solver_tolerance: float = eqx.field(static=True, default=1e-9)
+    solver_tolerance: float | None = eqx.field(static=True, default=None)
+    preconditioner: str = eqx.field(static=True, default="mixed")
     solver_iterations: int = eqx.field(static=True, default=2000)
 
 
@@ -86,15 +92,26 @@ class Controller(eqx.Module):
     shrink: float = 0.25
     dt_min: float = 1e-6
     dt_max: float = 1.0
-    residual: float = 1e-5
+    residual: float = 1e-3
+    doubling: bool = False
 
-    def decide(self, dt, h_old, h_new, residual, precursor):
-        """(accept, next Δt) for a step of length ``dt`` from ``h_old`` to ``h_new`` (Eq. 35)."""
+    def decide(self, dt, h_old, h_new, residual, precursor, h_full=None):
+        """(accept, next Δt) for a step of length ``dt`` from ``h_old`` to ``h_new`` (Eq. 35).
+
+        With ``doubling`` (step doubling), ``h_new`` is two half steps and ``h_full`` one full
+        step: the local error estimate ``max |h_new − h_full|`` must stay within ``change · max h``
+        and the factor is ``0.9 (change max h / error)^(1/2)`` (first-order scheme: error ∝ Δt²);
+        otherwise the change of the step itself is held within ``change · max h``, factor ∝ 1/change."""
         scale = self.change * jnp.max(h_old)
-        change = jnp.max(jnp.abs(h_new - h_old))
-        ok = (change <= scale) & (jnp.min(h_new) >= 0.5 * precursor) & (residual <= self.residual)
+        if self.doubling:
+            measure = jnp.max(jnp.abs(h_new - h_full))
+            power = 0.5
+        else:
+            measure = jnp.max(jnp.abs(h_new - h_old))
+            power = 1.0
+        ok = (measure <= scale) & (jnp.min(h_new) >= 0.5 * precursor) & (residual <= self.residual)
         ok = ok & jnp.all(jnp.isfinite(h_new))
-        factor = jnp.clip(0.9 * scale / jnp.maximum(change, 1e-300), self.shrink, self.growth)
+        factor = jnp.clip(0.9 * (scale / jnp.maximum(measure, 1e-300)) ** power, self.shrink, self.growth)
         factor = jnp.where(ok, factor, jnp.minimum(factor, 0.5))
         return ok, jnp.clip(dt * factor, self.dt_min, self.dt_max)
 
@@ -213,20 +230,33 @@ def step(h: Float[Array, "h w"], dt, film: ThinFilm, dx: float, dy: float | None
     def matvec(p):
         return _spectral(p, s_inv) + dt * bop(p)
 
-    # preconditioner: the same operator with the largest face mobility, diagonal in the DCT
+    # preconditioner: the same operator with the largest face mobility, diagonal in the DCT; with
+    # ``mixed``, blended cell by cell with S (the operator where the mobility is negligible)
     m_bar = jnp.max(mx) if my is None else jnp.maximum(jnp.max(mx), jnp.max(my))
     p_sym = s_inv + dt * m_bar * lam
-    p_inv = jnp.where(p_sym > 0, 1.0 / jnp.where(p_sym > 0, p_sym, 1.0), 0.0)
-    p_inv = jax.lax.stop_gradient(p_inv)
+    p_inv = jax.lax.stop_gradient(jnp.where(p_sym > 0, 1.0 / jnp.where(p_sym > 0, p_sym, 1.0), 0.0))
+    if film.preconditioner == "mixed":
+        lam_max = jnp.max(lam)
+        m_cell = jnp.maximum(h, 0.0) ** 3 / (3 * film.viscosity)
+        m_s = 1.0 / (dt * lam_max * (rho_g + film.surface_tension * lam_max))
+        chi = jax.lax.stop_gradient(jnp.sqrt(m_cell / (m_cell + m_s)))
+        eta = jnp.sqrt(1.0 - chi ** 2)
+        s_pos = jax.lax.stop_gradient(s_sym)
 
-    def precond(r):
-        return _spectral(r, p_inv)
+        def precond(r):
+            return chi * _spectral(chi * r, p_inv) + eta * _spectral(eta * r, s_pos)
+    else:
+        def precond(r):
+            return _spectral(r, p_inv)
 
     # the mean of h is S's null mode when ρ g = 0: it is no part of the pressure's right side
     rhs = jnp.where(rho_g > 0, h, h - jnp.mean(h))
     p0 = pressure(h, film, dx, dy)  # warm start: solve for the correction to the old pressure
     b = rhs - matvec(p0)
-    tol, maxiter = film.solver_tolerance, film.solver_iterations
+    tol = film.solver_tolerance
+    if tol is None:
+        tol = 1e-9 if dtype == jnp.float64 else 1e-5
+    maxiter = film.solver_iterations
 
     def solve(mv, rhs_):
         return _pcg(mv, rhs_, precond, tol, maxiter)
@@ -274,13 +304,19 @@ def simulate(h0: Float[Array, "h w"], t_end: float, film: ThinFilm, dx: float, d
         def attempt(_):
             dt_try = jnp.minimum(dt, t_end_ - t)
             r = step(h, dt_try, film, dx, dy)
+            h_full, residual = None, r.residual
+            if controller.doubling:  # two half steps are the result, the full step the error's reference
+                h_full = jax.lax.stop_gradient(r.h)
+                r1 = step(h, 0.5 * dt_try, film, dx, dy)
+                r = step(r1.h, 0.5 * dt_try, film, dx, dy)
+                residual = jnp.maximum(jnp.maximum(residual, r1.residual), r.residual)
             ok, dt_next = controller.decide(dt_try, jax.lax.stop_gradient(h), jax.lax.stop_gradient(r.h),
-                                            r.residual, jax.lax.stop_gradient(film.precursor))
+                                            residual, jax.lax.stop_gradient(film.precursor), h_full)
             dt_next = jnp.where(ok & (dt_try < dt), dt, dt_next)  # a step cut short at t_end keeps Δt
             h_next = jnp.where(ok, r.h, h)
             t_next = jnp.where(ok, jnp.where(dt_try >= t_end_ - t, t_end_, t + dt_try), t)
             return (h_next, t_next, jax.lax.stop_gradient(dt_next), acc + ok, rej + (~ok),
-                    jnp.where(ok, jnp.maximum(worst, r.residual), worst))
+                    jnp.where(ok, jnp.maximum(worst, residual), worst))
 
         done = t >= t_end_
         return jax.lax.cond(done, lambda _: carry, attempt, None), None
