@@ -190,12 +190,12 @@ def test_report_writes_the_right_tables_between_the_markers(tmp_path):
     assert main(argv) == 0
     text = readme.read_text()
     assert text.startswith(before) and text.endswith(after) and middle in text and "old typed table" not in text
-    acc_rows = [ln for ln in text.splitlines() if ln.startswith("| c |") or ln.startswith("| d |")]
+    acc_rows = [ln for ln in text.splitlines() if ln.startswith(("| c |", "| d |"))]
     # c: the fastest of the two runs within 1 % (0.3 s, 0.9 %), not the fastest run (2 %) nor the most accurate
     assert acc_rows[0] == ("| c | v, d_p = 0.7 mm, Δt = 0.001 s, wendland, float32, N = 10 | 0.3 | 0.9 % |  |")
     # d: none within 1 %: the most accurate run, said so
     assert acc_rows[1].startswith("| d | none within 1%; most accurate: v, d_p = 0.5 mm") and "| 2 | 5 % |" in acc_rows[1]
-    stab_rows = [ln for ln in text.splitlines() if ln.startswith("| p |") or ln.startswith("| q |")]
+    stab_rows = [ln for ln in text.splitlines() if ln.startswith(("| p |", "| q |"))]
     assert stab_rows == ["| p | 5 | 1 | 1 | ≥ 4 (preset) | 2 | 3 | - |",
                          "| q | 5 | 1 | < 0.5 (preset) | 2 | 2 | 3 | - |"]
     assert main(argv) == 0 and readme.read_text() == text  # idempotent
@@ -226,12 +226,12 @@ def test_report_of_the_committed_benchmark_matches_the_readme():
 
 
 # ---------------------------------------------------------------- bench speed --compare without a peer
-def test_speed_compare_skips_cleanly_without_a_peer(monkeypatch, capsys):
+def test_speed_compare_fixed_dt_skips_cleanly_without_a_peer(monkeypatch, capsys):
     from jaxpaint.bench import speed
     from jaxpaint.cli import main
 
-    monkeypatch.setattr(speed, "find_peers", lambda: [])
-    assert main(["bench", "speed", "--compare", "--quick"]) == 0
+    monkeypatch.setattr(speed, "find_peers", list)
+    assert main(["bench", "speed", "--compare", "--fixed-dt", "--quick"]) == 0
     out = capsys.readouterr().out
     assert "skipped" in out and "pysplishsplash" in out and "jax_sph" in out
     assert set(speed.PEERS) == {"jax_sph", "pysplishsplash"}
@@ -252,3 +252,64 @@ def test_find_peers_looks_up_without_importing(monkeypatch):
     assert speed.find_peers() == ["pysplishsplash"] and seen == list(speed.PEERS)
     monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
     assert speed.find_peers() == []
+
+
+# ---------------------------------------------------------------- bench speed --compare at adaptive dt
+TINY_N, TINY_T = 5, 0.02  # 250 particles, 20 ms simulated: one compilation shared by both tests
+
+
+def test_speed_compare_without_the_peer_runs_jaxpaint_and_says_the_peer_is_missing(monkeypatch, capsys, tmp_path):
+    from jaxpaint.bench import speed
+    from jaxpaint.cli import main
+
+    monkeypatch.setattr(speed, "find_peers", list)
+    monkeypatch.setattr(speed, "COMPARE_SOLVERS", ("pcisph",))  # one solver keeps it to one compilation
+    path = tmp_path / "cmp.json"
+    assert main(["bench", "speed", "--compare", "--n", str(TINY_N), "--t-end", str(TINY_T), "--json", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "peer missing" in out and "pysplishsplash" in out
+    rec = json.loads(path.read_text())
+    assert rec["n"] == TINY_N and rec["t_end"] == TINY_T and "peer missing" in rec["peer_note"]
+    (row,) = rec["rows"]
+    assert row["solver"] == "pcisph" and row["n_particles"] == 2 * TINY_N ** 3
+    assert row["t_end"] == pytest.approx(TINY_T, rel=1e-5)  # the simulated clock reached the common end
+    assert row["steps"] >= 1 and row["wall_s"] > 0 and row["compile_s"] > 0
+    assert 0 <= row["max_density_error"] < 0.05 and row["ratio_to_splishsplash"] is None
+    txt = (tmp_path / "cmp.txt").read_text()
+    assert "jaxpaint PCISPH" in txt and "peer missing" in txt
+
+
+def test_speed_compare_with_a_mocked_peer_reports_the_ratio_per_simulated_second(monkeypatch, capsys):
+    from jaxpaint.bench import speed
+
+    asked = []
+
+    def fake_peer(n, t_end, method=4, timeout=0.0):
+        asked.append((n, t_end, method))
+        return {"peer": "SPlisHSPlasH (mock)", "method": "DFSPH", "n_particles": 2 * n ** 3, "steps": 4,
+                "dt_mean": t_end / 4, "wall_s": 0.5, "sim_s_timed": 0.015, "wall_s_per_sim_s": 2.0,
+                "startup_s": 1.0, "max_density_error": 0.004, "support_radius": 0.2}
+
+    monkeypatch.setattr(speed, "find_peers", lambda: ["pysplishsplash"])
+    monkeypatch.setattr(speed, "run_splishsplash_adaptive", fake_peer)
+    status, rows = speed.compare_adaptive(TINY_N, TINY_T, solvers=("pcisph",))
+    assert status == 0 and asked == [(TINY_N, TINY_T, 4)]  # DFSPH (method 4), same block, same simulated time
+    jp_row, peer = rows
+    assert peer["code"].startswith("SPlisHSPlasH") and peer["ratio_to_splishsplash"] == 1.0
+    assert jp_row["ratio_to_splishsplash"] == pytest.approx(jp_row["wall_s"] / TINY_T / 2.0)
+    out = capsys.readouterr().out
+    assert "peer missing" not in out and f"{jp_row['ratio_to_splishsplash']:.2f}" in out
+
+
+def test_peer_scene_runs_its_cfl_control_on_jaxpaints_block():
+    from jaxpaint.bench import peer_splishsplash as peer
+
+    n = 17
+    dp = 0.5 / n
+    fixed, cfl = peer.scene(n, 1e-3, 4, "box.obj"), peer.scene(n, 1e-3, 4, "box.obj", cfl=True)
+    assert fixed["Configuration"]["cflMethod"] == 0 and cfl["Configuration"]["cflMethod"] == 1
+    assert cfl["Configuration"]["simulationMethod"] == 4 and cfl["Configuration"]["particleRadius"] == dp / 2
+    block = cfl["FluidBlocks"][0]
+    counts = [round((e - s) / dp) for s, e in zip(block["start"], block["end"])]
+    assert counts == [n + 1, 2 * n + 1, n + 1]  # one spacing larger: n x 2n x n sampled strictly inside
+    assert all(t >= dp for t in block["translation"])  # clear of the wall particles (see peer_splishsplash)

@@ -249,14 +249,14 @@ def compare_adaptive(n: int, t_end: float, solvers=COMPARE_SOLVERS, json_path: s
     head = (f"db3d block, n = {n}: {rows[0]['n_particles']} fluid particles, d_p = {0.5 / n * 1e3:.3g} mm, "
             f"h = {rows[0]['support_radius'] * 1e3:.3g} mm, {t_end:g} s simulated, each code at its own adaptive dt; "
             "wall excludes compile/start-up")
-    cols = (f"{'code':<48}{'steps':>6}{'dt mean ms':>11}{'wall s':>9}{'wall/sim':>10}{'max rho err':>12}"
+    cols = (f"{'code':<56}{'steps':>6}{'dt mean ms':>11}{'wall s':>9}{'wall/sim':>10}{'max rho err':>12}"
             f"{'startup s':>10}{'ratio':>7}")
     lines = [head, cols]
     for r in rows:
         ratio = "-" if r["ratio_to_splishsplash"] is None else f"{r['ratio_to_splishsplash']:.2f}"
         err = "-" if r.get("max_density_error") is None else f"{r['max_density_error'] * 100:.2f} %"
         start = r.get("compile_s", r.get("startup_s"))
-        lines.append(f"{r['code']:<48}{r['steps']:>6}{r['dt_mean'] * 1e3:>11.3f}{r['wall_s']:>9.1f}"
+        lines.append(f"{r['code']:<56}{r['steps']:>6}{r['dt_mean'] * 1e3:>11.3f}{r['wall_s']:>9.1f}"
                      f"{r['wall_s_per_sim_s']:>10.1f}{err:>12}{start:>10.1f}{ratio:>7}")
     lines.append("ratio: wall seconds per simulated second of the row / SPlisHSPlasH DFSPH's; startup s: "
                  "jaxpaint's compile time, SPlisHSPlasH's scene set-up and first step")
