@@ -69,7 +69,14 @@ material's physical surface tension γ (N/m) and contact angle θ (rad):
   hysteresis of about 30°: the same drops set down flat (a 45° cap, 140 particles) stop at 66°
   for a set 90° and spread on to 36° for a set 60°. Within the advancing protocol the settled
   angle varies by about ±6° with round-off (90° measured 96° and 107° with other neighbour-list
-  capacities). 3D uses the 2D calibration, not measured.
+  capacities). 3D uses the 2D contact-angle calibration, not measured there.
+* **3D Laplace check** (not calibrated): cubes of 5³ and 8³ particles (d_p = 1 mm, μ = 0.2 Pa s,
+  no gravity, 1500 steps of 0.4 ms) round up (second-moment anisotropy 0.058 and 0.040); their
+  interior pressures (mean inside R/2 over 20 instants of the last two thirds) differ by
+  3.03 × 2γ (1/R1 − 1/R2) with the lattice tension (factor 1). Scaling G by 3.03 did not
+  correct it: the difference fell to −0.01 × 2γ (the 125-particle drop's interior pressure
+  18 ± 8 Pa, within the PCISPH pressure's noise), so 3D keeps factor 1 until a larger pair of
+  drops is measured.
 
 Time step: a capillary wave of wavelength d_p must be resolved (Brackbill et al. 1992),
 Δt ≤ √(ρ d_p³ / (2π γ)) (``capillary``), and the cohesive tension p_c makes the particle network
@@ -96,7 +103,7 @@ from ..sph.operators import Pairs, gather, gradient_sum
 from .base import Stage, StepContext, StepUpdate, largest, limit
 
 COHESION_SCALE = 3200.0 / math.pi  # c_s: ĉ = c_s s(q), a tenth of Akinci's m_j C(r) for water in 3D (module docstring)
-RELAXED_TENSION = {2: 3.1, 3: 1.0}  # tension of the relaxed liquid / the lattice value (module docstring)
+RELAXED_TENSION = {2: 3.1, 3: 1.0}  # tension of the relaxed liquid / the lattice value (module docstring; 3D not calibrated)
 # (s, W₀/γ): the measured work of adhesion of the wall at weight w is γ (s w + W₀/γ) (module docstring)
 ADHESION_CALIBRATION = {2: (1.864, -0.023), 3: (1.864, -0.023)}
 
