@@ -302,42 +302,44 @@ def _explicit_viscous_limit(scene) -> float:
 
 def test_an_explicit_scene_never_searches_an_unstable_viscosity(recovery):
     """The recovery band runs explicit viscosity (Δt = 0.892 ms, h = 2 mm: μ ≤ 0.560 Pa s); a
-    search range [1e-3, 10] Pa s is cut at that limit with a StabilityLimitWarning naming it, so
+    search range [1e-2, 10] Pa s is cut at that limit with a StabilityLimitWarning naming it, so
     no value the fit can reach (the whole sigmoid range) is above it. The other parameters keep
-    their ranges (their bounds stay far from Δt), and the lower end is untouched."""
+    their ranges (their bounds stay far from Δt), and the lower end (above the wicking limit
+    5.1e-3 Pa s, D_w ∝ 1/μ) is untouched."""
     from jaxpaint.inverse.fit import StabilityLimitWarning
 
     assert recovery.cfg.features.viscosity == "explicit"
     limit = _explicit_viscous_limit(recovery)
     assert 0.5 < limit < 0.6
     keys = ("paint.diffusivity_weight", "paint.viscosity")
-    space = ParamSpace.create(keys, bounds={"paint.diffusivity_weight": (1e-6, 1e-4), "paint.viscosity": (1e-3, 10.0)})
+    space = ParamSpace.create(keys, bounds={"paint.diffusivity_weight": (1e-6, 1e-4), "paint.viscosity": (1e-2, 10.0)})
     with pytest.warns(StabilityLimitWarning, match=r"paint\.viscosity.*explicit-viscosity stability limit 0\.56 Pa s"):
         p = FitProblem(scene=recovery, space=space, steps=5, target=np.ones((2, 16)), extent=(-0.02, 0.02, -0.5, 0.5),
                        layer="layers", size_lists=False)
     lo, hi = p.space.lower[1], p.space.upper[1]
-    assert lo == 1e-3 and hi <= limit and hi == pytest.approx(limit, rel=1e-5)
+    assert lo == 1e-2 and hi <= limit and hi == pytest.approx(limit, rel=1e-5)
     assert p.space.lower[0] == 1e-6 and p.space.upper[0] == 1e-4
     reachable = np.asarray(p.space.values(jnp.stack([jnp.full(2, 40.0), jnp.full(2, -40.0)])))[:, 1]
     assert reachable.max() <= limit
-    assert p.stability["paint.viscosity"].side == "upper" and p.stability["paint.viscosity"].bound == "viscous"
+    upper = [lim for lim in p.stability["paint.viscosity"] if lim.side == "upper"]
+    assert [lim.bound for lim in upper] == ["viscous"]
 
 
 def test_implicit_viscosity_keeps_the_search_range_and_a_range_with_no_stable_value_is_an_error(recovery):
-    """Implicit viscosity has no Δt bound: the same range stays [1e-3, 10] with no warning. A
+    """Implicit viscosity has no Δt bound: the same range stays [1e-2, 10] with no warning. A
     range that lies wholly above the explicit limit is a named error."""
     import warnings
 
     from jaxpaint.inverse.fit import with_viscosity
 
-    space = ParamSpace.create(["paint.viscosity"], bounds={"paint.viscosity": (1e-3, 10.0)})
+    space = ParamSpace.create(["paint.viscosity"], bounds={"paint.viscosity": (1e-2, 10.0)})
     implicit = with_viscosity(recovery, "implicit")
     assert implicit.cfg.features.viscosity == "implicit"
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         p = FitProblem(scene=implicit, space=space, steps=5, target=np.ones((2, 16)), extent=(-0.02, 0.02, -0.5, 0.5),
                        layer="layers", size_lists=False)
-    assert (p.space.lower, p.space.upper) == ((1e-3,), (10.0,)) and p.stability == {}
+    assert (p.space.lower, p.space.upper) == ((1e-2,), (10.0,)) and p.stability == {}
     above = ParamSpace.create(["paint.viscosity"], bounds={"paint.viscosity": (1.0, 10.0)})
     with pytest.raises(ValueError, match="every value in the search range.*explicit-viscosity stability limit"):
         FitProblem(scene=recovery, space=above, steps=5, target=np.ones((2, 16)), extent=(-0.02, 0.02, -0.5, 0.5),
@@ -350,8 +352,8 @@ def test_a_fit_that_ends_on_a_bound_says_so_by_name(recovery):
     result names both (FitResult.bound, an AtBoundWarning each) and leaves ω_D unnamed."""
     from jaxpaint.inverse.fit import AtBoundWarning
 
-    space = ParamSpace.create(KEYS, bounds={"paint.diffusivity_weight": (1e-6, 1e-4), "paint.viscosity": (1e-3, 10.0),
-                                            "paint.capillary_radius": (1e-7, 1e-3)})
+    space = ParamSpace.create(KEYS, bounds={"paint.diffusivity_weight": (1e-6, 1e-4), "paint.viscosity": (1e-2, 10.0),
+                                            "paint.capillary_radius": (1e-7, 1e-4)})
     with pytest.warns(UserWarning):
         p = FitProblem(scene=recovery, space=space, steps=5, target=np.ones((2, 16)), extent=(-0.02, 0.02, -0.5, 0.5),
                        layer="layers", size_lists=False)

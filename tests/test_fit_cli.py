@@ -247,7 +247,7 @@ def test_params_json_names_the_bound_a_fit_ends_on(explicit_fit, monkeypatch):
     mu = out["binder.viscosity"]
     assert mu["bound"].startswith("at the explicit-viscosity stability limit 0.56 Pa s")
     assert mu["bounds"] == [1e-3, pytest.approx(_explicit_limit(problem.scene), rel=1e-5)]
-    assert out["stability_limits"]["binder.viscosity"]["name"] == "explicit-viscosity stability limit"
+    assert [lim["name"] for lim in out["stability_limits"]["binder.viscosity"]] == ["explicit-viscosity stability limit"]
     assert out["viscosity_solver"] == "explicit"
     with warnings.catch_warnings():
         warnings.simplefilter("error")

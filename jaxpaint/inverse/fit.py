@@ -143,60 +143,73 @@ def _stage_bounds(cfg, params) -> dict[str, float]:
     return out
 
 
-def stability_limits(scene: Scene, space: ParamSpace) -> dict[str, StabilityLimit]:
+def stability_limits(scene: Scene, space: ParamSpace) -> dict[str, tuple[StabilityLimit, ...]]:
     """For each fitted parameter of ``space`` whose search range holds a value at which one of
     the scene's stage bounds (docs/model.md §6, the stages' own ``dt_bounds``) falls below the
-    scene's Δt: the value where it reaches Δt, found by bisection in log value (to 1e-9
-    relative, then 1e-6 inside) with the other parameters at the scene's values. Bounds are monotone in each
-    parameter, so the unstable values lie on one side. A range with no stable value is a
-    ValueError naming the bound."""
+    scene's Δt: the value where it reaches Δt, found for each such bound by bisection in log
+    value (to 1e-9 relative, then 1e-6 inside), the tightest per side (at most a lower and an
+    upper limit, e.g. the explicit viscous bound above and the wicking bound, D_w ∝ r_c/μ, below).
+    Each parameter is taken alone, the others at the scene's values: a bound that couples two
+    fitted parameters (wicking) is guarded only along each one. Bounds are monotone in each
+    parameter, so each one's unstable values lie on one side. A range with no stable value is
+    a ValueError naming the bound."""
     cfg, params = scene.cfg, scene.params
     dt = float(cfg.dt)
-    out: dict[str, StabilityLimit] = {}
+    out: dict[str, tuple[StabilityLimit, ...]] = {}
     for k, lo, hi in zip(space.keys, space.lower, space.upper):
-        def broken(v, k=k):
-            b = _stage_bounds(cfg, params.set(k, v))
-            return sorted(n for n, t in b.items() if t < dt)
+        def bounds_at(v, k=k):
+            return _stage_bounds(cfg, params.set(k, v))
 
-        bad_lo, bad_hi = broken(lo), broken(hi)
-        if not bad_lo and not bad_hi:
-            continue
-        if bad_lo and bad_hi:
-            raise ValueError(f"{k}: every value in the search range [{lo:.4g}, {hi:.4g}] breaks the "
-                             f"{LIMIT_NAMES.get(bad_lo[0], bad_lo[0])} at Δt = {dt:.4g} s (docs/model.md §6)")
-        side = "upper" if bad_hi else "lower"
-        a, b = math.log(lo), math.log(hi)  # stable end a, unstable end b (swapped for a lower limit)
-        if side == "lower":
-            a, b = b, a
-        while abs(b - a) > 1e-9:
-            m = 0.5 * (a + b)
-            if broken(math.exp(m)):
-                b = m
-            else:
-                a = m
-        # a hair inside the stable side: the bounds are evaluated on float32 parameters
-        inside = math.exp(a) * (1 - 1e-6 if side == "upper" else 1 + 1e-6)
-        out[k] = StabilityLimit(value=inside, bound=(bad_hi or bad_lo)[0], side=side, dt=dt)
+        b_lo, b_hi = bounds_at(lo), bounds_at(hi)
+        sides: dict[str, StabilityLimit] = {}
+        for n in sorted(set(b_lo) | set(b_hi)):
+            bad_lo, bad_hi = b_lo.get(n, math.inf) < dt, b_hi.get(n, math.inf) < dt
+            if not (bad_lo or bad_hi):
+                continue
+            if bad_lo and bad_hi:
+                raise ValueError(f"{k}: every value in the search range [{lo:.4g}, {hi:.4g}] breaks the "
+                                 f"{LIMIT_NAMES.get(n, n + ' stability limit')} at Δt = {dt:.4g} s (docs/model.md §6)")
+            side = "upper" if bad_hi else "lower"
+            a, b = (math.log(lo), math.log(hi)) if side == "upper" else (math.log(hi), math.log(lo))  # stable, unstable
+            while abs(b - a) > 1e-9:
+                m = 0.5 * (a + b)
+                if bounds_at(math.exp(m)).get(n, math.inf) < dt:
+                    b = m
+                else:
+                    a = m
+            # a hair inside the stable side: the bounds are evaluated on float32 parameters
+            lim = StabilityLimit(value=math.exp(a) * (1 - 1e-6 if side == "upper" else 1 + 1e-6), bound=n,
+                                 side=side, dt=dt)
+            old = sides.get(side)
+            if old is None or (lim.value < old.value if side == "upper" else lim.value > old.value):
+                sides[side] = lim
+        if "lower" in sides and "upper" in sides and sides["lower"].value >= sides["upper"].value:
+            raise ValueError(f"{k}: no value in [{lo:.4g}, {hi:.4g}] is stable at Δt = {dt:.4g} s: the "
+                             f"{sides['lower'].name} needs ≥ {sides['lower'].value:.4g}, the {sides['upper'].name} "
+                             f"≤ {sides['upper'].value:.4g} (docs/model.md §6)")
+        if sides:
+            out[k] = tuple(sides[s] for s in ("lower", "upper") if s in sides)
     return out
 
 
-def guarded_space(scene: Scene, space: ParamSpace) -> tuple[ParamSpace, dict[str, StabilityLimit]]:
+def guarded_space(scene: Scene, space: ParamSpace) -> tuple[ParamSpace, dict[str, tuple[StabilityLimit, ...]]]:
     """``space`` with each search range cut at its :func:`stability_limits` (a
     :class:`StabilityLimitWarning` names each cut), and the limits."""
     limits = stability_limits(scene, space)
     lower, upper = list(space.lower), list(space.upper)
-    for k, lim in limits.items():
+    for k, lims in limits.items():
         i = space.keys.index(k)
         unit = PARAMS[split_key(k)[1]].unit
-        old = (lower[i], upper[i])
-        if lim.side == "upper":
-            upper[i] = lim.value
-        else:
-            lower[i] = lim.value
-        warnings.warn(StabilityLimitWarning(
-            f"{k}: search range [{old[0]:.4g}, {old[1]:.4g}] {unit} cut to [{lower[i]:.4g}, {upper[i]:.4g}] at the "
-            f"{lim.name} {lim.value:.3g} {unit} (Δt = {lim.dt * 1e3:.3g} ms, docs/model.md §6); {_LIMIT_HINTS.get(lim.bound, _LIMIT_HINTS[''])}"),
-            stacklevel=3)
+        for lim in lims:
+            old = (lower[i], upper[i])
+            if lim.side == "upper":
+                upper[i] = lim.value
+            else:
+                lower[i] = lim.value
+            warnings.warn(StabilityLimitWarning(
+                f"{k}: search range [{old[0]:.4g}, {old[1]:.4g}] {unit} cut to [{lower[i]:.4g}, {upper[i]:.4g}] at the "
+                f"{lim.name} {lim.value:.3g} {unit} (Δt = {lim.dt * 1e3:.3g} ms, docs/model.md §6); "
+                f"{_LIMIT_HINTS.get(lim.bound, _LIMIT_HINTS[''])}"), stacklevel=3)
     if not limits:
         return space, limits
     return replace(space, lower=tuple(lower), upper=tuple(upper)), limits
@@ -208,20 +221,21 @@ _LIMIT_HINTS = {"viscous": "implicit viscosity (Features.viscosity = 'implicit',
                 "": "a smaller Δt raises it"}
 
 
-def bound_notes(space: ParamSpace, values: dict[str, float], limits: dict[str, StabilityLimit] | None = None,
+def bound_notes(space: ParamSpace, values: dict[str, float],
+                limits: dict[str, tuple[StabilityLimit, ...]] | None = None,
                 rel: float = AT_BOUND) -> dict[str, str | None]:
     """Per fitted parameter, None, or the bound its value sits on (within ``rel`` of it, relative):
     "at the explicit-viscosity stability limit 1.58 Pa s" (a :class:`StabilityLimit` of
-    ``limits``) before "at the upper search bound 5 Pa s" / "at the lower search bound …"."""
+    ``limits``, per key a tuple) before "at the upper search bound 5 Pa s" / "at the lower search bound …"."""
     limits = limits or {}
     out: dict[str, str | None] = {}
     for k, lo, hi in zip(space.keys, space.lower, space.upper):
         v = float(values[k])
         unit = PARAMS[split_key(k)[1]].unit
-        lim = limits.get(k)
         near_hi, near_lo = v >= hi * (1 - rel), v <= lo * (1 + rel)
-        if lim is not None and (near_hi if lim.side == "upper" else near_lo):
-            out[k] = f"at the {lim.name} {lim.value:.3g} {unit} (Δt = {lim.dt * 1e3:.3g} ms)"
+        on = [lim for lim in limits.get(k, ()) if (near_hi if lim.side == "upper" else near_lo)]
+        if on:
+            out[k] = f"at the {on[0].name} {on[0].value:.3g} {unit} (Δt = {on[0].dt * 1e3:.3g} ms)"
         elif near_hi:
             out[k] = f"at the upper search bound {hi:.3g} {unit}"
         elif near_lo:

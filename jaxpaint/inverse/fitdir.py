@@ -407,8 +407,8 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float)
     notes = res.bound or report_bounds(problem, res.values)
     out = {k: {"value": res.values[k], "std": res.std[k], "start": start[k],
                "bounds": [space.lower[i], space.upper[i]], "bound": notes.get(k)} for i, k in enumerate(keys)}
-    limits = {k: {"value": lim.value, "name": lim.name, "side": lim.side, "dt_s": lim.dt}
-              for k, lim in problem.stability.items()}
+    limits = {k: [{"value": lim.value, "name": lim.name, "side": lim.side, "dt_s": lim.dt} for lim in lims]
+              for k, lims in problem.stability.items()}
     if limits:
         out["stability_limits"] = limits
     out["viscosity_solver"] = problem.scene.cfg.features.viscosity
