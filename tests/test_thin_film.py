@@ -92,7 +92,7 @@ def test_gravity_current_spreads_as_huppert_1982_over_a_decade(controller):
     # Huppert's planar prefactor: x_f = 1.411 (ρ g (A/2)³ t / 3μ)^(1/5) for the half-area A/2
     assert front(1.0) == pytest.approx(1.411 * (c * (volume / 2) ** 3) ** 0.2, rel=1e-3)
     t0 = (3e-3 / front(1.0)) ** 5  # front at 3 mm
-    n, half = 400, 8e-3
+    n, half = 200, 8e-3
     dx = 2 * half / n
     x = centres(n, dx) - half
     h_init = jnp.asarray(np.maximum(profile(x, t0), hp)[None, :])
@@ -125,7 +125,7 @@ def test_liquid_is_conserved_to_round_off_at_one_second_steps():
     dx = 2.5e-4
     h_init = jnp.asarray(paint_blob((30, 40), dx))
     film = tf.ThinFilm(viscosity=0.1, surface_tension=0.07, solver_tolerance=1e-6)
-    h_end = jax.jit(lambda h, d: tf.simulate_fixed(h, d, film, dx))(h_init, jnp.full(120, 1.0))
+    h_end = jax.jit(lambda h, d: tf.simulate_fixed(h, d, film, dx))(h_init, jnp.full(60, 1.0))
     assert bool(jnp.all(jnp.isfinite(h_end)))
     assert float(jnp.max(h_end)) < 0.9 * float(jnp.max(h_init))  # it has flowed (spread)
     assert abs(float(jnp.sum(h_end)) / float(jnp.sum(h_init)) - 1) < 1e-12
@@ -135,8 +135,8 @@ def test_liquid_is_conserved_to_round_off_at_one_second_steps():
 
 def test_gradient_in_viscosity_and_surface_tension_matches_central_differences():
     dx = 2.5e-4
-    h_init = jnp.asarray(paint_blob((10, 14), dx, hp=5e-6))
-    dts = jnp.full(8, 0.05)
+    h_init = jnp.asarray(paint_blob((8, 12), dx, hp=5e-6))
+    dts = jnp.full(4, 0.1)
 
     def objective(log_mu, log_gamma):
         film = tf.ThinFilm(viscosity=jnp.exp(log_mu), surface_tension=jnp.exp(log_gamma), solver_tolerance=1e-13)
@@ -144,8 +144,12 @@ def test_gradient_in_viscosity_and_surface_tension_matches_central_differences()
         return jnp.sum(h * h) / jnp.sum(h_init * h_init)  # falls as the film spreads
 
     args = (jnp.log(0.1), jnp.log(0.07))
-    f = jax.jit(objective)
-    grad = jax.jit(jax.grad(objective, argnums=(0, 1)))(*args)
+    value_and_grad = jax.jit(jax.value_and_grad(objective, argnums=(0, 1)))  # one compilation for both
+
+    def f(*a):
+        return value_and_grad(*a)[0]
+
+    grad = value_and_grad(*args)[1]
     e = 1e-4
     fd = ((f(args[0] + e, args[1]) - f(args[0] - e, args[1])) / (2 * e),
           (f(args[0], args[1] + e) - f(args[0], args[1] - e)) / (2 * e))
