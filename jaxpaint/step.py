@@ -71,7 +71,7 @@ def step(cfg: SimConfig, params: Materials, state: State, dt=None) -> State:
 
     Builds the step's :class:`~jaxpaint.physics.StepContext` (pairs, effective masses, densities
     of §2, per-particle parameters), walks the configured stages (:func:`jaxpaint.physics.stages_for`),
-    integrates by symplectic Euler (fully absorbed particles are frozen) and records the health.
+    integrates by symplectic Euler (particles the paper has nearly drained rest) and records the health.
     ``dt`` (a scalar, may be traced) overrides ``cfg.dt`` without recompiling: the driver passes
     each chunk's step as data. PCISPH's δ ∝ 1/Δt² is rescaled from ``cfg.dt``.
     """
@@ -112,11 +112,16 @@ def step_context(cfg: SimConfig, params: Materials, state: State, dt=None) -> St
                        rest_density=rho0, viscosity=params.viscosity[f.material])
 
 
+RESTING_SHARE = 0.99  # absorbed share a_i from which a fluid particle rests on the paper (docs/model.md §5.1)
+
+
 def integrate(ctx: StepContext, update: StepUpdate, state: State) -> State:
     """Symplectic Euler (§6 step 8) with the stages' accelerations, the new fields, the clock and
-    the health record; fully absorbed particles (a = 1) are frozen."""
+    the health record. A particle whose liquid the paper has drawn in to its last
+    1 − :data:`RESTING_SHARE` rests where it is (v = 0): it would otherwise feel the full pressure
+    of its neighbours while pushing back with almost no mass, and be thrown."""
     cfg, f, dt = ctx.cfg, ctx.fluid, ctx.dt
-    moving = (update.fluid.absorbed < 1.0)[:, None]
+    moving = (update.fluid.absorbed < RESTING_SHARE)[:, None]
     v_new = jnp.where(moving, f.v + dt * (update.accel + update.pressure_accel), 0.0)
     x_new = f.x + dt * v_new
     if any(cfg.periodic_length):

@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from .absorption import washburn_coefficient
-from .base import Stage, StepContext, StepUpdate, largest, limit
+from .base import Stage, StepContext, StepUpdate, limit
 
 WICKING_EXPONENT = 3
 # λ_3: the front η_f = x_f / sqrt(D_w t) of the similarity solution of ∂s/∂t = ∂x(s³ ∂x s)
@@ -55,7 +55,9 @@ def wick(pore_volume: Float[Array, " m"], pore_liquid: Float[Array, "m k"], pore
     ``pore_liquid`` [m, K] (m³) per material, ``pore_pigment`` [m, P] (kg), ``diffusivity`` D_w
     per material (m²/s; a column's D_w is its liquid's volume-weighted mean). Returns the new
     ``(pore_liquid, pore_pigment)``; Σ over columns of each is unchanged up to round-off.
-    Stable (s stays in [0, 1]) for Δt ≤ 0.25 d_p² / ((dim − 1) max D_w).
+    Stable (s stays in [0, 1]) for Δt ≤ 0.25 d_p² / ((dim − 1) max D_w); where D_w exceeds that
+    bound it is held at it (:func:`substep_bound`: the presets size ``wicking_substeps`` so that
+    it does not bind at their parameters).
     """
     m = pore_volume.shape[0]
     held = jnp.sum(pore_liquid, axis=1)
@@ -64,7 +66,11 @@ def wick(pore_volume: Float[Array, " m"], pore_liquid: Float[Array, "m k"], pore
     wet = held > 0
     share = jnp.where(wet[:, None], pore_liquid / jnp.where(wet, held, 1.0)[:, None], 0.0)  # [m,K]
     conc = jnp.where(wet[:, None], pore_pigment / jnp.where(wet, held, 1.0)[:, None], 0.0)  # [m,P] kg/m³
-    D = (share @ diffusivity) * s ** WICKING_EXPONENT  # [m]
+    # the explicit exchange is stable for D_w ≤ 0.25 d_p² / ((dim − 1) Δt), dim − 1 = q / 2 on the
+    # lattice: a larger D_w (a fit's parameters far from the preset's, with the sub-steps sized for
+    # those) is held there, so the paper wicks more slowly than Washburn but never blows up
+    cap = STABILITY * spacing * spacing * 2.0 / (neighbors.shape[1] * dt)
+    D = jnp.minimum(share @ diffusivity, cap) * s ** WICKING_EXPONENT  # [m]
 
     def at(field):  # field[neighbors] with zeros at the pad index m
         return jnp.take(field, neighbors, axis=0, mode="fill", fill_value=0)
@@ -113,8 +119,5 @@ class Wicking(Stage):
         b = eqx.tree_at(lambda q: (q.pore_liquid, q.pore_pigment, q.absorbed_mass), b, (liquid, pigment, mass))
         return eqx.tree_at(lambda u: u.boundary, update, b)
 
-    def dt_bounds(self, cfg, params) -> dict[str, float]:
-        """The sub-step bound of :func:`substep_bound` times ``cfg.wicking_substeps``."""
-        d = largest(wicking_diffusivity(params.capillary_radius, params.surface_tension, params.contact_angle,
-                                        params.viscosity))
-        return {"wicking": substep_bound(cfg.spacing, cfg.dim, d) * cfg.wicking_substeps}
+    # no dt_bounds: the exchange holds D_w at its stability bound (see :func:`wick`), so no Δt
+    # breaks it; jaxpaint.scenes.paint.wicking_substeps says how many sub-steps keep it exact
