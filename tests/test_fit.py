@@ -374,3 +374,17 @@ def test_a_fit_that_ends_on_a_bound_says_so_by_name(recovery):
     assert res.values["paint.diffusivity_weight"] == pytest.approx(1e-5, rel=0.1)
     named = " ".join(str(w.message) for w in rec)
     assert "paint.viscosity" in named and "paint.capillary_radius" in named and "diffusivity" not in named
+
+
+def test_a_non_finite_jacobian_gives_nan_std_not_a_crash(recovery):
+    """Where the image's derivative is NaN (a stage whose gradient is not finite), the
+    Gauss–Newton std is NaN for every parameter, not an SVD error that loses the fit."""
+    from jaxpaint.inverse.fit import gauss_newton_std
+
+    space = ParamSpace.create(["paint.viscosity"], bounds={"paint.viscosity": (1e-2, 1.0)})
+    with pytest.warns(UserWarning):
+        p = FitProblem(scene=recovery, space=space, steps=2, target=np.ones((2, 16)), extent=(-0.02, 0.02, -0.5, 0.5),
+                       layer="layers", size_lists=False)
+    p.compared = lambda u: jnp.sqrt(-jnp.ones((2, 16)) * p.space.values(u)[0])  # NaN image and derivative
+    std, corr = gauss_newton_std(p, jnp.zeros(1))
+    assert np.isnan(std["paint.viscosity"]) and np.all(np.isnan(corr))

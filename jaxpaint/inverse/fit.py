@@ -728,6 +728,10 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
                                                                      has_aux=True)))(u)
     n, p = J.shape
     s2 = float(jnp.sum(r * r)) / max(n - p, 1)
+    if not (math.isfinite(s2) and bool(jnp.all(jnp.isfinite(J)))):
+        # a non-finite image or derivative (a NaN gradient through a stage): no estimate, NaN
+        # (null in params.json), instead of an SVD that does not converge
+        return {k: float("nan") for k in problem.space.keys}, np.full((p, p), np.nan)
     JtJ = np.asarray(J.T @ J, np.float64)
     cov = s2 * np.linalg.pinv(JtJ)
     vals = np.asarray(problem.space.values(u), np.float64)
