@@ -280,9 +280,12 @@ def cmd_fit(args) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     for d, out in zip(dirs, outs):
-        vals = ", ".join(f"{k} = {v['value']:.4g} ± {v['std']:.2g}" for k, v in out.items()
-                         if isinstance(v, dict) and "value" in v)
-        print(f"{d}: fitted {vals}; loss {out['loss']:.4g} in {out['wall_time_s']:.1f} s", file=sys.stderr)
+        print(f"{d}: loss {out['loss']:.4g} in {out['wall_time_s']:.1f} s", file=sys.stderr)
+        for k, v in out.items():
+            if isinstance(v, dict) and "value" in v:
+                std = "∞" if v["std"] is None or not math.isfinite(v["std"]) else f"{v['std']:.2g}"
+                verdict = f": {v['verdict']} ({v['reason']})" if "verdict" in v else ""
+                print(f"  {k} = {v['value']:.4g} ± {std}{verdict}", file=sys.stderr)
     return 0
 
 

@@ -249,9 +249,15 @@ def test_params_json_names_the_bound_a_fit_ends_on(explicit_fit, monkeypatch):
     assert mu["bounds"] == [1e-3, pytest.approx(_explicit_limit(problem.scene), rel=1e-5)]
     assert [lim["name"] for lim in out["stability_limits"]["binder.viscosity"]] == ["explicit-viscosity stability limit"]
     assert out["viscosity_solver"] == "explicit"
+    # and its verdict says so: a value on a stability limit is never simply "determined"
+    assert mu["verdict"] in ("weakly determined", "not determined") and mu["sensitivity_fd"] is not None
+    if mu["verdict"] == "weakly determined":
+        assert "ends at the explicit-viscosity stability limit" in mu["reason"]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         inside = written(0.1, d / "inside")
     assert inside["binder.viscosity"]["bound"] is None
+    assert inside["binder.viscosity"]["verdict"] in ("determined", "weakly determined", "not determined")
+    assert "ends at" not in inside["binder.viscosity"]["reason"]
     with pytest.warns(AtBoundWarning, match="lower search bound 0.001 Pa s"):
         assert written(1.02e-3, d / "low")["binder.viscosity"]["bound"] == "at the lower search bound 0.001 Pa s"

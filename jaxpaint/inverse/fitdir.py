@@ -398,15 +398,23 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
 def write_results(problem, res, start: dict, target, out_dir: Path, wall: float) -> dict:
     """``out_dir/params.json``, ``compare.png`` and ``loss.png`` of a finished fit ``res``; each
     parameter's entry names the search bound or stability limit its value ends on (``bound``,
-    :func:`~jaxpaint.inverse.fit.bound_notes`; warned when ``res`` does not carry it yet)."""
+    :func:`~jaxpaint.inverse.fit.bound_notes`; warned when ``res`` does not carry it yet) and
+    says whether this image determines it (``verdict``, ``reason``, ``sensitivity_fd``,
+    ``sensitivity_ad``: :mod:`jaxpaint.inverse.identifiability`); compare.png carries the verdicts."""
     from ..io import write_json
     from .fit import report_bounds
+    from .identifiability import summary_lines, verdicts
 
     keys = problem.space.keys
     space = problem.space
     notes = res.bound or report_bounds(problem, res.values)
     out = {k: {"value": res.values[k], "std": res.std[k], "start": start[k],
                "bounds": [space.lower[i], space.upper[i]], "bound": notes.get(k)} for i, k in enumerate(keys)}
+    # what this image determines (issue 15): each parameter's verdict and why, beside its value
+    found = verdicts(problem, res.u, res.std, notes)
+    for k, v in found.items():
+        out[k].update({"verdict": v.verdict, "reason": v.reason, "sensitivity_fd": v.as_dict()["sensitivity_fd"],
+                       "sensitivity_ad": v.as_dict()["sensitivity_ad"]})
     limits = {k: [{"value": lim.value, "name": lim.name, "side": lim.side, "dt_s": lim.dt} for lim in lims]
               for k, lims in problem.stability.items()}
     if limits:
@@ -419,18 +427,26 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float)
     out["target"] = {"source": str(target.source), "kind": target.kind, "extent_m": list(target.extent)}
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     write_json(Path(out_dir) / "params.json", out)
-    _figures(problem, res, Path(out_dir))
+    _figures(problem, res, Path(out_dir), caption="\n".join(summary_lines(found)))
     return out
 
 
-def _figures(problem, res, out_dir: Path):
+def _caption(fig, caption: str | None):
+    """Write the verdicts under a figure's panels."""
+    if caption:
+        lines = caption.count("\n") + 1
+        fig.subplots_adjust(bottom=min(0.45, 0.12 + 0.05 * lines))
+        fig.text(0.01, 0.01, caption, fontsize=7, va="bottom", family="monospace")
+
+
+def _figures(problem, res, out_dir: Path, caption: str | None = None):
     import jax.numpy as jnp
     from ..figures import subplots
 
     sim = np.asarray(problem.compared(jnp.asarray(res.u)))
     tgt = np.asarray(problem.target)
     if tgt.shape != sim.shape:
-        return _figures_statistics(problem, res, out_dir, sim, tgt)
+        return _figures_statistics(problem, res, out_dir, sim, tgt, caption)
     ext = [v * 1e3 for v in problem.extent]
     two_d = sim.shape[0] == 1
     fig, axs = subplots(1, 3, figsize=(12, 3.6))
@@ -449,6 +465,7 @@ def _figures(problem, res, out_dir: Path):
             ax.set_ylabel("y (mm)")
         ax.set_title(title)
     fig.tight_layout()
+    _caption(fig, caption)
     fig.savefig(out_dir / "compare.png", dpi=110)
     _loss_figure(res, out_dir)
 
@@ -466,7 +483,7 @@ def _loss_figure(res, out_dir: Path):
     fig.savefig(out_dir / "loss.png", dpi=110)
 
 
-def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.ndarray):
+def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.ndarray, caption: str | None = None):
     """compare.png for a fit on statistics: a target tile, the fit, and the two statistics."""
     from ..figures import subplots
 
@@ -500,5 +517,6 @@ def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.nd
     axs[3].set_title("edge profile (d/mean)")
     axs[3].legend()
     fig.tight_layout()
+    _caption(fig, caption)
     fig.savefig(out_dir / "compare.png", dpi=100)
     _loss_figure(res, out_dir)

@@ -60,12 +60,14 @@ class Verdict:
 def sensitivities(problem, u, step: float = STEP) -> dict[str, tuple[float, float]]:
     """``{key: (s_FD, s_AD)}`` at coordinates ``u``: relative image change per unit ln p by
     central differences of ±``step`` in ln p, and by forward-mode AD."""
-    observe = problem.jitted("observe") if not problem.normalise else jax.jit(problem.compared)
+    observe = problem.jitted("observe") if not problem.normalise else _compared(problem)
     u = jnp.asarray(u)
     base = np.asarray(observe(u), np.float64)
     norm = float(np.linalg.norm(base)) or 1.0
     dlog = np.asarray(problem.space.dlogv_du(u), np.float64)  # d ln p / du
-    jvp = jax.jit(lambda uu, d: jax.jvp(problem.compared, (uu,), (d,))[1])
+    from .fit import _cached
+
+    jvp = _cached(problem, "image_jvp", lambda: jax.jit(lambda uu, d: jax.jvp(problem.compared, (uu,), (d,))[1]))
     out = {}
     for k, key in enumerate(problem.space.keys):
         e = np.zeros(len(problem.space.keys))
@@ -83,6 +85,12 @@ def sensitivities(problem, u, step: float = STEP) -> dict[str, tuple[float, floa
         ad = float(np.linalg.norm(tangent)) / norm
         out[key] = (fd if math.isfinite(fd) else math.nan, ad if math.isfinite(ad) else math.nan)
     return out
+
+
+def _compared(problem):
+    from .fit import _cached
+
+    return _cached(problem, "compared", lambda: jax.jit(problem.compared))
 
 
 def _coords_step(problem, u, k: int, step: float):
