@@ -222,9 +222,11 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     ids = fb.j.reshape(-1)
     seen = jax.ops.segment_sum(offer.reshape(-1), ids, num_segments=m)  # L_b
     k_seen = jax.ops.segment_sum((offer * K[:, None]).reshape(-1), ids, num_segments=m)
-    has = seen > 0
-    K_b = jnp.where(has, k_seen / jnp.where(has, seen, 1.0), 0.0)
     area = pore_volume / (porosity * thickness)  # A_b (m²; m in 2D)
+    # (a column offered less than 1e-9 of a covering layer takes nothing: ratios over a near-zero
+    # offer made gradients overflow to NaN)
+    has = seen > 1e-9 * COVER_DEPTH * spacing * area
+    K_b = jnp.where(has, k_seen / jnp.where(has, seen, 1.0), 0.0)
     cover = jnp.where(pores, -jnp.expm1(-seen / jnp.where(pores, COVER_DEPTH * spacing * area, 1.0)), 0.0)
     depth = saturation * thickness
     new_depth = jnp.minimum(thickness, penetration_update(depth, K_b, cover, dt))
@@ -235,7 +237,7 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     given = jnp.sum(drawn, axis=1)
     new_absorbed = jnp.minimum(absorbed + given / volume, 1.0)
     booked = (new_absorbed - absorbed) * volume  # what the rounded a_i really gave
-    gave = given > 0
+    gave = given > 1e-12 * volume
     drawn = drawn * jnp.where(gave, booked / jnp.where(gave, given, 1.0), 0.0)[:, None]
     mass_pairs = drawn * rest_density[:, None]
     pig_pairs = mass_pairs[..., None] * pigment[:, None, :]  # [n,k,p]

@@ -36,6 +36,11 @@ from .paint import PAINT_C0, diffusion_substeps, paint_scene
 TRUTH = {"paint.diffusivity_weight": 1e-4, "paint.viscosity": 0.1, "paint.capillary_radius": 3e-5}
 
 
+# a thick, blotting paper (2 mm, porosity 0.5): at the truth (K ≈ 5.5e-6 m²/s) it takes
+# H²/2K ≈ 0.4 s to saturate, longer than the 100-step (0.28 s) fit, so r_c stays visible
+RECOVERY_PAPER = 2e-3
+
+
 def recovery_scene(dim: int = 2, spacing: float = 1e-3, dt: float | None = None, band: int = 12, half: int = 14,
                    values: dict[str, float] | None = None, fitted=tuple(TRUTH)) -> Scene:
     """The scene described in the module docstring (2D x–z slice, or 3D with a y extent of 6 d_p).
@@ -60,7 +65,7 @@ def recovery_scene(dim: int = 2, spacing: float = 1e-3, dt: float | None = None,
     paper = geo.paper(dim, -H - 4 * dp, H + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
     scene = paint_scene("recovery", dim, dp, dt, {"paint": mat},
                         [(left, "paint", 0.0, 0.0), (right, "paint", 0.0, 0.0), (paint, "paint", PAINT_C0, 0.0)],
-                        paper, steps=100, viscosity="explicit", fitted=fitted)
+                        paper, steps=100, viscosity="explicit", fitted=fitted, paper_thickness=RECOVERY_PAPER)
     return _room_to_fit(scene, mat["diffusivity_weight"])
 
 
