@@ -112,7 +112,7 @@ def step_context(cfg: SimConfig, params: Materials, state: State, dt=None) -> St
                        rest_density=rho0, viscosity=params.viscosity[f.material])
 
 
-RESTING_SHARE = 0.99  # absorbed share a_i from which a fluid particle rests on the paper (docs/model.md §5.1)
+RESTING_SHARE = 1.0  # absorbed share a_i from which a fluid particle rests on the paper (docs/model.md §5.1)
 
 
 def integrate(ctx: StepContext, update: StepUpdate, state: State) -> State:

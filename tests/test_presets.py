@@ -56,9 +56,9 @@ def _budget(scene, steps):
 @pytest.mark.parametrize("precision, tol", [("float32", 1e-6), ("float64", 1e-12)])
 def test_watercolor_drop_conserves_pigment_and_liquid_over_1000_steps(precision, tol):
     with jax.enable_x64(precision == "float64"):
-        # a thicker (0.5 mm), faster-soaking paper, so that absorption, wicking and deposition are
-        # well under way (it holds 9 % of the liquid; the preset's 0.2 mm paper 4 %)
-        scene = jp.make_scene("watercolor_drop", dim=2, paper_thickness=5e-4)
+        # a thicker (0.3 mm), faster-soaking paper, so that absorption, wicking and deposition are
+        # well under way (it holds 5.7 % of the liquid; the preset's 0.2 mm paper 3.8 %)
+        scene = jp.make_scene("watercolor_drop", dim=2, paper_thickness=3e-4)
         scene = scene.with_params(scene.params.set("solvent.capillary_radius", 1e-6))
         before, after = _budget(scene, 1000)
     assert after["absorbed_mass_kg"] > 0.05 * before["total_liquid_mass_kg"]
