@@ -36,9 +36,11 @@ from .paint import PAINT_C0, diffusion_substeps, paint_scene
 TRUTH = {"paint.diffusivity_weight": 1e-4, "paint.viscosity": 0.1, "paint.capillary_radius": 3e-5}
 
 
-# a thick, blotting paper (2 mm, porosity 0.5): at the truth (K ≈ 5.5e-6 m²/s) it takes
-# H²/2K ≈ 0.4 s to saturate, longer than the 100-step (0.28 s) fit, so r_c stays visible
-RECOVERY_PAPER = 2e-3
+# a thick, blotting paper (0.8 mm, porosity 0.5): at the truth (K ≈ 5.5e-6 m²/s) it saturates
+# after H²/2K ≈ 0.06 s, a fifth of the 100-step fit, so r_c stays visible. Measured: on 0.2 mm
+# paper the noisy recovery found r_c at 0.13×, on 0.6 mm at 0.82×; on 1 mm the clean recovery
+# found ω_D at 0.66× (2 mm: 0.33×); on 0.8 mm both recoveries pass (tests/test_fit.py)
+RECOVERY_PAPER = 8e-4
 
 
 def recovery_scene(dim: int = 2, spacing: float = 1e-3, dt: float | None = None, band: int = 12, half: int = 14,
