@@ -199,8 +199,9 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     ``volume`` is each fluid particle's volume V_i = m_i / ρ0_i (m³) and ``absorbed`` the share
     a_i of it the paper already holds, ``chi`` its contact χ_i (:func:`contact_fraction`), ``K``
     its Washburn coefficient (m²/s). Particle i offers o_ib = χ_i w_ib V_i (1 − a_i) to column b
-    (w_ib of :func:`deposition_weights`, or ``weights`` if the caller has them); column b sees L_b = Σ_i o_ib, covered to c_b = 1 − exp(−L_b / (0.1 d_p A_b)) (Eq. 9b), with
-    the offer-weighted K_b; its depth advances l_b = s_b H → min(H, sqrt(l_b² + 2 c_b K_b Δt))
+    (w_ib of :func:`deposition_weights`, or ``weights`` if the caller has them); column b sees
+    L_b = Σ_i o_ib, covered to c_b = 1 − exp(−L_b / (0.1 d_p A_b)) (Eq. 9b), with the
+    offer-weighted K_b; its depth advances l_b = s_b H → min(H, sqrt(l_b² + 2 c_b K_b Δt))
     (Eq. 9c) and it takes U_b = softmin(φ A_b Δl_b, L_b) (:func:`soft_min`: smooth, never more
     than either), drawn from each i in proportion to o_ib (Eq. 9d). Of the pigment that comes in
     (mass fraction C_i of the liquid's mass), the share ``f_dep`` is filtered at the surface, the
@@ -235,9 +236,9 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     share = jnp.where(has, taken / jnp.where(has, seen, 1.0), 0.0)  # [m]
     drawn = offer * gather(share, fb.j)  # [n,k] m³ (gather gives 0 at the pad index)
     given = jnp.sum(drawn, axis=1)
-    new_absorbed = jnp.minimum(absorbed + given / volume, 1.0)
+    gave = given > 1e-12 * volume  # (below that a particle gives nothing: no ratio over ~0)
+    new_absorbed = jnp.where(gave, jnp.minimum(absorbed + given / volume, 1.0), absorbed)
     booked = (new_absorbed - absorbed) * volume  # what the rounded a_i really gave
-    gave = given > 1e-12 * volume
     drawn = drawn * jnp.where(gave, booked / jnp.where(gave, given, 1.0), 0.0)[:, None]
     mass_pairs = drawn * rest_density[:, None]
     pig_pairs = mass_pairs[..., None] * pigment[:, None, :]  # [n,k,p]
