@@ -224,9 +224,9 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     seen = jax.ops.segment_sum(offer.reshape(-1), ids, num_segments=m)  # L_b
     k_seen = jax.ops.segment_sum((offer * K[:, None]).reshape(-1), ids, num_segments=m)
     area = pore_volume / (porosity * thickness)  # A_b (m²; m in 2D)
-    # (a column offered less than 1e-9 of a covering layer takes nothing: ratios over a near-zero
+    # (a column offered less than 1e-6 of a covering layer takes nothing: ratios over a near-zero
     # offer made gradients overflow to NaN)
-    has = seen > 1e-9 * COVER_DEPTH * spacing * area
+    has = seen > 1e-6 * COVER_DEPTH * spacing * area
     K_b = jnp.where(has, k_seen / jnp.where(has, seen, 1.0), 0.0)
     cover = jnp.where(pores, -jnp.expm1(-seen / jnp.where(pores, COVER_DEPTH * spacing * area, 1.0)), 0.0)
     depth = saturation * thickness
@@ -236,7 +236,7 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     share = jnp.where(has, taken / jnp.where(has, seen, 1.0), 0.0)  # [m]
     drawn = offer * gather(share, fb.j)  # [n,k] m³ (gather gives 0 at the pad index)
     given = jnp.sum(drawn, axis=1)
-    gave = given > 1e-12 * volume  # (below that a particle gives nothing: no ratio over ~0)
+    gave = given > 1e-6 * volume  # (below that a particle gives nothing: no ratio over ~0)
     new_absorbed = jnp.where(gave, jnp.minimum(absorbed + given / volume, 1.0), absorbed)
     booked = (new_absorbed - absorbed) * volume  # what the rounded a_i really gave
     drawn = drawn * jnp.where(gave, booked / jnp.where(gave, given, 1.0), 0.0)[:, None]

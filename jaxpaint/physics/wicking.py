@@ -63,9 +63,9 @@ def wick(pore_volume: Float[Array, " m"], pore_liquid: Float[Array, "m k"], pore
     held = jnp.sum(pore_liquid, axis=1)
     pores = pore_volume > 0
     s = jnp.where(pores, held / jnp.where(pores, pore_volume, 1.0), 0.0)
-    # a column holding less than 1e-9 of its pores (s³ D_w ≈ 0 there) neither gives nor passes on
+    # a column holding less than 1e-6 of its pores (s³ D_w ≈ 0 there) neither gives nor passes on
     # a composition: dividing by a held volume near zero made gradients of 1/held overflow to NaN
-    wet = held > 1e-9 * pore_volume
+    wet = held > 1e-6 * pore_volume
     share = jnp.where(wet[:, None], pore_liquid / jnp.where(wet, held, 1.0)[:, None], 0.0)  # [m,K]
     conc = jnp.where(wet[:, None], pore_pigment / jnp.where(wet, held, 1.0)[:, None], 0.0)  # [m,P] kg/m³
     # the explicit exchange is stable for D_w ≤ 0.25 d_p² / ((dim − 1) Δt), dim − 1 = q / 2 on the
