@@ -6,14 +6,21 @@ Files run ``JAXPAINT_TEST_JOBS`` at a time (default: the number of CPU cores, at
 longest first: the suite is dominated by XLA compilation, which is single-threaded, so two
 files on two cores take about half the wall time of one after the other. Each file's result
 line is printed as it finishes, with its wall time.
+
+The files share one persistent XLA compilation cache, a fresh temporary folder per run (so a
+run never sees executables compiled by other code): a computation that several files (or
+several jit wrappers in one file) compile identically is compiled once. ``JAXPAINT_TEST_CACHE=0``
+turns it off.
 """
 
 from __future__ import annotations
 
 import os
 import re
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
@@ -27,10 +34,17 @@ files.sort(key=lambda f: (LONG_FIRST.index(f.name) if f.name in LONG_FIRST else 
 jobs = int(os.environ.get("JAXPAINT_TEST_JOBS", min(os.cpu_count() or 1, 4)))
 
 
+env = dict(os.environ)
+cache_dir = None
+if os.environ.get("JAXPAINT_TEST_CACHE", "1") != "0":
+    cache_dir = tempfile.mkdtemp(prefix="jaxpaint-xla-cache-")
+    env.update(JAX_COMPILATION_CACHE_DIR=cache_dir, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+
+
 def run(f: Path):
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(f), *sys.argv[1:]],
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env=env)
     return f, proc, time.perf_counter() - t
 
 
@@ -49,6 +63,8 @@ with ThreadPoolExecutor(max_workers=max(jobs, 1)) as pool:
         if proc.returncode != 0 and not (proc.returncode == 5 and sys.argv[1:]):
             bad.append(f.name)
             print(proc.stdout[-4000:], proc.stderr[-2000:], sep="\n", flush=True)
+if cache_dir:
+    shutil.rmtree(cache_dir, ignore_errors=True)
 print(f"{totals['passed']} passed, {totals['failed'] + totals['errors']} failed, {totals['skipped']} skipped "
       f"in {time.perf_counter() - start:.0f} s ({jobs} at a time)")
 sys.exit(1 if bad else 0)

@@ -395,7 +395,7 @@ class FitProblem:
                "residuals": lambda: self.residuals, "observe": lambda: self.observe}
         if name not in fns:
             raise ValueError(f"no compiled {name!r}; choose from {sorted(fns)}")
-        return _cached(self, name, lambda: jax.jit(fns[name]()))
+        return compiled_on(self, name, lambda: jax.jit(fns[name]()))
 
 
 LAYERS = ("total", "deposited", "layers", "dried")
@@ -601,7 +601,7 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
             stop_after) -> FitResult:
     space = problem.space
     rfun = problem.jitted("residuals")
-    jfun = _cached(problem, "jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (problem.residuals(uu),) * 2,
+    jfun = compiled_on(problem, "jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (problem.residuals(uu),) * 2,
                                                                   has_aux=True)))
     out = Path(out_dir) if out_dir else None
     hist_path = out / "history.jsonl" if out else None
@@ -672,7 +672,7 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
                      u=np.asarray(u), bound=report_bounds(problem, values))
 
 
-def _cached(problem: FitProblem, name: str, make):
+def compiled_on(problem: FitProblem, name: str, make):
     """A compiled function of ``problem`` kept on it (keyed by its target and steps), so that
     repeated fits of one problem (resume, multi-start, uncertainty) compile once."""
     cache = problem.__dict__.setdefault("_compiled", {})
@@ -724,7 +724,7 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
             return problem.residuals(uu)  # statistics: the loss's own residual vector
         return (problem.compared(uu) - target).ravel()
 
-    J, r = _cached(problem, "gn_jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (residual(uu),) * 2,
+    J, r = compiled_on(problem, "gn_jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (residual(uu),) * 2,
                                                                      has_aux=True)))(u)
     n, p = J.shape
     s2 = float(jnp.sum(r * r)) / max(n - p, 1)

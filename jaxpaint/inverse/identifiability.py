@@ -65,9 +65,9 @@ def sensitivities(problem, u, step: float = STEP) -> dict[str, tuple[float, floa
     base = np.asarray(observe(u), np.float64)
     norm = float(np.linalg.norm(base)) or 1.0
     dlog = np.asarray(problem.space.dlogv_du(u), np.float64)  # d ln p / du
-    from .fit import _cached
+    from .fit import compiled_on
 
-    jvp = _cached(problem, "image_jvp", lambda: jax.jit(lambda uu, d: jax.jvp(problem.compared, (uu,), (d,))[1]))
+    jvp = compiled_on(problem, "image_jvp", lambda: jax.jit(lambda uu, d: jax.jvp(problem.compared, (uu,), (d,))[1]))
     out = {}
     for k, key in enumerate(problem.space.keys):
         e = np.zeros(len(problem.space.keys))
@@ -88,9 +88,9 @@ def sensitivities(problem, u, step: float = STEP) -> dict[str, tuple[float, floa
 
 
 def _compared(problem):
-    from .fit import _cached
+    from .fit import compiled_on
 
-    return _cached(problem, "compared", lambda: jax.jit(problem.compared))
+    return compiled_on(problem, "compared", lambda: jax.jit(problem.compared))
 
 
 def _coords_step(problem, u, k: int, step: float):

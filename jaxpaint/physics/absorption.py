@@ -163,7 +163,18 @@ def pore_layout(x: np.ndarray, paper: np.ndarray, spacing: float, thickness: flo
     return volume, neighbors
 
 
-def soft_min(a: Array, b: Array, p: float = 4.0) -> Array:
+SOFT_P = 4.0  # exponent of the soft minimum of Eq. 9d
+SHARE_FLOOR = 1e-6  # in covering layers: the scale below which a column's share fades (uptake)
+
+
+def _expm1_ratio(x: Array) -> Array:
+    """(1 − exp(−x)) / x for x ≥ 0, 1 at x = 0, smooth (a series below 1e-3)."""
+    small = x < 1e-3
+    safe = jnp.where(small, 1.0, x)
+    return jnp.where(small, 1.0 - 0.5 * x + x * x / 6.0, -jnp.expm1(-safe) / safe)
+
+
+def soft_min(a: Array, b: Array, p: float = SOFT_P) -> Array:
     """``a b / (a^p + b^p)^(1/p)`` for a, b ≥ 0 (0 where both are 0): never more than either,
     within (min/max)^p / p of the smaller, and smooth where the plain minimum has a kink."""
     big = jnp.maximum(a, b)
@@ -224,22 +235,33 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     seen = jax.ops.segment_sum(offer.reshape(-1), ids, num_segments=m)  # L_b
     k_seen = jax.ops.segment_sum((offer * K[:, None]).reshape(-1), ids, num_segments=m)
     area = pore_volume / (porosity * thickness)  # A_b (m²; m in 2D)
-    # (a column offered less than 1e-6 of a covering layer takes nothing: ratios over a near-zero
-    # offer made gradients overflow to NaN)
-    has = seen > 1e-6 * COVER_DEPTH * spacing * area
-    K_b = jnp.where(has, k_seen / jnp.where(has, seen, 1.0), 0.0)
-    cover = jnp.where(pores, -jnp.expm1(-seen / jnp.where(pores, COVER_DEPTH * spacing * area, 1.0)), 0.0)
+    # Everything per column is measured in its covering layer U_b = 0.1 d_p A_b (Eq. 9b), so that
+    # no ratio is taken of volumes near float32's smallest (their squares underflow in gradients),
+    # and nothing switches on or off at a threshold: uptake is continuous in the offers, which
+    # finite differences and sharded layouts (different round-off) need.
+    layer = jnp.where(pores, COVER_DEPTH * spacing * area, 1.0)  # U_b (m³)
+    seen_u = jnp.where(pores, seen, 0.0) / layer  # L_b / U_b
+    # c_b K_b = (1 − exp(−L̂)) Σ o K / L = (Σ o K / U_b) (1 − exp(−L̂)) / L̂, smooth at L̂ = 0
+    cover_k = jnp.where(pores, k_seen, 0.0) / layer * _expm1_ratio(seen_u)
     depth = saturation * thickness
-    new_depth = jnp.minimum(thickness, penetration_update(depth, K_b, cover, dt))
-    demand = porosity * area * jnp.maximum(new_depth - depth, 0.0)
-    taken = soft_min(demand, seen)
-    share = jnp.where(has, taken / jnp.where(has, seen, 1.0), 0.0)  # [m]
+    new_depth = jnp.minimum(thickness, penetration_update(depth, cover_k, 1.0, dt))
+    demand_u = porosity * area * jnp.maximum(new_depth - depth, 0.0) / layer
+    # share of the offer taken, softmin(D, L) / L = D / (D^p + L^p)^(1/p) (Eq. 9d), with a floor
+    # of 1e-6 covering layers under the p-norm (below it a column takes a vanishing share,
+    # continuously; it changes nothing above it)
+    share = demand_u / (demand_u ** SOFT_P + seen_u ** SOFT_P + SHARE_FLOOR ** SOFT_P) ** (1.0 / SOFT_P)
+    taken = share * seen_u * layer  # U_b (m³)
     drawn = offer * gather(share, fb.j)  # [n,k] m³ (gather gives 0 at the pad index)
     given = jnp.sum(drawn, axis=1)
-    gave = given > 1e-6 * volume  # (below that a particle gives nothing: no ratio over ~0)
-    new_absorbed = jnp.where(gave, jnp.minimum(absorbed + given / volume, 1.0), absorbed)
-    booked = (new_absorbed - absorbed) * volume  # what the rounded a_i really gave
-    drawn = drawn * jnp.where(gave, booked / jnp.where(gave, given, 1.0), 0.0)[:, None]
+    fluid = volume > 0
+    safe_volume = jnp.where(fluid, volume, 1.0)
+    new_absorbed = jnp.where(fluid, jnp.minimum(absorbed + given / safe_volume, 1.0), absorbed)
+    # book the paper exactly what the rounded a_i gave, (a_i' − a_i) V_i: a round-off correction,
+    # so it carries no gradient (in exact arithmetic it is 1: a_i + ΔV_i/V_i ≤ 1 as U_b ≤ L_b)
+    booked = (new_absorbed - absorbed) * volume
+    gave = given > 0
+    correction = jax.lax.stop_gradient(jnp.where(gave, booked / jnp.where(gave, given, 1.0), 0.0) - 1.0)
+    drawn = drawn + drawn * correction[:, None]
     mass_pairs = drawn * rest_density[:, None]
     pig_pairs = mass_pairs[..., None] * pigment[:, None, :]  # [n,k,p]
     p = pigment.shape[1]
@@ -250,7 +272,7 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     return Uptake(absorbed=new_absorbed, pore_liquid=pore_liquid.reshape(m, n_materials),
                   absorbed_mass=jax.ops.segment_sum(mass_pairs.reshape(-1), ids, num_segments=m),
                   surface_pigment=f * pig_in, pore_pigment=(1.0 - f) * pig_in,
-                  depth=depth + taken / jnp.where(pores, porosity * area, 1.0))
+                  depth=depth + jnp.where(pores, taken / jnp.where(pores, porosity * area, 1.0), 0.0))
 
 
 class Absorption(Stage):
