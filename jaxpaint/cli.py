@@ -81,6 +81,11 @@ def _check_simulate(args):
         except ImportError:
             raise ValueError("--animation mp4 needs the optional package imageio-ffmpeg "
                              "(pip install 'jaxpaint[video]'); or use the default GIF") from None
+    formats = getattr(args, "export", None) or ()
+    surfaces = [f for f in formats if f in ("ply", "obj")]
+    if surfaces and (args.dim or preset.default_dim) != 3:
+        raise ValueError(f"--export {','.join(surfaces)}: a liquid surface mesh needs a 3D run and this one is 2D "
+                         f"(an x-z slice has no surface); add --dim 3, or export the particles with --export vtk")
     dry = _parse_dry_set(args.dry_set)
     spec = _drying_spec(preset.drying, args, dry, args.scene)
     if spec is not None:
@@ -157,19 +162,29 @@ def cmd_simulate(args) -> int:
     write_npz(out / "state0.npz", **state_arrays(scene.state))
     print(f"{scene.name}: {scene.n_fluid} fluid + {scene.n_boundary} boundary particles, dim {scene.cfg.dim}, "
           f"dt = {dt:.3g} s, {steps} steps ({steps * dt:.3g} s)", file=sys.stderr)
+    exporter = _start_export(args, scene, out)
+    on_frame = exporter if exporter is not None and args.frames else None  # without --frames: t = 0 and the end
     t_built = time.perf_counter()
     try:
         if getattr(args, "adaptive_dt", False):  # the run covers steps * dt seconds, dt picked per chunk
             t_end = args.time if args.time is not None else steps * dt
             res = simulate(scene, t_end=t_end, chunk=args.chunk, frames=args.frames or 0,
-                           progress=not args.quiet, adaptive_dt=True)
+                           progress=not args.quiet, adaptive_dt=True, on_frame=on_frame)
         else:
-            res = simulate(scene, steps, chunk=args.chunk, frames=args.frames or 0, progress=not args.quiet)
+            res = simulate(scene, steps, chunk=args.chunk, frames=args.frames or 0, progress=not args.quiet,
+                           on_frame=on_frame)
     except SimulationError as e:
         print(f"error: {e}", file=sys.stderr)
+        if on_frame is not None:  # the frames before the failure, with their index
+            _finish_export(exporter, out, scene)
         return 3
     t_run = time.perf_counter()
+    export_in_run = 0.0 if exporter is None else exporter.seconds
     st = res.state
+    if exporter is not None and on_frame is None:
+        exporter(scene.state)
+        exporter(st)
+    export = None if exporter is None else _finish_export(exporter, out, scene)
     write_npz(out / "state.npz", **state_arrays(st))
     if args.frames:
         write_npz(out / "frames.npz", t=res.frames_t, x=res.frames_x)
@@ -182,11 +197,13 @@ def cmd_simulate(args) -> int:
         "simulated_time": float(st.time),
         # seconds: the simulation (its compilation included, which compile_time is) and the whole
         # command (from the process start when run as `jaxpaint`), split into its parts
-        "simulation_wall_time": t_run - t_built, "compile_time": res.compile_s,
+        "simulation_wall_time": t_run - t_built - export_in_run, "compile_time": res.compile_s,
         "command_wall_time": startup + (t_out - t0),
         "command_wall_time_parts": {"startup": startup, "checks_and_build": t_built - t0,
-                                    "simulation": t_run - t_built,
-                                    "states_images_drying_animation": t_out - t_run},
+                                    "simulation": t_run - t_built - export_in_run,
+                                    "states_images_drying_animation": t_out - t_run - (export or {}).get(
+                                        "seconds", 0.0) + export_in_run,
+                                    "export": (export or {}).get("seconds", 0.0)},
         "kernel": scene.cfg.kernel, "spacing": scene.cfg.spacing, "support": scene.cfg.support,
         "viscosity_solver": scene.cfg.features.viscosity,
         "params": res.scene.params.as_dict(),
@@ -198,6 +215,7 @@ def cmd_simulate(args) -> int:
                         "max_cg_residual": float(h.cg_residual)},
         "conservation": {"initial": conservation(scene.state), "final": conservation(st)},
         "adaptive_dt": _adaptive_summary(res),
+        "export": export,
         "image": image,
         "machine": {"platform": platform.platform(), "python": platform.python_version()},
         "jaxpaint_version": __version__,
@@ -207,6 +225,32 @@ def cmd_simulate(args) -> int:
           f"{res.compile_s:.2f} s compile; "
           f"whole command {summary['command_wall_time']:.2f} s)", file=sys.stderr)
     return 0
+
+
+def _start_export(args, scene, out: Path):
+    """The :class:`jaxpaint.export.FrameExporter` of ``--export`` (None without it)."""
+    if not getattr(args, "export", None):
+        return None
+    from .export import FrameExporter
+
+    return FrameExporter(out, args.export, spacing=scene.cfg.spacing)
+
+
+def _finish_export(exporter, out: Path, scene) -> dict:
+    """Write the .pvd collections, say what was written, and return summary.json's ``"export"``."""
+    pvds = exporter.close()
+    files = [p for p in exporter.written if p.suffix != ".pvd"]
+    kinds = sorted({p.name.rsplit("_", 1)[0] + p.suffix for p in files})
+    n = len(exporter.times)
+    print(f"exported {n} frame{'s' if n != 1 else ''} ({', '.join(exporter.formats)}) to {exporter.frames_dir}/: "
+          + ", ".join(f"{k.split('.')[0]}_0000{'' if n == 1 else f'..{n - 1:04d}'}.{k.split('.')[1]}" for k in kinds)
+          + (f"; ParaView time series: {', '.join(str(p) for p in pvds)}" if pvds else "")
+          + (" (a 2D run lies in the x-z plane: view along +y)" if scene.cfg.dim == 2 and pvds else ""),
+          file=sys.stderr)
+    return {"formats": list(exporter.formats), "frames": n, "times": exporter.times,
+            "files": [str(p.relative_to(out)) for p in exporter.written],
+            "material_ids": {str(i): name for i, name in enumerate(scene.materials)},
+            "units": "SI (m, m/s, kg, kg/m^3, Pa)", "seconds": exporter.seconds}
 
 
 def _adaptive_summary(res):
@@ -300,6 +344,16 @@ def cmd_bench(args) -> int:
     return run_bench(args)
 
 
+def _export_formats(text: str) -> tuple[str, ...]:
+    """``--export`` as a tuple of format names (an unknown name: an argparse error naming the choices)."""
+    from .export import parse_formats
+
+    try:
+        return parse_formats(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix("--export: ")) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argparse parser of the `jaxpaint` command (every subcommand with its help)."""
     p = argparse.ArgumentParser(prog="jaxpaint", description="Differentiable SPH paint simulator (JAX).")
@@ -339,6 +393,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pick dt per chunk from the CFL, viscous, elastic and diffusion bounds (docs/model.md §6) for "
                         "the same simulated time (--time, or --steps x the scene's dt); summary.json records it")
     s.add_argument("--out", default="out", help="output directory (default ./out)")
+    s.add_argument("--export", type=_export_formats, metavar="FORMATS",
+                   help="also write each frame (with --frames; else t = 0 and the end) to DIR/frames/ in these "
+                        "formats, comma separated: vtk = particles as VTK (particles_NNNN.vtu, boundary_NNNN.vtu, "
+                        "with DIR/particles.pvd and DIR/boundary.pvd for ParaView; SI units), ply / obj = the liquid "
+                        "surface mesh for Blender (surface_NNNN.ply / .obj; 3D runs only), e.g. --export vtk,ply")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 

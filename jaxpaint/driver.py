@@ -272,12 +272,13 @@ def run(scene: Scene, controller, stops, *, record=None, bar=None, max_reallocat
 def simulate(scene: Scene, steps: int | None = None, *, chunk: int = 50, frames: int = 0, progress: bool = False,
              max_reallocations: int = 8, adaptive_dt: bool = False, t_end: float | None = None,
              dt_safety: float = DT_SAFETY, dt_max: float | None = None, max_retries: int = 8,
-             density_target: float = DENSITY_TARGET) -> RunResult:
+             density_target: float = DENSITY_TARGET, on_frame=None) -> RunResult:
     """Run ``steps`` steps of ``scene`` (forward only, adaptive PCISPH allowed).
 
     ``frames = F`` records fluid positions at F instants evenly spaced over the run, the first
-    at t = 0 and the last at the end. The returned scene holds the final state and the
-    (possibly grown) configuration. A scene whose parameters need more diffusion sub-steps
+    at t = 0 and the last at the end; ``on_frame(state)``, when given, is called with the whole
+    state at each of them (e.g. :class:`jaxpaint.export.FrameExporter`). The returned scene
+    holds the final state and the (possibly grown) configuration. A scene whose parameters need more diffusion sub-steps
     than it was built with (:func:`~jaxpaint.timestep.diffusion_substeps_needed`) runs with them, and warns.
 
     ``adaptive_dt=True`` runs for the simulated time ``t_end`` (default ``steps * cfg.dt``)
@@ -341,6 +342,8 @@ def simulate(scene: Scene, steps: int | None = None, *, chunk: int = 50, frames:
     def record(s: State):
         fx.append(np.asarray(s.fluid.x))
         ft.append(float(s.time))
+        if on_frame is not None:
+            on_frame(s)
 
     t0 = time.perf_counter()
     if frames:

@@ -19,7 +19,8 @@ watertight (every edge in exactly two triangles) whenever the negative region st
 grid's border, which :func:`liquid_surface` ensures with a margin. Triangles are oriented
 with normals pointing to φ > 0 (outwards), so :func:`mesh_volume` is positive.
 
-:func:`write_ply` (binary or ASCII) and :func:`write_obj` write meshes Blender imports.
+:func:`write_ply` (binary or ASCII) and :func:`write_obj` write meshes Blender imports, through
+meshio (:mod:`jaxpaint.export` writes the frames of a run).
 """
 
 from __future__ import annotations
@@ -216,54 +217,43 @@ def liquid_surface(state: State, spacing: float | None = None, grid_spacing: flo
     return marching_tetrahedra(np.asarray(phi), lo, d)
 
 
+def _triangles(vertices, faces):
+    import meshio
+
+    v = np.asarray(vertices, np.float32).reshape(-1, 3)  # float32: what Blender's importers read
+    return meshio.Mesh(v, [("triangle", np.asarray(faces, np.int32).reshape(-1, 3))])
+
+
 def write_ply(path, vertices: np.ndarray, faces: np.ndarray, binary: bool = True) -> Path:
-    """Write a triangle mesh as PLY (binary little-endian by default, or ASCII)."""
+    """Write a triangle mesh (vertices in m, stored as float32) as PLY, binary little-endian by
+    default or ASCII, through meshio."""
+    import meshio
+
     path = Path(path)
-    v = np.asarray(vertices, np.float32)
-    f = np.asarray(faces, np.int32)
-    fmt = "binary_little_endian" if binary else "ascii"
-    header = (f"ply\nformat {fmt} 1.0\ncomment jaxpaint liquid surface (metres)\n"
-              f"element vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-              f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n")
-    with open(path, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        if binary:
-            fh.write(v.astype("<f4").tobytes())
-            rec = np.zeros(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-            rec["n"] = 3
-            rec["i"] = f
-            fh.write(rec.tobytes())
-        else:
-            np.savetxt(fh, v, fmt="%.9g")
-            np.savetxt(fh, np.column_stack([np.full(len(f), 3), f]), fmt="%d")
+    meshio.write(path, _triangles(vertices, faces), file_format="ply", binary=binary)
     return path
 
 
 def write_obj(path, vertices: np.ndarray, faces: np.ndarray) -> Path:
-    """Write a triangle mesh as Wavefront OBJ (1-based indices)."""
+    """Write a triangle mesh (vertices in m) as Wavefront OBJ, through meshio."""
+    import meshio
+
     path = Path(path)
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces, np.int64) + 1
-    with open(path, "w") as fh:
-        fh.write("# jaxpaint liquid surface (metres)\n")
-        np.savetxt(fh, v, fmt="v %.9g %.9g %.9g")
-        np.savetxt(fh, f, fmt="f %d %d %d")
+    meshio.write(path, _triangles(vertices, faces), file_format="obj")
     return path
 
 
+def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a triangle mesh (PLY, either encoding, or OBJ) through meshio:
+    ``(vertices [V, 3] float64 m, faces [F, 3] int64)``."""
+    import meshio
+
+    m = meshio.read(Path(path))
+    tris = [c.data for c in m.cells if c.type == "triangle"]
+    f = np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), np.int64)
+    return np.asarray(m.points, np.float64).reshape(-1, 3), f
+
+
 def read_ply(path) -> tuple[np.ndarray, np.ndarray]:
-    """Read back a triangle PLY written by :func:`write_ply` (either format)."""
-    data = Path(path).read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    header = data[:end].decode("ascii").splitlines()
-    nv = int(next(l for l in header if l.startswith("element vertex")).split()[-1])
-    nf = int(next(l for l in header if l.startswith("element face")).split()[-1])
-    body = data[end:]
-    if any("binary_little_endian" in l for l in header):
-        v = np.frombuffer(body[:12 * nv], "<f4").reshape(nv, 3)
-        rec = np.frombuffer(body[12 * nv:12 * nv + 13 * nf], dtype=[("n", "u1"), ("i", "<i4", (3,))])
-        return v.astype(np.float64), rec["i"].astype(np.int64)
-    rows = body.decode("ascii").split("\n")
-    v = np.array([list(map(float, r.split())) for r in rows[:nv]])
-    f = np.array([list(map(int, r.split()))[1:] for r in rows[nv:nv + nf]])
-    return v, f
+    """Read back a triangle PLY (e.g. from :func:`write_ply`): :func:`read_mesh`."""
+    return read_mesh(path)
