@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -32,7 +32,7 @@ from ..batch import local_mesh, sharded
 from ..driver import until_fits
 from ..io import write_json
 from ..scene import reallocate
-from .fit import FitProblem, FitResult, adam, adam_step, gauss_newton_std, iteration_record
+from .fit import FitProblem, FitResult, Tolerance, adam, adam_step, finish, gauss_newton_std, iteration_record
 from .fitdir import build_problem, read_fit_toml, write_results
 
 # ---- one element ------------------------------------------------------------------------------
@@ -75,6 +75,10 @@ class BatchFitResult:
     history: list[list[dict]]
     u: np.ndarray
     wall_time_s: float
+    # per element: whether its tolerance was met before the budget ran out, and which criterion
+    # or why not (:attr:`jaxpaint.inverse.fit.FitResult.stop_reason`)
+    converged: list[bool] = field(default_factory=list)
+    stop_reason: list[str] = field(default_factory=list)
 
 
 def _check_batch_problem(problem: FitProblem, targets: np.ndarray, init) -> list[dict]:
@@ -129,7 +133,7 @@ def _loss_and_grad(mesh: Mesh | None):
 def batch_fit(problem: FitProblem, targets: Float[Array, "b h w"],
               init: Mapping[str, float] | Sequence[Mapping[str, float]], iterations: int, *, lr: float = 0.1,
               clip: float = 1.0, mesh: Mesh | None = None, uncertainty: bool = True,
-              progress: bool = False) -> BatchFitResult:
+              progress: bool = False, tolerance: Tolerance | dict | None = None) -> BatchFitResult:
     """Fit ``problem.space.keys`` to each of ``targets`` independently, all elements per step.
 
     Each element has its own coordinates and optimiser state (:func:`jaxpaint.inverse.fit.adam`
@@ -137,6 +141,13 @@ def batch_fit(problem: FitProblem, targets: Float[Array, "b h w"],
     a non-finite loss or gradient rejects that element's step and halves its learning rate. The
     loss and gradient evaluations are sharded over ``mesh`` (None: one device). ``init`` is one
     start (parameter values, SI) for all or one per target.
+
+    ``iterations`` is the budget and ``tolerance`` (:class:`~jaxpaint.inverse.fit.Tolerance`)
+    is tested per element as :func:`~jaxpaint.inverse.fit.run_fit` tests it: an element that
+    meets it is frozen where it stands (its coordinates and optimiser state kept, no further
+    records), the others step on; the loop ends when every element has converged or the budget
+    is spent. (A frozen element's loss is still evaluated with the batch — the vmapped program
+    has one shape — so converged elements save no time until all have.)
     """
     targets = np.asarray(targets)
     inits = _check_batch_problem(problem, targets, init)
@@ -154,26 +165,56 @@ def batch_fit(problem: FitProblem, targets: Float[Array, "b h w"],
 
         bar = tqdm(total=iterations, unit="it", desc=f"batch fit ({b})", dynamic_ncols=True)
     history: list[list[dict]] = [[] for _ in range(b)]
+    tol = Tolerance.create(tolerance)
+    stop: list[str | None] = [None] * b
+    stopped_loss = np.full(b, np.nan)
     t0 = time.perf_counter()
     for it in range(iterations):
         t = time.perf_counter()
         loss, g, problem = evaluate(problem, u, tg)
         ok = jnp.isfinite(loss) & jnp.all(jnp.isfinite(g), axis=1)
+        loss_np, g_np, ok_np = np.asarray(loss), np.asarray(g), np.asarray(ok)
+        for i in range(b):  # the tolerance of each element still running, at its current point
+            if stop[i] is None:
+                good = bool(ok_np[i])
+                stop[i] = tol.met(history[i], float(loss_np[i]) if good else None,
+                                  float(np.linalg.norm(g_np[i])) if good else None)
+                if stop[i] is not None:
+                    stopped_loss[i] = loss_np[i]
+        active = np.array([s is None for s in stop])
+        if not active.any():
+            break
         lrs = np.asarray(state[1].hyperparams["learning_rate"])
         vals = np.asarray(jax.vmap(problem.space.values)(u))
-        u_next, state = step(u, g, ok, state)
-        loss_np, g_np, ok_np = np.asarray(loss), np.asarray(g), np.asarray(ok)
+        u_next, state_next = step(u, g, ok, state)
+        act = jnp.asarray(active)
+        u_next = jnp.where(act[:, None], u_next, u)  # a converged element stays where it stopped
+        state = jax.tree.map(lambda a, c, act=act: jnp.where(act.reshape((-1,) + (1,) * (jnp.ndim(a) - 1)), a, c),
+                             state_next, state)
+        steps = np.max(np.abs(np.asarray(u_next) - np.asarray(u)), axis=1)
         wall = time.perf_counter() - t
-        for i in range(b):
+        for i in np.flatnonzero(active):
             history[i].append(iteration_record(it, keys, vals[i], loss_np[i], np.linalg.norm(g_np[i]),
-                                               bool(ok_np[i]), lrs[i], wall))
+                                               bool(ok_np[i]), lrs[i], wall,
+                                               step=float(steps[i]) if ok_np[i] else None))
         u = u_next
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{float(np.nanmean(np.where(ok_np, loss_np, np.nan))):.4g}", refresh=False)
     if bar is not None:
         bar.close()
-    final, _, problem = evaluate(problem, u, tg)
+    if all(s is not None for s in stop):
+        final = stopped_loss
+    else:
+        final, _, problem = evaluate(problem, u, tg)
+        final = np.where([s is None for s in stop], np.asarray(final), stopped_loss)
+    converged, reasons = [], []
+    for i in range(b):
+        fl = float(final[i])
+        c, r = finish(tol, history[i], len(history[i]), fl if np.isfinite(fl) else None, stop[i],
+                      what=f"batch element {i}")
+        converged.append(c)
+        reasons.append(r)
     values = [dict(zip(keys, map(float, v))) for v in np.asarray(jax.vmap(problem.space.values)(u))]
     std = [{k: float("nan") for k in keys} for _ in range(b)]
     corr = [np.full((len(keys),) * 2, np.nan) for _ in range(b)]
@@ -181,7 +222,8 @@ def batch_fit(problem: FitProblem, targets: Float[Array, "b h w"],
         for i in range(b):
             std[i], corr[i] = gauss_newton_std(replace(problem, target=targets[i]), u[i])
     return BatchFitResult(values=values, std=std, correlation=corr, loss=[float(x) for x in np.asarray(final)],
-                          history=history, u=np.asarray(u), wall_time_s=time.perf_counter() - t0)
+                          history=history, u=np.asarray(u), wall_time_s=time.perf_counter() - t0,
+                          converged=converged, stop_reason=reasons)
 
 
 # ---- batch fits of several fit directories ---------------------------------------------------
@@ -206,8 +248,8 @@ def _check_compatible(dirs, problems, cfgs):
             ("loss", (p.loss_weights, p.levels, p.layer, p.normalise) ==
              (ref.loss_weights, ref.levels, ref.layer, ref.normalise)),
             ("[fit] drying", repr(p.drying) == repr(ref.drying)),
-            ("[fit] iterations, lr, clip, method",
-             all(c["fit"].get(k) == rcfg["fit"].get(k) for k in ("iterations", "lr", "clip", "method"))),
+            ("[fit] iterations, lr, clip, method, tolerance",
+             all(c["fit"].get(k) == rcfg["fit"].get(k) for k in ("iterations", "lr", "clip", "method", "tolerance"))),
         ]
         for what, ok in checks:
             if not ok:
@@ -239,7 +281,8 @@ def run_batch_fit_dirs(fit_dirs: Sequence, *, mesh: Mesh | None = None, progress
     mesh = local_mesh() if mesh is None else mesh
     targets = np.stack([np.asarray(p.target) for p in problems])
     res = batch_fit(problems[0], targets, [b[1] for b in built], int(ft.get("iterations", 30)),
-                    lr=float(ft.get("lr", 0.1)), clip=float(ft.get("clip", 1.0)), mesh=mesh, progress=progress)
+                    lr=float(ft.get("lr", 0.1)), clip=float(ft.get("clip", 1.0)), mesh=mesh, progress=progress,
+                    tolerance=Tolerance.create(ft.get("tolerance")))
     wall = time.perf_counter() - t0
     outs = []
     for i, (d, (prob, start, target)) in enumerate(zip(dirs, built)):
@@ -248,7 +291,8 @@ def run_batch_fit_dirs(fit_dirs: Sequence, *, mesh: Mesh | None = None, progress
         with (out_dir / "history.jsonl").open("w") as fh:
             fh.writelines(json.dumps(h) + "\n" for h in res.history[i])
         one = FitResult(values=res.values[i], std=res.std[i], correlation=res.correlation[i], loss=res.loss[i],
-                        iterations=len(res.history[i]), history=res.history[i], u=res.u[i])
+                        iterations=len(res.history[i]), history=res.history[i], u=res.u[i],
+                        converged=res.converged[i], stop_reason=res.stop_reason[i])
         out = write_results(prob, one, start, target, out_dir, wall)
         out["batch"] = {"size": len(dirs), "devices": int(mesh.devices.size)}
         write_json(out_dir / "params.json", out)

@@ -9,6 +9,10 @@ The chain (docs/design.md "data flows one way"): bounded log-space vector ``u`` 
 - **Optimiser**: Adam with global-norm gradient clipping (optax). A non-finite loss or gradient
   is never applied: the step is rejected, ``u`` kept, the learning rate halved.
 - **Multi-start**: several starting points run a few probe iterations; the best continues.
+- **Convergence**: ``iterations`` is a budget. Before each step the fit tests its
+  :class:`Tolerance` (relative loss change of the last step, length of the last step in u,
+  gradient norm) and stops at the first criterion met; a fit that spends the budget first ends
+  with ``FitResult.converged = False`` and a :class:`NotConvergedWarning`.
 - **Resumable**: ``history.jsonl`` gets one flushed line per iteration and ``checkpoint.npz`` the
   optimiser state (written atomically), so a stopped fit continues exactly where it stopped
   and ends where an uninterrupted one ends.
@@ -104,6 +108,112 @@ class StabilityLimitWarning(UserWarning):
 
 class AtBoundWarning(UserWarning):
     """A fitted value ended at (within :data:`AT_BOUND` of) a search bound or a stability limit."""
+
+
+class NotConvergedWarning(UserWarning):
+    """A fit spent its iteration budget before any criterion of its :class:`Tolerance` was met:
+    its values are where the budget ran out, not an optimum."""
+
+
+TOLERANCE_KEYS = ("loss", "step", "gradient")
+
+
+@dataclass(frozen=True)
+class Tolerance:
+    """When a fit has converged: the first criterion met stops it (a criterion set to 0 is off).
+
+    With L_k the loss at the fit coordinates u_k (dimensionless, the bounded log-space
+    coordinates of :class:`ParamSpace`) and Δu_{k−1} = u_k − u_{k−1} the last step taken:
+
+    - ``loss``: relative loss change of the last step, |L_k − L_{k−1}| ≤ loss · |L_{k−1}|
+      (default 1e-4);
+    - ``step``: the last step's length max_i |Δu_{k−1,i}| ≤ step (default 1e-4: at the default
+      bounds [v/100, 100 v] a change of ≤ 2.3e-4 in ln v). For Levenberg–Marquardt an iteration
+      that found no improving step counts the last (most damped) trial step it refused, so a fit
+      stalled at a minimum stops once no step longer than ``step`` lowers the loss;
+    - ``gradient``: |∂L/∂u|₂ at u_k ≤ gradient (loss units per unit u; default 0, off: its
+      scale is the loss's, which depends on the target).
+
+    A rejected step (a non-finite loss or gradient) moves nothing and meets no criterion."""
+
+    loss: float = 1e-4
+    step: float = 1e-4
+    gradient: float = 0.0
+
+    def __post_init__(self):
+        for k in TOLERANCE_KEYS:
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) \
+                    or not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"tolerance {k} must be a finite number >= 0 (0 switches it off), got {v!r}")
+
+    @classmethod
+    def create(cls, value=None) -> Tolerance:
+        """A :class:`Tolerance` from None (the defaults), itself, or a mapping of some of
+        ``loss``, ``step``, ``gradient`` (the others at their defaults); an unknown key is a
+        ValueError naming it."""
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if not isinstance(value, dict):
+            # a ValueError, as every bad fit.toml value (jaxpaint fit reports ValueErrors)
+            raise ValueError(f"tolerance must be a table of {', '.join(TOLERANCE_KEYS)}, got {value!r}")  # noqa: TRY004
+        unknown = sorted(set(value) - set(TOLERANCE_KEYS))
+        if unknown:
+            raise ValueError(f"tolerance: unknown key(s) {', '.join(map(repr, unknown))}; "
+                             f"known: {', '.join(TOLERANCE_KEYS)}")
+        return cls(**value)
+
+    def met(self, history: Sequence[dict], loss: float | None, grad_norm: float | None = None) -> str | None:
+        """The criterion met at the current point — its ``loss`` and gradient norm (None where
+        not finite or not known) after the iterations of ``history`` (records of
+        :func:`iteration_record`) — as "criterion: why", or None."""
+        if self.gradient > 0 and grad_norm is not None and grad_norm <= self.gradient:
+            return f"gradient: |dL/du| = {grad_norm:.3g} <= {self.gradient:g}"
+        if not history:
+            return None
+        prev = history[-1]
+        step, trial = prev.get("step"), prev.get("trial_step")
+        if self.step > 0 and step is not None and step <= self.step:
+            return f"step: last step max|du| = {step:.3g} <= {self.step:g}"
+        if self.step > 0 and step is None and trial is not None and trial <= self.step:
+            return f"step: no step longer than max|du| = {trial:.3g} <= {self.step:g} lowers the loss"
+        if self.loss > 0 and step is not None and loss is not None and prev.get("loss") is not None:
+            rel = abs(loss - prev["loss"]) / max(abs(prev["loss"]), 1e-300)
+            if rel <= self.loss:
+                return f"loss: relative change {rel:.3g} <= {self.loss:g}"
+        return None
+
+    def describe(self) -> str:
+        return ", ".join(f"{k} {getattr(self, k):g}" for k in TOLERANCE_KEYS if getattr(self, k) > 0) or "none"
+
+
+def _last_change(history: Sequence[dict], loss: float | None) -> str:
+    """The relative loss change of the last step (for the not-converged message)."""
+    if history and loss is not None and history[-1].get("loss") is not None and history[-1].get("step") is not None:
+        prev = history[-1]["loss"]
+        return f"; the last step changed the loss by {(loss - prev) / max(abs(prev), 1e-300):+.3g} (relative)"
+    return ""
+
+
+def finish(tol: Tolerance, history: Sequence[dict], iterations: int, loss: float | None,
+           stop: str | None, interrupted: bool = False, what: str = "fit") -> tuple[bool, str]:
+    """(converged, stop_reason) of a fit that ends after ``iterations`` with ``loss`` at its
+    final point: ``stop`` (the criterion met in the loop), else the criterion met at the final
+    point (loss and step criteria), else "budget: …" with a :class:`NotConvergedWarning`. An
+    ``interrupted`` fit (``stop_after``) is not converged and not warned: it is resumed."""
+    if stop is None and not interrupted:
+        stop = tol.met(history, loss)
+    if stop is not None:
+        return True, f"{stop} after {iterations} iterations"
+    if interrupted:
+        return False, f"interrupted after {iterations} iterations (resume to continue)"
+    reason = (f"budget: {iterations} iterations spent before the tolerance ({tol.describe()}) was met"
+              + _last_change(history, loss))
+    warnings.warn(NotConvergedWarning(f"{what} did not converge: {reason}; raise [fit] iterations or loosen "
+                                      "[fit] tolerance"), stacklevel=3)
+    return False, reason
 
 
 # how close (relative to the value) a fitted value must come to a bound to be reported as on it
@@ -451,6 +561,10 @@ class FitResult:
     u: np.ndarray
     # per parameter None, or the search bound / stability limit its value ends on (:func:`bound_notes`)
     bound: dict = field(default_factory=dict)
+    # whether a :class:`Tolerance` criterion was met before the budget ran out, and which one
+    # ("loss: …", "step: …", "gradient: …") or why not ("budget: …", "interrupted …")
+    converged: bool = False
+    stop_reason: str = "not recorded"
 
 
 def adam(lr: float, clip: float) -> optax.GradientTransformation:
@@ -474,13 +588,20 @@ def adam_step(opt: optax.GradientTransformation, u, g, ok, state):
 
 
 def iteration_record(iteration: int, keys: Sequence[str], values, loss, grad_norm, ok: bool, lr: float,
-                     wall_s: float) -> dict:
+                     wall_s: float, step: float | None = None, trial_step: float | None = None) -> dict:
     """One line of ``history.jsonl``: the parameter ``values`` (SI) at which the iteration's
     ``loss`` and gradient norm (|∂loss/∂u|) were taken (None where the step was rejected), the
-    learning rate (Adam) or damping λ (LM) used, and its wall time in seconds."""
-    return {"iteration": int(iteration), "loss": float(loss) if ok else None,
-            "params": dict(zip(keys, map(float, values))), "grad_norm": float(grad_norm) if ok else None,
-            "lr": float(lr), "rejected": not ok, "wall_s": float(wall_s)}
+    learning rate (Adam) or damping λ (LM) used, its wall time in seconds, and the length
+    max_i |Δu_i| of the step it took (``step``, None when it moved nothing) or, for an LM
+    iteration with no improving step, of the last trial it refused (``trial_step``): what
+    :meth:`Tolerance.met` reads."""
+    rec = {"iteration": int(iteration), "loss": float(loss) if ok else None,
+           "params": dict(zip(keys, map(float, values))), "grad_norm": float(grad_norm) if ok else None,
+           "lr": float(lr), "rejected": not ok, "wall_s": float(wall_s),
+           "step": None if step is None else float(step)}
+    if trial_step is not None:
+        rec["trial_step"] = float(trial_step)
+    return rec
 
 
 def _save_checkpoint(path: Path, it: int, u, opt_state, lr: float):
@@ -516,8 +637,16 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
             out_dir: str | Path | None = None, resume: bool = False, starts: int = 1, probe_iterations: int = 3,
             start_spread: float = 2.0, progress: bool = False, uncertainty: bool = True,
             stop_after: int | None = None, method: str = "adam", damping: float = 1e-2,
-            max_step: float = 0.25) -> FitResult:
+            max_step: float = 0.25, tolerance: Tolerance | dict | None = None) -> FitResult:
     """Fit ``problem.space.keys`` starting from ``init`` (values); see the module docstring.
+
+    ``iterations`` is the budget: before each step the fit tests ``tolerance`` (a
+    :class:`Tolerance` or a mapping of its fields; None: the defaults, loss 1e-4 and step 1e-4)
+    at the current point and stops there when a criterion is met (``FitResult.converged``,
+    ``stop_reason`` names it); a fit that spends the budget first tests the loss and step
+    criteria once more at its final point and, when none is met, warns
+    :class:`NotConvergedWarning`. The test reads only ``history`` and the current point, so a
+    resumed fit stops where a straight one does.
 
     ``starts > 1`` also tries the start scaled by ``start_spread^±1`` (alternating over the
     parameters) for ``probe_iterations`` each and continues the best. ``stop_after`` ends the
@@ -537,9 +666,10 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
         raise ValueError(f"no start value for {missing}")
     if method not in ("adam", "lm"):
         raise ValueError(f"method must be 'adam' or 'lm', got {method!r}")
+    tol = Tolerance.create(tolerance)
     if method == "lm":
         return _run_lm(problem, init, iterations, damping=damping, max_step=max_step, out_dir=out_dir, resume=resume,
-                       progress=progress, uncertainty=uncertainty, stop_after=stop_after)
+                       progress=progress, uncertainty=uncertainty, stop_after=stop_after, tol=tol)
     value_and_grad = problem.jitted("value_and_grad")
     out = Path(out_dir) if out_dir else None
     hist_path = out / "history.jsonl" if out else None
@@ -569,17 +699,25 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
         bar = tqdm(total=iterations, initial=start_it, unit="it", desc="fit", dynamic_ncols=True)
     it = start_it
     done_here = 0
+    stop, final_loss, interrupted = None, None, False
     while it < iterations:
         if stop_after is not None and done_here >= stop_after:
+            interrupted = True
             break
         t = time.perf_counter()
         loss, g = value_and_grad(u)
         loss_f = float(loss)
         ok = math.isfinite(loss_f) and bool(jnp.all(jnp.isfinite(g)))
+        gnorm = float(jnp.linalg.norm(g))
+        stop = tol.met(history, loss_f if ok else None, gnorm if ok else None)
+        if stop is not None:  # converged at u: no further step, its loss is the final one
+            final_loss = loss_f
+            break
         cur_lr = float(state[1].hyperparams["learning_rate"])
         u_next, state = adam_step(opt, u, g, ok, state)
-        rec = iteration_record(it, space.keys, np.asarray(space.values(u)), loss_f,
-                               jnp.linalg.norm(g), ok, cur_lr, time.perf_counter() - t)
+        rec = iteration_record(it, space.keys, np.asarray(space.values(u)), loss_f, gnorm, ok, cur_lr,
+                               time.perf_counter() - t,
+                               step=float(jnp.max(jnp.abs(u_next - u))) if ok else None)
         u = u_next
         it += 1
         done_here += 1
@@ -587,18 +725,27 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
                        lambda: _save_checkpoint(ckpt, it, u, state, cur_lr))
     if bar is not None:
         bar.close()
-    final_loss = float(problem.jitted("loss")(u))
+    if final_loss is None:
+        final_loss = float(problem.jitted("loss")(u))
+    converged, reason = finish(tol, history, it, final_loss if math.isfinite(final_loss) else None, stop, interrupted)
+    return _result(problem, u, final_loss, it, history, uncertainty and not interrupted, converged, reason)
+
+
+def _result(problem: FitProblem, u, final_loss: float, it: int, history: list, uncertainty: bool, converged: bool,
+            reason: str) -> FitResult:
+    """The :class:`FitResult` at coordinates ``u`` (the Gauss–Newton std when ``uncertainty``)."""
+    space = problem.space
     values = dict(zip(space.keys, map(float, np.asarray(space.values(u)))))
     std = {k: float("nan") for k in space.keys}
     corr = np.full((len(space.keys),) * 2, np.nan)
-    if uncertainty and it >= iterations:
+    if uncertainty:
         std, corr = gauss_newton_std(problem, u)
     return FitResult(values=values, std=std, correlation=corr, loss=final_loss, iterations=it, history=history,
-                     u=np.asarray(u), bound=report_bounds(problem, values))
+                     u=np.asarray(u), bound=report_bounds(problem, values), converged=converged, stop_reason=reason)
 
 
 def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir, resume, progress, uncertainty,
-            stop_after) -> FitResult:
+            stop_after, tol: Tolerance) -> FitResult:
     space = problem.space
     rfun = problem.jitted("residuals")
     jfun = compiled_on(problem, "jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (problem.residuals(uu),) * 2,
@@ -624,15 +771,23 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
 
         bar = tqdm(total=iterations, initial=it, unit="it", desc="fit (LM)", dynamic_ncols=True)
     done_here = 0
+    stop, final_loss, interrupted = None, None, False
     while it < iterations:
         if stop_after is not None and done_here >= stop_after:
+            interrupted = True
             break
         t = time.perf_counter()
         J, r = jfun(u)
         J, r = np.asarray(J, np.float64), np.asarray(r, np.float64)
         loss = float(r @ r)
         ok = math.isfinite(loss) and bool(np.all(np.isfinite(J)))
+        gnorm = float(np.linalg.norm(2 * J.T @ r)) if ok else None
+        stop = tol.met(history, loss if ok else None, gnorm)
+        if stop is not None:  # converged at u: no further step, its loss is the final one
+            final_loss = loss
+            break
         lam_used = lam
+        step = trial = None
         if ok:
             JtJ, g = J.T @ J, J.T @ r
             diag = np.maximum(np.diag(JtJ), 1e-12 * max(float(np.max(np.diag(JtJ))), 1e-300))
@@ -645,31 +800,29 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
                 lt = float(rt @ rt)
                 if math.isfinite(lt) and lt < loss:
                     u_next = u + jnp.asarray(delta, u.dtype)
+                    step = float(np.max(np.abs(np.asarray(u_next) - np.asarray(u))))
                     lam = max(lam / 3.0, 1e-9)
                     break
                 lam *= 4.0
             else:
                 u_next = u  # no improving step: stay (converged or stuck), λ keeps growing
+                trial = float(np.max(np.abs(delta)))
         else:
             lam *= 4.0
             u_next = u
-        rec = iteration_record(it, space.keys, np.asarray(space.values(u)), loss,
-                               np.linalg.norm(2 * J.T @ r) if ok else None, ok, lam_used, time.perf_counter() - t)
+        rec = iteration_record(it, space.keys, np.asarray(space.values(u)), loss, gnorm, ok, lam_used,
+                               time.perf_counter() - t, step=step, trial_step=trial)
         u = u_next
         it += 1
         done_here += 1
         _log_iteration(rec, history, hist_path, bar, lambda: _save_checkpoint(ckpt, it, u, (), lam))
     if bar is not None:
         bar.close()
-    r = np.asarray(rfun(u), np.float64)
-    final_loss = float(r @ r)
-    values = dict(zip(space.keys, map(float, np.asarray(space.values(u)))))
-    std = {k: float("nan") for k in space.keys}
-    corr = np.full((len(space.keys),) * 2, np.nan)
-    if uncertainty and it >= iterations:
-        std, corr = gauss_newton_std(problem, u)
-    return FitResult(values=values, std=std, correlation=corr, loss=final_loss, iterations=it, history=history,
-                     u=np.asarray(u), bound=report_bounds(problem, values))
+    if final_loss is None:
+        r = np.asarray(rfun(u), np.float64)
+        final_loss = float(r @ r)
+    converged, reason = finish(tol, history, it, final_loss if math.isfinite(final_loss) else None, stop, interrupted)
+    return _result(problem, u, final_loss, it, history, uncertainty and not interrupted, converged, reason)
 
 
 def compiled_on(problem: FitProblem, name: str, make):
@@ -754,4 +907,4 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
 __all__ = ["ParamSpace", "FitProblem", "FitResult", "run_fit", "gauss_newton_std", "differentiable", "adam",
            "adam_step", "iteration_record", "observe_state", "overflowed", "PARAMS", "StabilityLimit",
            "StabilityLimitWarning", "AtBoundWarning", "AT_BOUND", "stability_limits", "guarded_space", "bound_notes",
-           "report_bounds", "with_viscosity"]
+           "report_bounds", "with_viscosity", "Tolerance", "TOLERANCE_KEYS", "NotConvergedWarning", "finish"]

@@ -19,7 +19,8 @@
 
     [fit]
     params = ["solvent.capillary_radius"]
-    iterations = 30
+    iterations = 30         # the budget: at most this many steps
+    tolerance = { loss = 1e-4, step = 1e-4, gradient = 0.0 }  # optional: when the fit has converged
     lr = 0.1                # optional
     starts = 1              # optional: multi-start
     layer = "total"         # optional: "total" | "deposited" | "dried" (after evaporation)
@@ -44,6 +45,14 @@ key or name is reported with the closest valid one, the fitted ``params`` agains
 table (docs/model.md §8.1) and the scene's materials (known from the scene registry without
 building it) before ``[fit.init]`` and ``[fit.bounds]`` are checked against ``params``.
 
+A fit stops at the first ``tolerance`` criterion met (:class:`~jaxpaint.inverse.fit.Tolerance`;
+each optional, 0 switches one off): ``loss``, the relative loss change of the last step
+|L_k − L_{k−1}|/|L_{k−1}| (default 1e-4); ``step``, the last step's length max_i |Δu_i| in the
+fit coordinates u (the bounded log-space coordinates; default 1e-4); ``gradient``, the norm
+|∂L/∂u| (default 0, off). A fit that spends ``iterations`` first is not converged: params.json
+says ``"converged": false`` with the ``stop_reason``, the console says so, and a
+:class:`~jaxpaint.inverse.fit.NotConvergedWarning` is issued.
+
 Every fit runs implicit viscosity (backward Euler, docs/model.md Eq. 4; no Δt bound) unless
 ``[scene] viscosity = "explicit"``, whose search range is then cut at the explicit limit
 μ ≤ 0.125 ρ0 h²/Δt (§6) with a :class:`~jaxpaint.inverse.fit.StabilityLimitWarning`
@@ -51,8 +60,9 @@ Every fit runs implicit viscosity (backward Euler, docs/model.md Eq. 4; no Δt b
 
 Results: ``params.json`` (per parameter its value, std, start, search ``bounds`` and ``bound``:
 null, or the search bound or stability limit the value ends on, e.g. "at the upper search bound
-5 Pa s"; correlation, final loss, wall time), ``history.jsonl`` and ``checkpoint.npz``
-(resumable), ``compare.png`` and ``loss.png``. A value on a bound is also an
+5 Pa s"; correlation, final loss, ``converged`` and ``stop_reason``, wall time),
+``history.jsonl`` and ``checkpoint.npz`` (resumable), ``compare.png`` and ``loss.png`` (the
+loss per iteration and, marked, the final loss at the returned parameters). A value on a bound is also an
 :class:`~jaxpaint.inverse.fit.AtBoundWarning` on the console.
 """
 
@@ -69,7 +79,8 @@ import numpy as np
 SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options", "viscosity"}
 VISCOSITY_SOLVERS = ("implicit", "explicit")  # [scene] viscosity; a fit's default is the first
 TARGET_EXTRA = {"pixels"}
-FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying"}
+FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying",
+            "tolerance"}
 STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
@@ -192,6 +203,7 @@ def _check_fit(fit: dict, materials: tuple[str, ...]):
     for key in ("lr", "clip"):
         if key in fit:
             _number(fit[key], f"[fit] {key}")
+    _check_tolerance(fit)
     loss = fit.get("loss", {"l2": 1.0})
     if not isinstance(loss, dict) or not loss:
         raise ValueError(f"fit.toml [fit]: loss must be a table of weights, e.g. {{ l2 = 1.0 }}, got {loss!r}")
@@ -222,6 +234,18 @@ def _check_fit(fit: dict, materials: tuple[str, ...]):
         if not (all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (lo, hi))
                 and 0 < lo < hi < math.inf):
             raise ValueError(f"fit.toml [fit.bounds] {name}: need [lower, upper] with 0 < lower < upper, got {pair!r}")
+
+
+def _check_tolerance(fit: dict):
+    """[fit] tolerance: a table of ``loss``, ``step``, ``gradient``, each a finite number ≥ 0."""
+    from .fit import TOLERANCE_KEYS
+
+    if "tolerance" not in fit:
+        return
+    tol = _table(fit, "tolerance", "[fit]")
+    _check_keys(tol, set(TOLERANCE_KEYS), "[fit] tolerance")
+    for k, v in tol.items():
+        _number(v, f"[fit] tolerance {k}", strict=False)
 
 
 def read_fit_toml(fit_dir: Path) -> dict:
@@ -381,7 +405,7 @@ def _statistics_problem(sc: dict, ft: dict, target, pixels: int, kw: dict, dim: 
 
 def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress: bool = True) -> dict:
     """Run the fit of ``fit_dir`` and write its results; returns the params.json content."""
-    from .fit import run_fit
+    from .fit import Tolerance, run_fit
 
     fit_dir = Path(fit_dir)
     cfg = read_fit_toml(fit_dir)
@@ -391,7 +415,7 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     ft = cfg["fit"]
     res = run_fit(problem, start, int(ft.get("iterations", 30)), lr=float(ft.get("lr", 0.1)),
                   clip=float(ft.get("clip", 1.0)), out_dir=out_dir, resume=resume, starts=int(ft.get("starts", 1)),
-                  progress=progress, method=ft.get("method", "adam"))
+                  progress=progress, method=ft.get("method", "adam"), tolerance=Tolerance.create(ft.get("tolerance")))
     return write_results(problem, res, start, target, out_dir, time.perf_counter() - t0)
 
 
@@ -422,6 +446,9 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float)
     out["viscosity_solver"] = problem.scene.cfg.features.viscosity
     out["loss"] = res.loss
     out["iterations"] = res.iterations
+    # whether a [fit] tolerance criterion was met before the budget ran out (and which), or why not
+    out["converged"] = bool(res.converged)
+    out["stop_reason"] = res.stop_reason
     out["correlation"] = {"params": list(keys), "matrix": np.asarray(res.correlation).tolist()}
     out["wall_time_s"] = wall
     out["target"] = {"source": str(target.source), "kind": target.kind, "extent_m": list(target.extent)}
@@ -471,16 +498,28 @@ def _figures(problem, res, out_dir: Path, caption: str | None = None):
 
 
 def _loss_figure(res, out_dir: Path):
-    """loss.png: the accepted iterations' loss on a log axis."""
+    """loss.png: the accepted iterations' loss (each at the parameters before its step) on a
+    log axis, and the final loss — at the returned parameters, after the last step — marked at
+    iteration ``res.iterations``; the title says whether the fit converged. Returns the figure."""
     from ..figures import subplots
 
     hist = [h for h in res.history if h.get("loss") is not None]
     fig, ax = subplots(figsize=(5, 3.4))
-    ax.semilogy([h["iteration"] for h in hist], [h["loss"] for h in hist], "o-", ms=3)
+    ax.semilogy([h["iteration"] for h in hist], [h["loss"] for h in hist], "o-", ms=3, label="iteration")
+    if res.loss is not None and math.isfinite(res.loss) and res.loss > 0:
+        if hist and hist[-1]["iteration"] == res.iterations - 1:  # the last step, to the final point
+            ax.semilogy([hist[-1]["iteration"], res.iterations], [hist[-1]["loss"], res.loss], ":", color="C0")
+        ax.semilogy([res.iterations], [res.loss], "*", ms=12, color="C3", label=f"final {res.loss:.4g}")
+        ax.annotate(f"{res.loss:.4g}", (res.iterations, res.loss), textcoords="offset points", xytext=(4, 6),
+                    fontsize=8, color="C3")
+    ax.set_title("converged (" + res.stop_reason.split(":")[0] + ")" if res.converged else
+                 "NOT converged: " + res.stop_reason.split(":")[0], fontsize=9)
+    ax.legend(fontsize=8)
     ax.set_xlabel("iteration")
     ax.set_ylabel("loss")
     fig.tight_layout()
     fig.savefig(out_dir / "loss.png", dpi=110)
+    return fig
 
 
 def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.ndarray, caption: str | None = None):
