@@ -11,13 +11,17 @@ from pathlib import Path
 from . import __version__
 
 
-def _parse_set(items: list[str] | None) -> dict[str, float]:
-    """``--set MATERIAL.PARAM=VALUE`` items as ``{key: value}`` (a malformed item: ValueError)."""
+def _parse_set(items: list[str] | None) -> dict[str, float | str]:
+    """``--set MATERIAL.PARAM=VALUE`` items as ``{key: value}`` (a malformed item: ValueError);
+    ``MATERIAL.pigment=NAME`` keeps NAME, a library pigment (quotes stripped), as a string."""
     out = {}
     for item in items or []:
         if "=" not in item:
             raise ValueError(f"--set expects MATERIAL.PARAM=VALUE, got {item!r}")
         key, value = item.split("=", 1)
+        if key.strip().endswith(".pigment"):
+            out[key.strip()] = value.strip().strip("\"'")
+            continue
         try:
             out[key.strip()] = float(value)
         except ValueError:
@@ -47,6 +51,7 @@ def _parse_dry_set(items: list[str] | None) -> dict[str, float]:
 def _check_simulate(args):
     """Every `simulate` argument checked before anything is built: returns the scene's registry
     entry, the ``--set`` values and the ``--dry-set`` values (a bad one: ValueError naming it)."""
+    from .colour import pigment_key
     from .params import Materials, split_key
     from .scenes.registry import check_build_args, get_preset, is_scene_file
 
@@ -59,6 +64,16 @@ def _check_simulate(args):
             raise ValueError(f"--dim {args.dim}: {args.scene} describes a {preset.default_dim}D scene")
     sets = _parse_set(args.set)
     for key, value in sets.items():
+        if isinstance(value, str):  # MATERIAL.pigment=NAME: a known material and a library pigment
+            mat = key.rsplit(".", 1)[0]
+            if mat not in preset.materials:
+                raise ValueError(f"--set {key}: unknown material {mat!r}; {args.scene} has "
+                                 f"{', '.join(preset.materials)}")
+            try:
+                pigment_key(value)
+            except ValueError as e:
+                raise ValueError(f"--set {key}: {e}") from None
+            continue
         mat, param = split_key(key)
         if mat not in preset.materials:
             raise ValueError(f"--set {key}: unknown material {mat!r}; {args.scene} has {', '.join(preset.materials)}")
@@ -138,13 +153,13 @@ def cmd_simulate(args) -> int:
 
     from .driver import SimulationError, simulate
     from .io import conservation, state_arrays, write_json, write_npz
-    from .scenes import make_scene
 
     try:
         _, sets, dry = _check_simulate(args)
-        scene = make_scene(args.scene, dim=args.dim, spacing=args.spacing, dt=args.dt, full=args.full)
+        scene = _make_coloured(args, {k.rsplit(".", 1)[0]: v for k, v in sets.items() if isinstance(v, str)})
         for key, value in sets.items():
-            scene = scene.with_params(scene.params.set(key, value))
+            if not isinstance(value, str):
+                scene = scene.with_params(scene.params.set(key, value))
         spec = _drying_spec(scene.drying, args, dry, scene.name)
         drying = None if spec is None else spec.resolve(scene.materials, params=scene.params, **dry)
     except ValueError as e:
@@ -227,6 +242,21 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _make_coloured(args, pigments: dict[str, str]):
+    """The scene of ``args`` with the ``--set MATERIAL.pigment=NAME`` choices ``pigments``
+    (material -> library pigment); a scene that takes none (water) is a ValueError."""
+    from .scenes import make_scene
+
+    kw = {"pigments": pigments} if pigments else {}
+    try:
+        return make_scene(args.scene, dim=args.dim, spacing=args.spacing, dt=args.dt, full=args.full, **kw)
+    except TypeError as e:
+        if pigments and "pigments" in str(e):
+            raise ValueError(f"--set {next(iter(pigments))}.pigment: the {args.scene} scene has no pigment to "
+                             "colour") from None
+        raise
+
+
 def _start_export(args, scene, out: Path):
     """The :class:`jaxpaint.export.FrameExporter` of ``--export`` (None without it)."""
     if not getattr(args, "export", None):
@@ -276,7 +306,8 @@ def _write_images(out: Path, res, args, drying) -> dict:
     st = res.state
     no_pigment = st.fluid.pigment.shape[-1] == 0 or float(np.asarray(st.fluid.pigment).max(initial=0.0)) == 0.0
     relief = args.relief if args.relief is not None else (1.0 if no_pigment else res.scene.view.relief)
-    img = render_state(st, resolution=args.resolution, rest_density=res.scene.params.rest_density,
+    img = render_state(st, res.scene.view.pigments, resolution=args.resolution,
+                       rest_density=res.scene.params.rest_density,
                        relief=relief, drying=None if drying is None else drying[0],
                        volatile=None if drying is None else drying[1])
     save_image(img["srgb"], out / "final.png", min_height=32)

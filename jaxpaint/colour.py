@@ -24,6 +24,7 @@ i.e. exactly the paper's colour.
 
 from __future__ import annotations
 
+import difflib
 from typing import Mapping, Sequence
 
 import equinox as eqx
@@ -255,7 +256,8 @@ def pigment_from_ks(k, s, reference_density: float = DEFAULT_REFERENCE_DENSITY, 
 
 # The library. K, S per band of a reference layer (dimensionless, i.e. optical thickness at
 # σ_ref) from Curtis et al. (1997), Table 1, where they give one; otherwise defined by the
-# display-sRGB colour of the reference layer over white and over black (inverted as above).
+# display-sRGB colour of the reference layer over white and over black (inverted as above), or
+# by K, S derived here (_OWN_KS, each with its rationale).
 _CURTIS_KS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
     "ultramarine blue": ((0.86, 0.86, 0.06), (0.005, 0.005, 0.09)),  # Curtis: French Ultramarine
     "quinacridone rose": ((0.22, 1.47, 0.57), (0.05, 0.003, 0.03)),
@@ -267,33 +269,66 @@ _CURTIS_KS: dict[str, tuple[tuple[float, float, float], tuple[float, float, floa
     "cerulean blue": ((1.52, 0.32, 0.25), (0.06, 0.26, 0.40)),
     "indian red": ((0.46, 1.07, 1.50), (1.28, 0.38, 0.21)),
 }
+# K, S per band of a reference layer (dimensionless) defined here rather than by Curtis et al.
+_OWN_KS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
+    # Titanium white (PW6, rutile TiO2): grains of ~0.25 µm with refractive index ≈ 2.7 in a
+    # binder of ≈ 1.5 scatter strongly and absorb almost nothing in the visible, except towards
+    # the blue, where rutile's absorption edge (≈ 410 nm) lies. Its K/S follows from the
+    # reflectance R∞ of an opaque (hiding) layer by K/S = (1 − R∞)²/(2 R∞) (Kubelka & Munk 1931):
+    # R∞ ≈ 0.94 in red and green and ≈ 0.88 in blue, the slightly warm white of rutile paint
+    # drawdowns, gives K/S ≈ 0.002, 0.002, 0.008. S ≈ 1.5 makes the reference layer a thin,
+    # half-hiding coat: over black it reflects S/(1 + S) ≈ 0.6 (a wash of white greys black
+    # paper), over white it keeps ≈ 0.98 of the paper. Typical values, not a measurement of ours.
+    "titanium white": ((0.003, 0.003, 0.013), (1.5, 1.5, 1.6)),
+}
 _SWATCHES: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
     # name: (sRGB over white, sRGB over black) of the reference layer
     "burnt sienna": ((0.72, 0.36, 0.18), (0.16, 0.07, 0.04)),
     "black": ((0.10, 0.10, 0.11), (0.03, 0.03, 0.03)),  # ivory/lamp black
+    # Phthalo blue (PB15:3, green shade), which Curtis et al. do not list: a mid-strength wash
+    # as manufacturers' swatch cards show it over white paper (a deep, slightly greenish blue,
+    # no red), and the near-black a transparent, barely scattering pigment shows over black.
+    # Read by eye from printed and on-screen swatches, not measured with a spectrophotometer.
+    "phthalo blue": ((0.05, 0.33, 0.62), (0.02, 0.04, 0.08)),
 }
-LIBRARY_NAMES: tuple[str, ...] = tuple(_CURTIS_KS) + tuple(_SWATCHES)
+LIBRARY_NAMES: tuple[str, ...] = tuple(_CURTIS_KS) + tuple(_SWATCHES) + tuple(_OWN_KS)
 DEFAULT_ORDER = ("ultramarine blue", "cadmium red", "hansa yellow", "burnt sienna", "black")
 ALIASES: Mapping[str, str] = {"blue": "ultramarine blue", "red": "cadmium red", "yellow": "hansa yellow",
-                              "ultramarine": "ultramarine blue", "sienna": "burnt sienna",
-                              "rose": "quinacridone rose", "green": "phthalo green", "umber": "burnt umber"}
+                              "ultramarine": "ultramarine blue", "french ultramarine": "ultramarine blue",
+                              "sienna": "burnt sienna", "rose": "quinacridone rose", "green": "phthalo green",
+                              "umber": "burnt umber", "ivory black": "black", "lamp black": "black",
+                              "white": "titanium white", "phthalo": "phthalo blue"}
+
+
+def pigment_key(name: str) -> str:
+    """The library name of pigment ``name`` (a library name or an alias, any case; spaces and
+    underscores alike), or a ValueError naming the closest library name (host side)."""
+    if not isinstance(name, str):
+        raise TypeError(f"a pigment is named by a string, got {name!r}")
+    low = " ".join(name.lower().replace("_", " ").split())
+    key = ALIASES.get(low, low)
+    if key in LIBRARY_NAMES:
+        return key
+    known = tuple(LIBRARY_NAMES) + tuple(ALIASES)
+    near = difflib.get_close_matches(low, known, n=1, cutoff=0.0)
+    hint = f"; did you mean {ALIASES.get(near[0], near[0])!r}?" if near else ""
+    raise ValueError(f"unknown pigment {name!r}{hint} (library: {', '.join(LIBRARY_NAMES)})")
 
 
 def pigment(name: str, reference_density: float = DEFAULT_REFERENCE_DENSITY) -> Pigments:
-    """A named library pigment (see ``LIBRARY_NAMES``; ``ALIASES`` such as "blue", "red").
+    """A named library pigment (see ``LIBRARY_NAMES``; ``ALIASES`` such as "blue", "red",
+    "ivory black"); an unknown name is a ValueError naming the closest (:func:`pigment_key`).
 
     The library defines each pigment by its reference layer; ``reference_density`` (kg/m²) is
     the areal density that layer has, so k and s scale as 1/σ_ref. Pick it near the pigment
     densities a scene produces (e.g. :func:`suggest_reference_density`).
     """
-    key = ALIASES.get(name.lower(), name.lower())
-    if key in _CURTIS_KS:
-        k, s = _CURTIS_KS[key]
+    key = pigment_key(name)
+    if key in _CURTIS_KS or key in _OWN_KS:
+        k, s = _CURTIS_KS.get(key) or _OWN_KS[key]
         return pigment_from_ks(k, s, reference_density, key)
-    if key in _SWATCHES:
-        w, b = _SWATCHES[key]
-        return pigment_from_colour(w, b, reference_density, key)
-    raise ValueError(f"unknown pigment {name!r}; library: {', '.join(LIBRARY_NAMES)}")
+    w, b = _SWATCHES[key]
+    return pigment_from_colour(w, b, reference_density, key)
 
 
 def pigments(*names: str, reference_density: float = DEFAULT_REFERENCE_DENSITY) -> Pigments:

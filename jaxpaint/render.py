@@ -406,7 +406,7 @@ def _shade(rgb, height, extent, light, relief, ambient, gloss, coverage):
     return jnp.clip(out, 0.0, 1.0)
 
 
-def render_state(state: State, pigments: km.Pigments | None = None, extent: Extent | None = None,
+def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = None, extent: Extent | None = None,
                  shape: tuple[int, int] | None = None, radius: float | None = None, resolution: float | None = None,
                  paper_reflectance=km.DEFAULT_PAPER_REFLECTANCE, rest_density=None, relief: float = 0.0,
                  drying: Drying | None = None, volatile=None) -> dict:
@@ -415,9 +415,11 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
     ``extent`` (m) and ``shape``. Colour: paper, deposited layer, wet layer (docs/model.md §9.1).
 
     Defaults: ``extent`` from :func:`image_extent`; ``shape`` from ``resolution`` (pixels per
-    metre; default 4 pixels per particle spacing, at most 1024 a side); ``pigments`` the
-    library's :func:`~jaxpaint.colour.default_pigments` at a reference density suggested by
-    the image. ``relief`` > 0 adds :func:`shade` (impasto view) of the liquid height map.
+    metre; default 4 pixels per particle spacing, at most 1024 a side); ``pigments`` a
+    :class:`~jaxpaint.colour.Pigments`, or library names, one per pigment column (a scene's
+    ``scene.view.pigments``), at a reference density suggested by the image
+    (:func:`~jaxpaint.colour.suggest_reference_density`); None or empty: the library's
+    :func:`~jaxpaint.colour.default_pigments`. ``relief`` > 0 adds :func:`shade` (impasto view) of the liquid height map.
 
     With ``drying`` (a :class:`~jaxpaint.film.drying.Drying`; ``volatile`` per material as in
     :func:`dried_layers`) the picture is the paper after the volatile liquid has evaporated:
@@ -437,8 +439,15 @@ def render_state(state: State, pigments: km.Pigments | None = None, extent: Exte
     dens = dep + wet
     npig = dens.shape[-1]
     height = height_map(state, extent, shape, r, rest_density)
-    if npig and pigments is None:
-        pigments = km.default_pigments(npig, km.suggest_reference_density(dens))
+    if npig and not isinstance(pigments, km.Pigments):
+        sref = km.suggest_reference_density(dens)
+        if pigments:  # library names, one per column
+            if len(pigments) != npig:
+                raise ValueError(f"{len(pigments)} pigment names {tuple(pigments)} for a state with {npig} "
+                                 "pigment columns")
+            pigments = km.pigments(*pigments, reference_density=sref)
+        else:
+            pigments = km.default_pigments(npig, sref)
 
     def colour(dep, wet):
         if npig == 0:

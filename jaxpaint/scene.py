@@ -74,10 +74,13 @@ class DryingSpec:
 class View:
     """How a scene is pictured: ``extent`` (x0, x1[, y0, y1], m) the painted region an image of
     it covers (None: the fluid's own extent), ``relief`` the impasto shading of its top view
-    (times exaggerated; 0 = flat colour; :func:`jaxpaint.render.render_state`)."""
+    (times exaggerated; 0 = flat colour; :func:`jaxpaint.render.render_state`), ``pigments``
+    the library names (:mod:`jaxpaint.colour`) of the pigment columns, in column order (empty:
+    the library's default palette)."""
 
     extent: tuple[float, ...] | None = None
     relief: float = 0.0
+    pigments: tuple[str, ...] = ()
 
 
 @dataclass

@@ -155,7 +155,7 @@ def test_more_pigment_is_darker_in_absorbing_bands(x64):
         dens = jnp.linspace(0.0, 10.0 / k.max(), 81)
         rgb = np.asarray(km.render_colour(dens[:, None], p, 0.88))  # [81, 3]
         absorbing = k >= s  # then R_inf <= 2 - sqrt(3) < paper reflectance
-        assert absorbing.any(), name
+        assert absorbing.any() or name == "titanium white", name  # the white absorbs in no band
         for band in np.flatnonzero(absorbing):
             assert np.all(np.diff(rgb[:, band]) < 0), (name, band)
         # a very thick layer shows the pigment's own R_inf = 1 + k/s - sqrt((k/s)^2 + 2k/s)

@@ -1,7 +1,8 @@
 """Scenes from a TOML file (README "Scenes from a file"): ``jaxpaint simulate my_scene.toml`` or
 ``jaxpaint.make_scene("my_scene.toml")``.
 
-A file names its materials (any parameter of :data:`jaxpaint.params.PARAMS`, by material),
+A file names its materials (any parameter of :data:`jaxpaint.params.PARAMS`, by material, and
+the library pigment that colours it, ``pigment = "burnt sienna"``: :mod:`jaxpaint.colour`),
 its fluid as ``[[blocks]]``, ``[[balls]]``, ``[[drops]]`` and ``[[strokes]]`` (each with its
 material, pigment mass fraction and initial velocity), what the fluid stands on (a ``[paper]``,
 absorbent or not, a non-absorbing ``[plate]``, or a ``[tank]``), the particle ``spacing`` (m),
@@ -27,6 +28,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from ..colour import pigment_key
 from ..params import PARAMS, Materials
 from ..physics.boundary import box_walls
 from ..film.drying import Drying
@@ -41,6 +43,7 @@ SHAPE_KINDS = ("blocks", "balls", "drops", "strokes")
 TOP_KEYS = ("name", "dim", "spacing", "dt", "steps", "time", "solver", "materials", *SHAPE_KINDS,
             "paper", "plate", "tank", "drying")
 SHAPE_KEYS = ("material", "pigment", "velocity")
+MATERIAL_COLOUR_KEY = "pigment"  # [materials.NAME] pigment = "LIBRARY NAME": the material's colour
 _MISSING = object()
 
 
@@ -265,6 +268,7 @@ class SceneFile:
     surface: Surface | None
     tank: Tank | None
     drying: DryingSpec | None
+    pigments: dict[str, str] = field(default_factory=dict)  # material -> library pigment name
 
     @property
     def floor(self) -> float:
@@ -272,9 +276,10 @@ class SceneFile:
         return self.tank.lower[-1] if self.tank is not None else 0.0
 
     def build(self, dim: int | None = None, spacing: float | None = None, dt: float | None = None,
-              full: bool = False, fitted: Iterable[str] = ()) -> Scene:
+              full: bool = False, fitted: Iterable[str] = (), pigments: dict[str, str] | None = None) -> Scene:
         """The scene, at the file's spacing and Δt unless ``spacing`` (m) or ``dt`` (s) replace
-        them; ``fitted`` keeps the stages of those parameters (``MATERIAL.PARAM``)."""
+        them; ``fitted`` keeps the stages of those parameters (``MATERIAL.PARAM``); ``pigments``
+        (material -> library pigment name) replace the file's ``[materials.NAME] pigment``."""
         f = str(self.path)
         if full:
             raise SceneFileError(f"{f}: --full / full=True applies to the presets; a scene file has the size it "
@@ -303,7 +308,7 @@ class SceneFile:
             walls = box_walls(self.tank.lower, self.tank.upper, dp, layers=2, open_top=self.tank.open_top)
         return paint_scene(self.name, self.dim, dp, dt, self.materials, blocks, paper_x, steps=steps,
                            viscosity=self.solver, fitted=fitted, drying=self.drying, absorbent=absorbent, rim=rim,
-                           walls=walls, **porous)
+                           walls=walls, pigments={**self.pigments, **(pigments or {})}, **porous)
 
     def _sheet(self, x: np.ndarray, dp: float) -> np.ndarray:
         """The paper or plate particles: two layers, top half a spacing below z = 0."""
@@ -370,33 +375,50 @@ def read_scene_file(path: str | Path) -> SceneFile:
     time = top.number("time", None, lower=0.0)
     solver = top.string("solver", "implicit", choices=SOLVERS)
     name = top.string("name", path.stem)
-    materials = _materials(top)
+    materials, pigments = _materials(top)
     surface, tank = _support(top, dim)
     shapes = tuple(s for kind in SHAPE_KINDS for s in _shapes(top, kind, dim, materials))
     if not shapes:
         raise SceneFileError(f"{f}: the scene has no fluid: give at least one of "
                              + ", ".join(f"[[{k}]]" for k in SHAPE_KINDS))
     scene = SceneFile(path=path, name=name, dim=dim, spacing=spacing, dt=dt, steps=steps, time=time, solver=solver,
-                      materials=materials, shapes=shapes, surface=surface, tank=tank, drying=_drying(top, materials))
+                      materials=materials, shapes=shapes, surface=surface, tank=tank, drying=_drying(top, materials),
+                      pigments=pigments)
     for s in shapes:
         _check_placement(top, scene, s)
+    for mat in pigments:
+        if not any(s.material == mat and s.pigment > 0 for s in shapes):
+            raise _colour_error(top, mat, f"colours {mat!r}, but no shape of {mat!r} holds pigment (give a shape of it "
+                                     "pigment = a mass fraction > 0)")
     return scene
 
 
-def _materials(top: _Table) -> dict[str, dict[str, float]]:
+def _colour_error(top: _Table, material: str, message: str) -> SceneFileError:
+    """A :class:`SceneFileError` for ``materials.MATERIAL.pigment``."""
+    return _Table(top.file, f"materials.{material}", {}).error(MATERIAL_COLOUR_KEY, message)
+
+
+def _materials(top: _Table) -> tuple[dict[str, dict[str, float]], dict[str, str]]:
+    """The materials' parameter values and the library pigments named for them."""
     mt = top.table("materials")
     if mt is None or not mt.data:
         raise top.error("materials", "missing: define at least one material, e.g. [materials.paint] viscosity = 0.05")
-    out = {}
+    out, colours = {}, {}
     for name in mt.data:
         t = mt.table(name)
         _as_materials(mt, name, {name: {}})  # the name, as jaxpaint.params checks it
-        t.only(PARAMS)
-        values = {k: _number(t, k, v) for k, v in t.data.items()}
+        t.only((*PARAMS, MATERIAL_COLOUR_KEY))
+        if MATERIAL_COLOUR_KEY in t.data:
+            given = t.string(MATERIAL_COLOUR_KEY, what="a pigment of the library, e.g. \"burnt sienna\"")
+            try:
+                colours[name] = pigment_key(given)
+            except ValueError as e:
+                raise t.error(MATERIAL_COLOUR_KEY, str(e)) from None
+        values = {k: _number(t, k, v) for k, v in t.data.items() if k != MATERIAL_COLOUR_KEY}
         for k, v in values.items():
             _as_materials(t, k, {name: {k: v}})  # the value's range
         out[name] = values
-    return out
+    return out, colours
 
 
 def _as_materials(t: _Table, key: str, materials: dict) -> None:

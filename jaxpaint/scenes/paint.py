@@ -13,10 +13,12 @@ in ``fitted`` keeps its stage even if its value is zero (docs/design.md decision
 from __future__ import annotations
 
 import math
-from typing import Iterable, Mapping
+from dataclasses import replace
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..colour import pigment_key
 from ..config import Features, SimConfig, free_fall_speed_limit
 from ..params import PARAMS, Materials
 from ..physics.diffusion import substep_bound, substeps_for
@@ -45,6 +47,39 @@ PAINT_C0 = 0.3  # pigment mass fraction of paint (docs/model.md §8 proposed def
 WATERCOLOUR_DRYING = DryingSpec.of(volatile=("binder", "solvent"), settling_velocity=2e-7, granulation=0.7)
 
 
+# the pigment of paint whose block and material name none (the library's first default colour)
+DEFAULT_PIGMENT = "ultramarine blue"
+
+
+def pigment_columns(blocks: Sequence, materials: Iterable[str], pigments: Mapping[str, str] | None = None
+                    ) -> tuple[tuple[str, ...], list[int]]:
+    """The library names of a scene's pigment columns and each block's column.
+
+    A block ``(positions, material, C, velocity[, pigment])`` is coloured by ``pigments[material]``
+    when the caller names one (a scene file, ``make_scene(..., pigments=)``, ``--set
+    MATERIAL.pigment=``), else by its own fifth entry (the preset's choice), else by
+    :data:`DEFAULT_PIGMENT`. The columns are the distinct pigments of the blocks holding pigment
+    (C > 0), in order of first appearance (one column of :data:`DEFAULT_PIGMENT` if none does);
+    a block with C = 0 gets column 0 (it adds nothing to it). Names are checked against the
+    library (:func:`jaxpaint.colour.pigment_key`), and a named material must exist and hold
+    pigment: each a ValueError naming it."""
+    names = list(materials)
+    chosen = {}
+    for mat, pig in (pigments or {}).items():
+        if mat not in names:
+            raise ValueError(f"pigment for unknown material {mat!r}; the scene's materials: {', '.join(names)}")
+        try:
+            chosen[mat] = pigment_key(pig)
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{mat}.pigment: {e}") from None
+        if not any(b[1] == mat and float(b[2]) > 0 for b in blocks):
+            raise ValueError(f"{mat}.pigment = {pig!r}: {mat!r} holds no pigment in this scene (pigment mass "
+                             "fraction 0), so its colour would not show")
+    per_block = [chosen.get(b[1]) or pigment_key(b[4] if len(b) > 4 and b[4] else DEFAULT_PIGMENT) for b in blocks]
+    columns = list(dict.fromkeys(p for p, b in zip(per_block, blocks) if float(b[2]) > 0)) or [DEFAULT_PIGMENT]
+    return tuple(columns), [columns.index(p) if p in columns else 0 for p in per_block]
+
+
 def water(**kw) -> dict[str, float]:
     """Water as a solvent (μ_v = 10⁻³ Pa s, γ_s = 0.07275 N/m, a little diffusivity and capillary
     radius), with ``kw`` replacing values."""
@@ -64,6 +99,20 @@ VISCOELASTIC_MATERIALS = {
     "elastic_paint": {"viscosity": 5.0, "elasticity": 1000.0, "yield_point": 0.5, "plastic_decay": 1.0},
     "viscous_paint": {"viscosity": 5.0, "elasticity": 0.0},
     "plain_paint": {"viscosity": 0.05, "elasticity": 0.0},
+}
+
+
+# the presets' pigments (jaxpaint.colour library names): what each paint is coloured with unless
+# the caller names another for its material (make_scene(..., pigments={"binder": "burnt sienna"}))
+PRESET_PIGMENTS = {
+    "watercolor_drop": "phthalo blue",
+    "watercolor_stroke": "burnt sienna",
+    "watercolor_wash": "quinacridone rose",
+    "pollock_pour": ("black", "cadmium red"),  # the rope, and the drips (3D) / one side of the stream
+    "flower": ("quinacridone rose", "hansa yellow"),  # petals alternate, meeting in orange
+    "logo_drop": ("cadmium red", "hansa yellow", "phthalo blue", "phthalo green"),  # one per drop
+    "viscoelastic_compare": {"elastic_paint": "cadmium red", "viscous_paint": "ultramarine blue",
+                             "plain_paint": "hansa yellow"},
 }
 
 
@@ -111,9 +160,11 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[st
                 blocks: list, paper_x: np.ndarray | None, steps: int, viscosity: str = "implicit",
                 fitted: Iterable[str] = (), drying: DryingSpec | None = None, view: View | None = None,
                 absorbent: bool = True, rim: bool = True, walls: np.ndarray | None = None,
-                surface_forces: bool = False, **cfg_kw) -> Scene:
-    """Assemble a paint scene from ``blocks`` = [(positions, material name, pigment C, velocity)]
-    (m, -, mass fraction, m/s) of ``materials`` (name -> parameter values) on the sheet
+                surface_forces: bool = False, pigments: Mapping[str, str] | None = None, **cfg_kw) -> Scene:
+    """Assemble a paint scene from ``blocks`` = [(positions, material name, pigment C, velocity[,
+    pigment name])] (m, -, mass fraction, m/s, a :mod:`jaxpaint.colour` library name) of
+    ``materials`` (name -> parameter values), coloured as :func:`pigment_columns` says
+    (``pigments``: material -> pigment name, replacing the blocks' own), on the sheet
     ``paper_x`` (:func:`~jaxpaint.scenes.geometry.paper`; ``absorbent`` False makes it a plate
     that drinks nothing) in a rim 8 spacings high (``rim``), with extra non-absorbing ``walls``
     (e.g. a tank); ``surface_forces`` switches surface tension and adhesion on. The stages
@@ -123,11 +174,12 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[st
     names = list(materials)
     x = np.concatenate([b[0] for b in blocks])
     mat = np.concatenate([np.full(len(b[0]), names.index(b[1]), np.int32) for b in blocks])
-    pig = np.concatenate([np.full((len(b[0]), 1), b[2]) for b in blocks])
+    colours, column = pigment_columns(blocks, names, pigments)
+    pig = np.concatenate([np.tile(np.eye(len(colours))[c] * b[2], (len(b[0]), 1)) for b, c in zip(blocks, column)])
     v = np.concatenate([np.broadcast_to(np.asarray(b[3], float), b[0].shape) for b in blocks])
     has_paper = paper_x is not None and len(paper_x) > 0
     has_walls = walls is not None and len(walls) > 0
-    feats = features_for(materials, 1, has_paper and absorbent, viscosity, fitted, surface_forces)
+    feats = features_for(materials, len(colours), has_paper and absorbent, viscosity, fitted, surface_forces)
     substeps = diffusion_substeps(dt, 2 * dp, materials) if feats.diffusion else 1
     # loud failure on a blow-up: speed limit 10 x (initial + free-fall speed from the top)
     if "speed_limit" not in cfg_kw:
@@ -151,17 +203,20 @@ def paint_scene(name: str, dim: int, dp: float, dt: float, materials: Mapping[st
     boundary = np.concatenate(parts) if parts else None
     paper = np.concatenate(drinks) if parts else None
     return build_scene(name, cfg, params, x, mat, boundary_x=boundary, paper=paper, pigment=pig, v=v,
-                       default_steps=steps, drying=drying, view=view)
+                       default_steps=steps, drying=drying, view=replace(view or View(), pigments=colours))
 
 
 def _binder_in_solvent(name: str, dim: int, dp: float, dt: float, materials, half: float, depth: float,
-                       binder: list[np.ndarray], steps: int, **kw) -> Scene:
-    """Shapes of binder paint (pigment C0) in a solvent layer ``depth`` (m) deep over the square
-    (band in 2D) of half-width ``half`` (m), on absorbent paper 4 spacings wider on every side."""
+                       binder: list[np.ndarray], steps: int, pigment: str | Sequence[str] = DEFAULT_PIGMENT,
+                       **kw) -> Scene:
+    """Shapes of binder paint (pigment C0, of the library pigment ``pigment``, or one name per
+    shape) in a solvent layer ``depth`` (m) deep over the square (band in 2D) of half-width
+    ``half`` (m), on absorbent paper 4 spacings wider on every side."""
     y = (-half, half) if dim == 3 else (None, None)
     film = geo.layer(dim, -half, half, 0.0, depth, dp, *y)
     paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
-    blocks = [(film, "solvent", 0.0, 0.0)] + [(b, "binder", PAINT_C0, 0.0) for b in binder]
+    colours = [pigment] * len(binder) if isinstance(pigment, str) else list(pigment)
+    blocks = [(film, "solvent", 0.0, 0.0)] + [(b, "binder", PAINT_C0, 0.0, c) for b, c in zip(binder, colours)]
     return paint_scene(name, dim, dp, dt, materials, blocks, paper, steps=steps, **kw)
 
 
@@ -175,7 +230,8 @@ def watercolor_drop(dim: int = 2, spacing: float | None = None, dt: float | None
     r = 4 * dp
     centre = (0.0, 2 * dp + r) if dim == 2 else (0.0, 0.0, 2 * dp + r)
     return _binder_in_solvent("watercolor_drop", dim, dp, dt, WATERCOLOUR_MATERIALS, half, 2 * dp,
-                              [geo.ball(dim, centre, r, dp)], int(round(0.3 / dt)), viscosity="explicit",
+                              [geo.ball(dim, centre, r, dp)], int(round(0.3 / dt)),
+                              pigment=PRESET_PIGMENTS["watercolor_drop"], viscosity="explicit",
                               fitted=fitted, drying=WATERCOLOUR_DRYING,
                               view=View(extent=(-half - 4 * dp, half + 4 * dp) * (1 if dim == 2 else 2)), **kw)
 
@@ -212,7 +268,8 @@ def watercolor_stroke(dim: int = 2, spacing: float | None = None, dt: float | No
         keep = (s - s.min()) / L <= load
     paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, y[0] and y[0] - 4 * dp, y[1] and y[1] + 4 * dp)
     return paint_scene("watercolor_stroke", dim, dp, dt, WATERCOLOUR_MATERIALS,
-                       [(film, "solvent", 0.0, 0.0), (stroke[keep], "binder", PAINT_C0, 0.0)], paper,
+                       [(film, "solvent", 0.0, 0.0),
+                        (stroke[keep], "binder", PAINT_C0, 0.0, PRESET_PIGMENTS["watercolor_stroke"])], paper,
                        steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
                        drying=WATERCOLOUR_DRYING, **kw)
 
@@ -239,7 +296,8 @@ def watercolor_wash(dim: int = 2, spacing: float | None = None, dt: float | None
         wash = slab[inside]
     y = (-half - 4 * dp, half + 4 * dp) if dim == 3 else (None, None)
     paper = geo.paper(dim, -half - 4 * dp, half + 4 * dp, dp, *y)
-    return paint_scene("watercolor_wash", dim, dp, dt, WATERCOLOUR_MATERIALS, [(wash, "binder", PAINT_C0, 0.0)], paper,
+    return paint_scene("watercolor_wash", dim, dp, dt, WATERCOLOUR_MATERIALS,
+                       [(wash, "binder", PAINT_C0, 0.0, PRESET_PIGMENTS["watercolor_wash"])], paper,
                        steps=int(round(0.3 / dt)), viscosity="explicit", fitted=fitted,
                        drying=WATERCOLOUR_DRYING, **kw)
 
@@ -294,7 +352,12 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
     if dim == 2 or full:
         vel[0] = 0.3  # the painter's hand moves sideways: ropes and drips, not a pile
     vel[-1] = -1.0
-    return paint_scene("pollock_pour", dim, dp, dt, POLLOCK_MATERIALS, [(stream, "binder", PAINT_C0, vel)], paper,
+    # colours: a black rope with red drips (3D), or a stream black on one side, red on the other
+    red = stream[:, -1] > z[-1] + dp if dim == 3 and not (full and spacing is None) else stream[:, 0] > 0
+    rope, drips = PRESET_PIGMENTS["pollock_pour"]
+    return paint_scene("pollock_pour", dim, dp, dt, POLLOCK_MATERIALS,
+                       [(stream[~red], "binder", PAINT_C0, vel, rope), (stream[red], "binder", PAINT_C0, vel, drips)],
+                       paper,
                        steps=int(round(0.6 / dt)), viscosity="implicit", fitted=fitted,
                        view=View(relief=3.0), **kw)
 
@@ -317,7 +380,9 @@ def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, 
         else:
             c = (rr * math.cos(ang), rr * math.sin(ang), 2 * dp + 3 * dp)
         petals.append(geo.ball(dim, c, 3 * dp, dp))
+    rose, yellow = PRESET_PIGMENTS["flower"]
     return _binder_in_solvent("flower", dim, dp, dt, FLOWER_MATERIALS, half, 2 * dp, petals, int(round(1.0 / dt)),
+                              pigment=[yellow if k % 2 else rose for k in range(n_petals)],
                               viscosity="implicit", fitted=fitted, **kw)
 
 
@@ -335,7 +400,7 @@ def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = Non
         c = (xk, zk) if dim == 2 else (xk, 0.0, zk)
         drops.append(geo.ball(dim, c, 2.5 * dp, dp))
     return _binder_in_solvent("logo_drop", dim, dp, dt, CASA_MATERIALS, half, 4 * dp, drops, int(round(0.6 / dt)),
-                              viscosity="implicit", fitted=fitted, **kw)
+                              pigment=PRESET_PIGMENTS["logo_drop"], viscosity="implicit", fitted=fitted, **kw)
 
 
 def viscoelastic_compare(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
@@ -351,7 +416,7 @@ def viscoelastic_compare(dim: int = 2, spacing: float | None = None, dt: float |
     for k, name in enumerate(VISCOELASTIC_MATERIALS):
         xk = (k - 1) * 4 * r
         c = (xk, z0 + r) if dim == 2 else (xk, 0.0, z0 + r)
-        blobs.append((geo.ball(dim, c, r, dp), name, PAINT_C0, 0.0))
+        blobs.append((geo.ball(dim, c, r, dp), name, PAINT_C0, 0.0, PRESET_PIGMENTS["viscoelastic_compare"][name]))
     side = 8 * r
     paper = geo.paper(dim, -side, side, dp, -2 * r, 2 * r)
     return paint_scene("viscoelastic_compare", dim, dp, dt, VISCOELASTIC_MATERIALS, blobs, paper,
