@@ -376,7 +376,9 @@ def advect_pigment(sigma: Float[Array, "h w p"], h_old: Float[Array, "h w"], qx,
         .at[:, 1:].add(jnp.maximum(-qx, 0) * dt / dx)
     if qy is not None:
         out_vol = out_vol.at[:-1, :].add(jnp.maximum(qy, 0) * dt / dy).at[1:, :].add(jnp.maximum(-qy, 0) * dt / dy)
-    cap = jnp.minimum(1.0, h_old / jnp.maximum(out_vol, 1e-300))[..., None]  # outflow ≤ content
+    # outflow ≤ content (double where: no 0 · ∞ in the gradient where nothing flows out)
+    over = out_vol > h_old
+    cap = jnp.where(over, h_old / jnp.where(over, out_vol, 1.0), 1.0)[..., None]
     c = conc * cap
     fx = (jnp.maximum(qx, 0)[..., None] * c[:, :-1] + jnp.minimum(qx, 0)[..., None] * c[:, 1:]) * dt / dx
     new = sigma.at[:, :-1].add(-fx).at[:, 1:].add(fx)

@@ -1,0 +1,384 @@
+"""The film phase: paint on the paper grid from wet to dry (docs/model.md §12.2, Eqs. 36–41).
+
+Our [PROPOSAL] for items 1–2 of issue 14. After the SPH phase the liquid on the paper becomes a
+film on the image grid (:func:`hand_off`, Eq. 36, conserving liquid and pigment to round-off),
+and one film model carries it through seconds to minutes until it is dry (:func:`run`):
+
+- **flow** (Eqs. 31–35, :mod:`.thin_film`): lubrication under gravity and surface tension with
+  the paint's viscosity, semi-implicit, over a precursor film h_p;
+- **pigment** carried by the flow's face fluxes (upwind, :func:`.thin_film.advect_pigment`) and
+  dispersed with the diffusivity weight ω_D (Eq. 37, backward Euler, flux form);
+- **uptake** into the porous paper by Lucas–Washburn (Eqs. 9–10, 9a–9c on the grid,
+  :func:`.thin_film.washburn_uptake`) with the hydrostatic pressure ρ g h; the pigment the liquid
+  carries in is filtered and held by the paper (Eq. 38);
+- **wicking** of the absorbed liquid sideways in the paper, ∂s/∂t = ∇·(D_w s³ ∇s) (Eq. 9e on the
+  grid, backward Euler with the coefficient of the old step, flux form; Eq. 39);
+- **evaporation** at J₀ per unit area, enhanced toward the contact line as d^(−λ) (Deegan 2000;
+  the drying stage's profile, §13), never below the precursor (Eq. 40);
+- **settling** of the suspended pigment onto the paper at the Stokes velocity v_s: a share
+  1 − exp(−v_s Δt / h_liquid) per step, all of it once the film has dried (Eq. 41).
+
+The state (:class:`FilmState`) holds the film height h (m, precursor included), the suspended
+pigment σ and the pigment held by the paper (kg/m² per pigment), the wet depth l in the paper
+(m; the pores hold φ l of liquid per unit area) and the evaporated liquid (m), so that the budgets
+Σ (h − h_p + φ l + evaporated) ΔA and Σ (σ + deposited) ΔA are conserved to round-off (every
+exchange is booked once on each side, every transport in flux form).
+
+Steps are operator-split in that order, with the adaptive step of Eq. 35 on the flow
+(:class:`.thin_film.Controller`): a rejected step is data (the state is kept, Δt shrinks), so a
+run is a fixed-length ``lax.scan`` of tries that reverse mode can traverse (each try
+checkpointed). Differentiable in the paint's parameters (:class:`FilmPaint`) and the initial
+fields; Δt carries no gradient.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.sparse.linalg import cg
+from jaxtyping import Array, Float
+
+from ..physics.absorption import washburn_coefficient
+from ..physics.wicking import wicking_diffusivity
+from . import thin_film as tf
+from .drying import edge_distance
+
+GRAVITY = 9.81
+
+
+class FilmPaint(eqx.Module):
+    """The film's liquid (differentiable leaves): one mixture of the paint's materials.
+
+    ``viscosity`` μ (Pa s), ``surface_tension`` γ (N/m), ``density`` ρ (kg/m³),
+    ``capillary_radius`` r_c (m), ``contact_angle`` θ (rad), ``diffusivity`` ω_D (m²/s, the
+    pigment's dispersion in the film), ``evaporation_rate`` J₀ (m/s of liquid thickness),
+    ``edge_exponent`` λ of the contact-line enhancement, ``settling_velocity`` v_s (m/s),
+    ``gravity`` g (m/s²)."""
+
+    viscosity: float | Array = 1e-2
+    surface_tension: float | Array = 0.072
+    density: float | Array = 1000.0
+    capillary_radius: float | Array = 0.0
+    contact_angle: float | Array = 0.0
+    diffusivity: float | Array = 0.0
+    evaporation_rate: float | Array = 1e-7
+    edge_exponent: float | Array = 0.5
+    settling_velocity: float | Array = 5e-7
+    gravity: float | Array = GRAVITY
+
+
+class FilmGrid(eqx.Module):
+    """Static configuration of the film phase: the paper grid and the paper.
+
+    ``extent`` (x0, x1, y0, y1) m and ``shape`` (H, W) of the image grid (H = 1: a 2D scene's
+    plane film, per unit depth); ``paper_thickness`` H_p (m) and ``paper_porosity`` φ;
+    ``precursor`` h_p (m, Eq. 33); ``dispersion``, ``absorption``, ``wicking``, ``evaporation``:
+    which terms are compiled (a scene pays only for the physics it uses); ``solver_iterations``:
+    the cap of the conjugate gradients of Eqs. 37 and 39; ``max_enhancement``: the cap of the
+    contact-line factor of Eq. 40."""
+
+    extent: tuple[float, float, float, float] = eqx.field(static=True)
+    shape: tuple[int, int] = eqx.field(static=True)
+    paper_thickness: float = eqx.field(static=True, default=2e-4)
+    paper_porosity: float = eqx.field(static=True, default=0.5)
+    precursor: float = eqx.field(static=True, default=2e-6)
+    dispersion: bool = eqx.field(static=True, default=True)
+    absorption: bool = eqx.field(static=True, default=True)
+    wicking: bool = eqx.field(static=True, default=True)
+    evaporation: bool = eqx.field(static=True, default=True)
+    solver_iterations: int = eqx.field(static=True, default=200)
+    max_enhancement: float = eqx.field(static=True, default=10.0)
+
+    def __check_init__(self):
+        h, w = self.shape
+        x0, x1, y0, y1 = self.extent
+        if not (h >= 1 and w >= 2 and x1 > x0 and (h == 1 or y1 > y0)):
+            raise ValueError(f"FilmGrid: shape (H ≥ 1, W ≥ 2) and an extent with x1 > x0 (y1 > y0 for H > 1) "
+                             f"are required, got shape {self.shape!r}, extent {self.extent!r}")
+        if not (self.paper_thickness > 0 and 0 < self.paper_porosity <= 1 and self.precursor > 0):
+            raise ValueError(f"FilmGrid: paper_thickness > 0, 0 < paper_porosity ≤ 1 and precursor > 0 are "
+                             f"required, got {self.paper_thickness!r}, {self.paper_porosity!r}, {self.precursor!r}")
+
+    @property
+    def dx(self) -> float:
+        return (self.extent[1] - self.extent[0]) / self.shape[1]
+
+    @property
+    def dy(self) -> float:
+        return (self.extent[3] - self.extent[2]) / self.shape[0] if self.shape[0] > 1 else 1.0
+
+    @property
+    def cell_area(self) -> float:
+        """ΔA (m²; m, per unit depth, for H = 1)."""
+        return self.dx * self.dy
+
+
+class FilmState(eqx.Module):
+    """Fields of the film phase on the grid (module docstring): ``height`` h (m, with the
+    precursor), ``suspended`` σ and ``deposited`` (kg/m², per pigment), ``depth`` l (m, the wet
+    depth in the paper), ``evaporated`` (m of liquid), ``time`` (s)."""
+
+    height: Float[Array, "h w"]
+    suspended: Float[Array, "h w p"]
+    deposited: Float[Array, "h w p"]
+    depth: Float[Array, "h w"]
+    evaporated: Float[Array, "h w"]
+    time: Float[Array, ""]
+
+
+def budgets(state: FilmState, grid: FilmGrid) -> dict[str, np.ndarray]:
+    """Liquid (m³; m² in 2D) on the paper, in the pores and evaporated, and pigment (kg; kg/m)
+    suspended and held by the paper, summed in float64: the conserved totals of the phase."""
+    a = grid.cell_area
+    h = np.asarray(state.height, np.float64) - grid.precursor
+    pores = grid.paper_porosity * np.asarray(state.depth, np.float64)
+    evap = np.asarray(state.evaporated, np.float64)
+    sus = np.asarray(state.suspended, np.float64).sum((0, 1)) * a
+    dep = np.asarray(state.deposited, np.float64).sum((0, 1)) * a
+    return {"film_liquid": h.sum() * a, "pore_liquid": pores.sum() * a, "evaporated": evap.sum() * a,
+            "liquid_total": (h + pores + evap).sum() * a, "pigment_suspended": sus, "pigment_paper": dep,
+            "pigment_total": sus + dep}
+
+
+# ---------------------------------------------------------------------------------------------
+# Hand-off from the SPH phase (Eq. 36)
+# ---------------------------------------------------------------------------------------------
+
+class HandOff(NamedTuple):
+    """What :func:`hand_off` returns: the film's initial state, its paint (liquid-volume-weighted
+    mixture of the materials on the paper), and the share of the liquid volume that was still
+    moving faster than ``flight_speed`` when it was handed over (m³/m³)."""
+
+    state: FilmState
+    paint: FilmPaint
+    moving: float
+
+
+def hand_off(sph_state, params, grid: FilmGrid, radius: float | None = None, drying=None,
+             flight_speed: float = 0.05) -> HandOff:
+    """The SPH state on the paper as film fields (Eq. 36), conserving liquid and pigment.
+
+    Each fluid particle's remaining liquid volume V_i (1 − a_i) (V_i = m_i/ρ0_i) and pigment
+    m_i (1 − a_i) C_i are spread on the grid below it with the discretely normalised splat of
+    :func:`jaxpaint.render.splat` (weights summing to 1 per particle), so Σ h ΔA is the liquid
+    volume to round-off where ``grid.extent`` covers every splat; the paper's pigment (surface and
+    pores) becomes the deposited field, its pore liquid the wet depth l = (pore volume per area)/φ
+    (liquid above a full column, l > H_p, returns to the film). The film's paint is each
+    parameter of ``params`` (:class:`jaxpaint.params.Materials`) weighted by the liquid volume of
+    each material; ``drying`` (:class:`jaxpaint.film.drying.Drying`) gives J₀, λ and v_s.
+    Every particle is handed over below where it is (one still falling lands there); the share
+    of the liquid moving faster than ``flight_speed`` (m/s) is reported (``HandOff.moving``)."""
+    from .. import render
+
+    f, b = sph_state.fluid, sph_state.boundary
+    dtype = f.x.dtype
+    rho0 = jnp.asarray(params.rest_density, dtype)[f.material]
+    volume = f.mass * (1.0 - f.absorbed) / rho0  # m³ (m² in 2D)
+    pig = render.fluid_pigment_mass(sph_state)
+    r = render.default_radius(sph_state) if radius is None else float(radius)
+    shape, extent = tuple(grid.shape), tuple(map(float, grid.extent))
+    fluid_u = f.x[:, :2] if f.x.shape[-1] == 3 else f.x[:, :1]  # paper-plane coordinates
+    paper_u = b.x[:, :2] if b.x.shape[-1] == 3 else b.x[:, :1]
+    film = render.splat(fluid_u, jnp.concatenate([volume[:, None], pig], axis=1), extent, shape, r)
+    height, suspended = film[..., 0], film[..., 1:]
+    pore_volume = jnp.sum(b.pore_liquid, axis=1)
+    paper = render.splat(paper_u, jnp.concatenate([pore_volume[:, None], b.pigment + b.pore_pigment], axis=1),
+                         extent, shape, r)
+    pore_depth = paper[..., 0] / grid.paper_porosity
+    depth = jnp.minimum(pore_depth, grid.paper_thickness)
+    height = height + grid.paper_porosity * (pore_depth - depth) + grid.precursor
+    deposited = paper[..., 1:]
+    # the film's paint: every material parameter weighted by that material's liquid on the paper
+    n_mat = jnp.asarray(params.rest_density).shape[0]
+    share = jax.ops.segment_sum(volume, f.material, num_segments=n_mat)
+    share = share / jnp.maximum(jnp.sum(share), jnp.finfo(dtype).tiny)
+
+    def mix(values):
+        return jnp.sum(share * jnp.asarray(values, dtype))
+
+    dry = {} if drying is None else {"evaporation_rate": drying.evaporation_rate, "edge_exponent": drying.edge_exponent,
+                                     "settling_velocity": drying.settling_velocity}
+    paint = FilmPaint(viscosity=mix(params.viscosity), surface_tension=mix(params.surface_tension),
+                      density=mix(params.rest_density), capillary_radius=mix(params.capillary_radius),
+                      contact_angle=mix(params.contact_angle), diffusivity=mix(params.diffusivity_weight), **dry)
+    # what was still moving at the hand-off (a hint that the SPH phase ended early)
+    speed = np.linalg.norm(np.asarray(f.v, np.float64), axis=1)
+    vol = np.asarray(volume, np.float64)
+    moving = float(vol[speed > flight_speed].sum() / max(vol.sum(), 1e-300))
+    zeros = jnp.zeros(shape, dtype)
+    state = FilmState(height=height.astype(dtype), suspended=suspended.astype(dtype),
+                      deposited=deposited.astype(dtype), depth=depth.astype(dtype), evaporated=zeros,
+                      time=jnp.zeros((), dtype))
+    return HandOff(state, paint, moving)
+
+
+# ---------------------------------------------------------------------------------------------
+# One step (Eqs. 36–41)
+# ---------------------------------------------------------------------------------------------
+
+def _face_mean(a):
+    ax = 0.5 * (a[:, 1:] + a[:, :-1])
+    ay = 0.5 * (a[1:, :] + a[:-1, :]) if a.shape[0] > 1 else None
+    return ax, ay
+
+
+def implicit_exchange(amount: Float[Array, "h w"], weight: Float[Array, "h w"], kx, ky, dt, grid: FilmGrid
+                      ) -> Float[Array, "h w"]:
+    """One backward-Euler step of ``∂(w u)/∂t = ∇·(k ∇u)`` for the field ``amount`` = w u, in flux
+    form (Eqs. 37, 39): solve ``w u' − Δt ∇·(k ∇u') = amount`` by conjugate gradients (Jacobi
+    preconditioned, at most ``grid.solver_iterations``), then return
+    ``amount + Δt ∇·(k ∇u')`` — so Σ amount is conserved to round-off whatever the residual.
+    ``kx``, ``ky`` are the face coefficients (units of w × m²/s), ``weight`` w > 0; ``amount``
+    may carry a trailing axis of fields that share the operator ([H, W, P])."""
+    dx, dy = grid.dx, grid.dy
+    shape = amount.shape
+    if amount.ndim == 3:  # several fields (e.g. one per pigment) on one operator: [H, W, P]
+        weight, kx = weight[..., None], kx[..., None]
+        ky = None if ky is None else ky[..., None]
+
+    def flux_div(u):  # −∇·(k ∇u)
+        return tf.divergence(*tf.face_fluxes(u, kx, ky, dx, dy), dx, dy, shape)
+
+    # the diagonal of −∇·(k∇): each face's coefficient over the spacing², on both of its cells
+    d = jnp.zeros(shape, amount.dtype).at[:, :-1].add(kx / dx ** 2).at[:, 1:].add(kx / dx ** 2)
+    if ky is not None:
+        d = d.at[:-1, :].add(ky / dy ** 2).at[1:, :].add(ky / dy ** 2)
+    diag = jax.lax.stop_gradient(weight + dt * d)
+    u0 = amount / weight
+    u, _ = cg(lambda u: weight * u + dt * flux_div(u), amount, x0=u0, M=lambda r: r / diag,
+              maxiter=grid.solver_iterations, tol=1e-9 if amount.dtype == jnp.float64 else 1e-6)
+    return amount - dt * flux_div(u)
+
+
+class StepDiagnostics(NamedTuple):
+    """Per try: the flow's new height (for the controller), the flow solve's relative residual."""
+
+    flow_height: Float[Array, "h w"]
+    residual: Float[Array, ""]
+
+
+def step(state: FilmState, dt, paint: FilmPaint, grid: FilmGrid) -> tuple[FilmState, StepDiagnostics]:
+    """One operator-split step of length ``dt`` (s): flow and advection (Eqs. 31–35), dispersion
+    (37), uptake with filtration (38), wicking (39), evaporation (40), settling (41)."""
+    dx, dy, hp = grid.dx, grid.dy, grid.precursor
+    h, sig, dep, depth, evap = state.height, state.suspended, state.deposited, state.depth, state.evaporated
+    film = tf.ThinFilm(viscosity=paint.viscosity, surface_tension=paint.surface_tension, density=paint.density,
+                       gravity=paint.gravity, precursor=hp)
+    flow = tf.step(h, dt, film, dx, dy)
+    sig = tf.advect_pigment(sig, h, flow.qx, flow.qy, dt, dx, dy)
+    h = flow.h
+    if grid.dispersion:
+        # Eq. 37: ∂σ/∂t = ∇·(ω_D h ∇c), c = σ/h, per pigment
+        hx, hy = _face_mean(h)
+        kx = paint.diffusivity * hx
+        ky = None if hy is None else paint.diffusivity * hy
+        sig = implicit_exchange(sig, h, kx, ky, dt, grid)
+    if grid.absorption:
+        # Eq. 38: Washburn with p_h = ρ g h of the film above; the liquid taken carries its pigment
+        K = washburn_coefficient(paint.capillary_radius, paint.surface_tension, paint.contact_angle, paint.viscosity,
+                                 paint.density * paint.gravity * jnp.maximum(h - hp, 0.0))
+        h_new, depth = tf.washburn_uptake(h, depth, K, grid.paper_thickness, grid.paper_porosity, dt, precursor=hp)
+        carried = sig * ((h - h_new) / h)[..., None]
+        sig, dep, h = sig - carried, dep + carried, h_new
+    if grid.wicking:
+        # Eq. 39: φ H ∂s/∂t = ∇·(φ H D_w s³ ∇s), s = l/H, coefficient of the old step
+        H, phi = grid.paper_thickness, grid.paper_porosity
+        s = depth / H
+        d_w = wicking_diffusivity(paint.capillary_radius, paint.surface_tension, paint.contact_angle, paint.viscosity)
+        sx, sy = _face_mean(s)
+        kx = phi * H * d_w * sx ** 3
+        ky = None if sy is None else phi * H * d_w * sy ** 3
+        depth = implicit_exchange(phi * H * s, jnp.full_like(s, phi * H), kx, ky, dt, grid) / phi
+    if grid.evaporation:
+        # Eq. 40: J = J₀ (d / d̄)^(−λ) over the wet film (d: distance to its contact line), mean J₀
+        liquid = h - hp
+        wet = jax.lax.stop_gradient(liquid > 0.5 * hp)  # thinner than half the precursor is dry
+        d = jax.lax.stop_gradient(edge_distance(wet, dx, dy if grid.shape[0] > 1 else 1.0))
+        d_mean = jnp.sum(jnp.where(wet, d, 0.0)) / jnp.maximum(jnp.sum(wet), 1)
+        profile = jnp.where(wet, jnp.minimum((jnp.maximum(d, 1e-30) / jnp.maximum(d_mean, 1e-30)) ** (-paint.edge_exponent),
+                                             grid.max_enhancement), 0.0)
+        profile = profile * jnp.sum(wet) / jnp.maximum(jnp.sum(profile), 1e-30)
+        lost = jnp.minimum(paint.evaporation_rate * profile * dt, liquid)
+        h, evap = h - lost, evap + lost
+    # Eq. 41: settling, a share 1 − exp(−v_s Δt / h_liquid), everything once the film has dried
+    liquid = jnp.maximum(h - hp, 0.0)
+    settle = -jnp.expm1(-paint.settling_velocity * dt / (liquid + 1e-3 * hp))
+    fallen = sig * settle[..., None]
+    sig, dep = sig - fallen, dep + fallen
+    new = FilmState(height=h, suspended=sig, deposited=dep, depth=depth, evaporated=evap, time=state.time + dt)
+    return new, StepDiagnostics(flow.h, flow.residual)
+
+
+# ---------------------------------------------------------------------------------------------
+# A run (adaptive step, Eq. 35)
+# ---------------------------------------------------------------------------------------------
+
+class RunStats(NamedTuple):
+    """Accepted and rejected tries, the last proposed Δt (s), the largest accepted residual and
+    whether ``t_end`` was reached within the tries."""
+
+    accepted: Array
+    rejected: Array
+    dt: Array
+    residual: Array
+    finished: Array
+
+
+def run(state: FilmState, t_end, paint: FilmPaint, grid: FilmGrid, dt0=1e-3,
+        controller: tf.Controller | None = None, max_steps: int = 400) -> tuple[FilmState, RunStats]:
+    """Carry the film from ``state.time`` to ``t_end`` (s): a ``lax.scan`` of ``max_steps`` tries
+    (each checkpointed), each of ``min(Δt, t_end − t)``, accepted or rejected by the controller of
+    Eq. 35 on the flow's change of h (a rejection keeps the state). Returns the state and
+    :class:`RunStats`; reverse-mode differentiable in ``paint`` and the state."""
+    controller = tf.Controller(dt_max=10.0) if controller is None else controller
+    dtype = state.height.dtype
+    t_end_ = jnp.asarray(t_end, dtype)
+
+    @jax.checkpoint
+    def body(carry, _):
+        st, dt, acc, rej, worst = carry
+
+        def attempt(_):
+            dt_try = jnp.minimum(dt, t_end_ - st.time)
+            new, diag = step(st, dt_try, paint, grid)
+            ok, dt_next = controller.decide(dt_try, jax.lax.stop_gradient(st.height),
+                                            jax.lax.stop_gradient(diag.flow_height), diag.residual, grid.precursor)
+            ok = ok & jnp.all(jnp.isfinite(new.height))
+            dt_next = jnp.where(ok & (dt_try < dt), dt, dt_next)
+            new = eqx.tree_at(lambda s: s.time, new, jnp.where(dt_try >= t_end_ - st.time, t_end_, new.time))
+            kept = jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, st)
+            return kept, jax.lax.stop_gradient(dt_next), acc + ok, rej + (~ok), jnp.where(ok, jnp.maximum(worst, diag.residual), worst)
+
+        return jax.lax.cond(st.time >= t_end_, lambda _: carry, attempt, None), None
+
+    init = (state, jnp.asarray(dt0, dtype), jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), jnp.zeros((), dtype))
+    (st, dt, acc, rej, worst), _ = jax.lax.scan(body, init, None, length=max_steps)
+    return st, RunStats(acc, rej, dt, worst, st.time >= t_end_)
+
+
+def grid_for(scene, sph_state, resolution: float | None = None, **options) -> FilmGrid:
+    """The film grid under a scene's SPH state: the image extent that covers the liquid and the
+    paper (:func:`jaxpaint.render.image_extent`), cells of ``resolution`` m (default half the
+    particle spacing), the scene's paper (``cfg.paper_thickness``, ``cfg.paper_porosity``);
+    ``options`` set the other :class:`FilmGrid` fields."""
+    from .. import render
+
+    extent = tuple(map(float, render.image_extent(sph_state, include_paper=True)))
+    res = 0.5 * float(scene.cfg.spacing) if resolution is None else float(resolution)
+    shape = render.image_shape(extent, 1.0 / res, dim=scene.cfg.dim)  # (pixels per metre)
+    return FilmGrid(extent=extent, shape=tuple(map(int, shape)), paper_thickness=float(scene.cfg.paper_thickness),
+                    paper_porosity=float(scene.cfg.paper_porosity), **options)
+
+
+def dried(state: FilmState, grid: FilmGrid) -> Float[Array, "h w p"]:
+    """The pigment on the paper once the film has dried (kg/m²): what the paper holds plus what
+    is still suspended (it settles where it is when the last liquid goes)."""
+    return state.deposited + state.suspended
+
+
+__all__ = ["FilmGrid", "FilmPaint", "FilmState", "HandOff", "RunStats", "StepDiagnostics", "budgets", "dried",
+           "grid_for", "hand_off", "implicit_exchange", "run", "step"]

@@ -1,0 +1,192 @@
+"""The film phase (docs/model.md §12.2, Eqs. 36–41): the SPH state handed over to a film on the
+paper grid conserving liquid and pigment, and one film model from wet to dry — uptake that
+follows Lucas–Washburn to saturation, evaporation at J₀ (mean) with the contact-line
+enhancement, Stokes settling, pigment dispersion whose variance grows as 2 ω_D t — with budgets
+exact to round-off over a whole run and gradients that match finite differences."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxpaint as jp
+from jaxpaint.film import phase
+from jaxpaint.film.thin_film import Controller
+from jaxpaint.io import conservation
+
+W = 200
+DX = 1e-4  # 2 cm of 1D film
+H_PAPER = 1e-3
+PHI = 0.5
+
+
+@pytest.fixture(scope="module")
+def x64():
+    with jax.enable_x64(True):
+        yield
+
+
+@pytest.fixture(scope="module")
+def line(x64):
+    """A 1D grid, all terms compiled, one compiled run shared by the flat-film tests (the terms
+    are switched off through the paint: r_c = 0 drinks nothing, J₀ = 0 keeps the liquid...)."""
+    grid = phase.FilmGrid(extent=(0.0, W * DX, -0.5, 0.5), shape=(1, W), paper_thickness=H_PAPER,
+                          paper_porosity=PHI)
+    run = jax.jit(phase.run, static_argnames=("grid", "max_steps", "controller"))
+    return grid, run
+
+
+def flat(grid, h, sigma=None, depth=0.0):
+    shape = grid.shape
+    h = jnp.broadcast_to(jnp.asarray(h, jnp.float64), shape) + grid.precursor
+    sigma = jnp.zeros(shape + (1,)) if sigma is None else jnp.asarray(sigma, jnp.float64).reshape(shape + (1,))
+    return phase.FilmState(height=h, suspended=sigma, deposited=jnp.zeros_like(sigma),
+                           depth=jnp.full(shape, depth, jnp.float64), evaporated=jnp.zeros(shape), time=jnp.zeros(()))
+
+
+QUIET = dict(capillary_radius=0.0, evaporation_rate=0.0, settling_velocity=0.0, diffusivity=0.0, viscosity=1e-3)
+
+
+def paint(**kw):
+    return phase.FilmPaint(**{**QUIET, **kw})
+
+
+def test_uptake_from_a_film_follows_washburn_and_stops_at_saturation(line):
+    grid, run = line
+    r_c, gamma, mu = 1e-8, 0.07, 1e-3
+    K = 2 * gamma * r_c / (8 * mu)  # the hydrostatic term r_c² ρ g h is 1e-5 of it here
+    p = paint(capillary_radius=r_c, surface_tension=gamma)
+    st, stats = run(flat(grid, 1e-3), 1.0, p, grid=grid, max_steps=100)
+    assert bool(stats.finished)
+    np.testing.assert_allclose(np.asarray(st.depth), np.sqrt(2 * K * 1.0), rtol=1e-4)
+    st, _ = run(flat(grid, 1e-3), 10.0, p, grid=grid, max_steps=100)  # saturates at t = H²/2K = 2.9 s
+    np.testing.assert_allclose(np.asarray(st.depth), H_PAPER, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(st.height) - grid.precursor, 1e-3 - PHI * H_PAPER, rtol=1e-10)
+
+
+def test_evaporation_thins_a_flat_film_at_j0_and_a_dried_film_leaves_its_pigment_on_the_paper(line):
+    grid, run = line
+    J = 1e-6
+    p = paint(evaporation_rate=J, edge_exponent=0.0, settling_velocity=1e-7)
+    st, _ = run(flat(grid, 1e-4, sigma=np.full(W, 1e-3)), 20.0, p, grid=grid, max_steps=100)
+    # the grid's walls are the film's edge: the whole film evaporates at J₀ when λ = 0
+    np.testing.assert_allclose(np.asarray(st.height) - grid.precursor, 1e-4 - 20 * J, rtol=1e-9)
+    st, _ = run(flat(grid, 1e-5, sigma=np.full(W, 1e-3)), 30.0, p, grid=grid, max_steps=100)  # dry at 10 s
+    np.testing.assert_allclose(np.asarray(st.height), grid.precursor, rtol=1e-12)
+    assert float(jnp.max(st.suspended)) < 1e-12
+    np.testing.assert_allclose(np.asarray(st.deposited)[..., 0], 1e-3, rtol=1e-12)
+
+
+def test_evaporation_is_faster_at_the_contact_line_and_its_mean_is_j0(line):
+    grid, run = line
+    x = (np.arange(W) + 0.5) * DX
+    R, centre = 5e-3, W * DX / 2
+    cap = np.maximum(1e-4 * (1 - ((x - centre) / R) ** 2), 0.0)  # a drop 10 mm wide, 0.1 mm high
+    J, t = 1e-7, 0.5  # short enough that no cell at the edge runs dry (it would then lose less)
+    viscous = paint(evaporation_rate=J, edge_exponent=0.5, viscosity=1e6)  # it cannot flow in 0.5 s
+    st, _ = run(flat(grid, cap), t, viscous, grid=grid, max_steps=100)
+    lost = np.asarray(st.evaporated)[0]
+    wet = cap > 0.5 * grid.precursor
+    np.testing.assert_allclose(lost.sum(), J * t * wet.sum(), rtol=1e-9)  # mean flux J₀ over the wet film
+    edge, middle = lost[np.flatnonzero(wet)[0]], lost[W // 2]
+    assert edge > 3 * middle  # Deegan: J ∝ d^(−1/2), the edge cell is ~1/50 of the half width away
+
+
+def test_settling_empties_the_film_exponentially_at_the_stokes_velocity(line):
+    grid, run = line
+    v_s, h, t = 1e-6, 1e-4, 30.0
+    st, _ = run(flat(grid, h, sigma=np.full(W, 1e-3)), t, paint(settling_velocity=v_s), grid=grid, max_steps=100)
+    np.testing.assert_allclose(np.asarray(st.suspended)[..., 0], 1e-3 * np.exp(-v_s * t / h), rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(st.suspended + st.deposited), 1e-3, rtol=1e-12)
+
+
+def test_dispersion_spreads_pigment_with_variance_growing_as_two_omega_t(line):
+    grid, run = line
+    x = (np.arange(W) + 0.5) * DX
+    s0, D, t = 1e-3, 1e-8, 20.0
+    centre = W * DX / 2
+    sigma = np.exp(-0.5 * ((x - centre) / s0) ** 2)
+    st, stats = run(flat(grid, 1e-4, sigma=sigma), t, paint(diffusivity=D), grid=grid, max_steps=100)
+    out = np.asarray(st.suspended)[0, :, 0]
+    var0 = np.sum(sigma * (x - centre) ** 2) / sigma.sum()
+    var = np.sum(out * (x - centre) ** 2) / out.sum()
+    assert int(stats.accepted) >= 3
+    assert var - var0 == pytest.approx(2 * D * t, rel=1e-3)
+    assert out.sum() == pytest.approx(sigma.sum(), rel=1e-12)
+
+
+# -- from the SPH phase ------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def drop(x64):
+    """The 2D watercolour drop on a thick, thirsty paper after 100 SPH steps, handed over."""
+    scene = jp.make_scene("watercolor_drop", dim=2, paper_thickness=3e-4)
+    scene = scene.with_params(scene.params.set("solvent.capillary_radius", 1e-6))
+    res = jp.simulate(scene, 100, chunk=100)
+    grid = phase.grid_for(res.scene, res.state)
+    from jaxpaint.render import drying_for
+
+    drying = drying_for(res.scene, params=res.scene.params)[0]
+    return res, grid, phase.hand_off(res.state, res.scene.params, grid, drying=drying)
+
+
+def test_hand_off_keeps_the_liquid_and_the_pigment_of_the_sph_state(drop):
+    res, grid, ho = drop
+    c = conservation(res.state)
+    f = res.state.fluid
+    rho0 = np.asarray(res.scene.params.rest_density)[np.asarray(f.material)]
+    liquid = np.sum(np.asarray(f.mass) * (1 - np.asarray(f.absorbed)) / rho0)
+    pores = np.asarray(res.state.boundary.pore_liquid).sum()
+    assert pores > 0.01 * liquid  # the paper has drunk: the pores' liquid is handed over too
+    b = phase.budgets(ho.state, grid)
+    assert b["liquid_total"] == pytest.approx(liquid + pores, rel=1e-12)
+    assert b["pigment_total"][0] == pytest.approx(c["pigment_total_kg"][0], rel=1e-12)
+    assert b["pigment_paper"][0] == pytest.approx(c["pigment_paper_kg"][0], rel=1e-12)
+    # the mixture is between its materials (solvent water, binder gum): its viscosity in between
+    mus = np.asarray(res.scene.params.viscosity)
+    assert mus.min() <= float(ho.paint.viscosity) <= mus.max()
+
+
+def test_a_film_run_from_the_hand_off_conserves_liquid_and_pigment_to_round_off(drop):
+    res, grid, ho = drop
+    b0 = phase.budgets(ho.state, grid)
+    run = jax.jit(phase.run, static_argnames=("grid", "max_steps", "controller"))
+    st, stats = run(ho.state, 60.0, ho.paint, grid=grid, max_steps=200)
+    b1 = phase.budgets(st, grid)
+    assert bool(stats.finished)
+    assert b1["pore_liquid"] > b0["pore_liquid"] and b1["evaporated"] > 0  # it soaked and dried
+    assert b1["pigment_paper"][0] > b0["pigment_paper"][0]
+    assert b1["liquid_total"] == pytest.approx(b0["liquid_total"], rel=1e-12)
+    assert b1["pigment_total"][0] == pytest.approx(b0["pigment_total"][0], rel=1e-12)
+    assert np.all(np.asarray(st.depth) <= grid.paper_thickness * (1 + 1e-9))
+
+
+# -- gradients ---------------------------------------------------------------------------------
+
+def test_dried_image_gradients_in_viscosity_capillary_radius_and_diffusivity_match_finite_differences(line):
+    grid, run = line
+    x = (np.arange(W) + 0.5) * DX
+    centre = W * DX / 2
+    cap = np.maximum(2e-4 * (1 - ((x - centre) / 4e-3) ** 2), 0.0)
+    sigma = 1e-2 * cap / 2e-4
+    fixed = Controller(change=1e9, growth=1.0, shrink=1.0, dt_min=0.05, dt_max=0.05)  # Δt fixed: no switching
+    state = flat(grid, cap, sigma=sigma)
+    weights = jnp.asarray(np.cos(7 * x / x[-1]) + 1.5)
+
+    def loss(logs):
+        mu, r_c, D = jnp.exp(logs)
+        p = paint(viscosity=mu, capillary_radius=r_c, diffusivity=D, evaporation_rate=1e-6, settling_velocity=1e-6)
+        st, _ = phase.run(state, 1.0, p, grid, dt0=0.05, controller=fixed, max_steps=20)
+        return jnp.sum(weights * phase.dried(st, grid)[0, :, 0] * st.depth[0])
+
+    logs = jnp.log(jnp.asarray([0.05, 3e-8, 1e-8]))
+    f = jax.jit(loss)
+    g = np.asarray(jax.jit(jax.grad(loss))(logs))
+    e = 1e-5
+    for i, name in enumerate(["viscosity", "capillary_radius", "diffusivity"]):
+        du = jnp.zeros(3).at[i].set(e)
+        fd = float((f(logs + du) - f(logs - du)) / (2 * e))
+        assert abs(g[i]) > 1e-6 * abs(float(f(logs))), name
+        assert g[i] == pytest.approx(fd, rel=1e-4), name
