@@ -118,7 +118,7 @@ def test_the_three_blobs_of_the_viscoelastic_comparison_can_be_told_apart(blobs)
 def test_make_scene_takes_a_pigment_per_material(drop):
     sienna = jp.make_scene("watercolor_drop", pigments={"binder": "burnt sienna"})
     assert sienna.view.pigments == ("burnt sienna",)
-    red, green, blue = painted_colour(sienna)
+    red, _, blue = painted_colour(sienna)
     assert red > 1.5 * blue  # burnt sienna: an earth red
     b = painted_colour(drop)
     assert b[2] > 1.5 * b[0]  # the preset's own phthalo blue, for contrast
@@ -130,7 +130,7 @@ def test_make_scene_takes_a_pigment_per_material(drop):
 # --------------------------------------------------------------------------------------------
 
 def test_a_scene_file_paints_in_the_pigment_it_names(tmp_path):
-    red, green, blue = two_layer_colour(tmp_path, "burnt sienna", "burnt sienna")
+    red, _, blue = two_layer_colour(tmp_path, "burnt sienna", "burnt sienna")
     assert red > 1.5 * blue
     plain = two_layer_colour(tmp_path)  # naming none: the library's first colour, ultramarine
     assert plain[2] > 1.5 * plain[0]
@@ -155,7 +155,7 @@ def test_two_pigments_in_one_scene_mix_between_their_single_colours(tmp_path):
 # Unknown names, wherever they are given
 # --------------------------------------------------------------------------------------------
 
-def test_a_misspelt_pigment_is_an_error_naming_the_closest(tmp_path, monkeypatch):
+def test_a_misspelt_pigment_is_an_error_naming_the_closest(tmp_path):
     with pytest.raises(ValueError, match="'burnt sienna'"):
         km.pigment("burnt siena")
     with pytest.raises(ValueError, match="'phthalo blue'"):
