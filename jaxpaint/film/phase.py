@@ -374,11 +374,68 @@ def grid_for(scene, sph_state, resolution: float | None = None, **options) -> Fi
                     paper_porosity=float(scene.cfg.paper_porosity), **options)
 
 
+class FilmRun(NamedTuple):
+    """What :func:`after_sph` returns: the film's final state, its grid and paint, the hand-off
+    (its ``moving`` share), the states at the frame times, and the totals of accepted and
+    rejected tries."""
+
+    state: FilmState
+    grid: FilmGrid
+    paint: FilmPaint
+    handoff: HandOff
+    frames: list
+    accepted: int
+    rejected: int
+
+
+_RUN = jax.jit(run, static_argnames=("grid", "max_steps", "controller"))
+
+
+def after_sph(scene, sph_state, seconds: float, resolution: float | None = None, frames: int = 0,
+              controller: tf.Controller | None = None, chunk: int = 100, max_tries: int = 20000,
+              progress=None, drying=None) -> FilmRun:
+    """The film phase after an SPH run: hand ``sph_state`` of ``scene`` over (Eq. 36, on
+    :func:`grid_for`'s grid at ``resolution`` m) and carry the film ``seconds`` (s) on.
+
+    Runs in compiled chunks of ``chunk`` tries (one compilation serves them all), so a long run
+    reports ``progress(t, seconds)`` between chunks and records ``frames`` states evenly spaced in
+    time (the first at the hand-off); raises ``RuntimeError`` naming the time reached if
+    ``max_tries`` tries do not reach the end (a film the controller cannot step). ``drying``
+    defaults to the scene's (:func:`jaxpaint.render.drying_for`)."""
+    from ..render import drying_for
+
+    if not seconds > 0:
+        raise ValueError(f"after_sph: seconds must be > 0, got {seconds!r}")
+    if drying is None:
+        spec = drying_for(scene, params=scene.params)
+        drying = spec[0] if spec else None
+    grid = grid_for(scene, sph_state, resolution)
+    ho = hand_off(sph_state, scene.params, grid, drying=drying)
+    targets = np.linspace(0.0, seconds, frames)[1:] if frames > 1 else np.zeros(0)
+    state, recorded, acc, rej = ho.state, ([ho.state] if frames > 0 else []), 0, 0
+    dt = 1e-3
+    for goal in list(targets) + [seconds]:
+        while float(state.time) < goal * (1 - 1e-12):
+            state, stats = _RUN(state, goal, ho.paint, grid=grid, dt0=dt, controller=controller, max_steps=chunk)
+            acc, rej, dt = acc + int(stats.accepted), rej + int(stats.rejected), float(stats.dt)
+            if progress is not None:
+                progress(float(state.time), seconds)
+            if acc + rej >= max_tries and float(state.time) < goal * (1 - 1e-12):
+                raise RuntimeError(f"the film phase reached t = {float(state.time):.4g} s of {seconds:g} s in "
+                                   f"{acc + rej} tries ({rej} rejected, last Δt {dt:.3g} s): raise max_tries or "
+                                   f"coarsen the grid")
+        if frames > 1 and goal < seconds:
+            recorded.append(state)
+    if frames > 1:
+        recorded.append(state)
+    return FilmRun(state, grid, ho.paint, ho, recorded, acc, rej)
+
+
 def dried(state: FilmState, grid: FilmGrid) -> Float[Array, "h w p"]:
     """The pigment on the paper once the film has dried (kg/m²): what the paper holds plus what
     is still suspended (it settles where it is when the last liquid goes)."""
     return state.deposited + state.suspended
 
 
-__all__ = ["FilmGrid", "FilmPaint", "FilmState", "HandOff", "RunStats", "StepDiagnostics", "budgets", "dried",
+__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmState", "HandOff", "after_sph", "RunStats", "StepDiagnostics", "budgets", "dried",
            "grid_for", "hand_off", "implicit_exchange", "run", "step"]
