@@ -32,7 +32,8 @@ def main(names=None) -> int:
         st = res.state
         if name in TOP:
             drying = render.drying_for(scene, params=scene.params)
-            img = render.render_state(st, resolution=8.0 / scene.cfg.spacing, rest_density=res.scene.params.rest_density,
+            img = render.render_state(st, scene.view.pigments, resolution=8.0 / scene.cfg.spacing,
+                                      rest_density=res.scene.params.rest_density,
                                       drying=drying and drying[0], volatile=drying and drying[1],
                                       relief=scene.view.relief)
             figures.colour_figure(img["srgb"], img["extent"], OUT / f"gallery_{name}.png",
