@@ -263,7 +263,8 @@ def _start_export(args, scene, out: Path):
         return None
     from .export import FrameExporter
 
-    return FrameExporter(out, args.export, spacing=scene.cfg.spacing)
+    names = scene.view.pigments if len(scene.view.pigments) == scene.state.fluid.pigment.shape[1] else None
+    return FrameExporter(out, args.export, spacing=scene.cfg.spacing, pigment_names=names)
 
 
 def _finish_export(exporter, out: Path, scene) -> dict:

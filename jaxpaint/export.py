@@ -15,8 +15,8 @@ Point data, SI units (docs/model.md §1, "Fluid particle state" and "Boundary pa
 * fluid: ``velocity`` (m/s, 3 components), ``material`` (index into the scene's material
   names), ``mass`` (kg; kg/m in 2D), ``density`` ρ_i (kg/m³), ``pressure`` p_i (Pa),
   ``absorbed_fraction`` a_i (1), ``penetration`` l_i (m, §5), ``pigment_<k>`` the pigment mass
-  fraction C_i^k (kg/kg) per pigment, and ``strain`` ε_i (1, 3 × 3 = 9 components) where a
-  material is elastic (§3.1).
+  fraction C_i^k (kg/kg) per pigment (``<k>`` its name, :func:`pigment_labels`, or its
+  column), and ``strain`` ε_i (1, 3 × 3 = 9 components) where a material is elastic (§3.1).
 * boundary: ``paper`` (1 = absorbent paper, 0 = wall), ``volume`` V_b (m³; m² in 2D),
   ``velocity`` (prescribed, m/s), ``absorbed_mass`` M_b (kg), ``saturation`` s_b (1, §5.1),
   ``pigment_<k>`` the deposited pigment P_b^k (kg) and ``pore_pigment_<k>`` the pigment in the
@@ -34,6 +34,7 @@ metres, as binary PLY or as OBJ. A 2D slice has no surface mesh: ValueError.
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
@@ -102,13 +103,18 @@ def _tensor9(t, plane: str = "xz") -> np.ndarray:
     return out.reshape(n, 9)
 
 
-def _pigment_labels(p: int, names) -> list[str]:
-    if names is None:
+def pigment_labels(p: int, names=None) -> list[str]:
+    """What follows ``pigment_`` in the names of the ``p`` pigment arrays: the pigment's name
+    (e.g. a library name of :mod:`jaxpaint.colour`, ``"phthalo blue"`` -> ``phthalo_blue``: runs
+    of anything but letters and digits become ``_``), or its column index without names."""
+    if names is None or len(names) == 0:
         return [str(k) for k in range(p)]
-    names = [str(s) for s in names]
     if len(names) != p:
         raise ValueError(f"pigment_names: {len(names)} names for {p} pigments")
-    return names
+    labels = [re.sub(r"[^0-9A-Za-z]+", "_", str(n)).strip("_") or str(k) for k, n in enumerate(names)]
+    if len(set(labels)) != p:
+        raise ValueError(f"pigment_names {list(names)} do not give {p} distinct array names")
+    return labels
 
 
 def fluid_point_data(state: State, pigment_names=None, plane: str = "xz") -> dict[str, np.ndarray]:
@@ -124,7 +130,7 @@ def fluid_point_data(state: State, pigment_names=None, plane: str = "xz") -> dic
         "penetration": np.asarray(f.penetration, np.float32),
     }
     pig = np.asarray(f.pigment, np.float32)
-    for k, label in enumerate(_pigment_labels(pig.shape[1], pigment_names)):
+    for k, label in enumerate(pigment_labels(pig.shape[1], pigment_names)):
         data[f"pigment_{label}"] = np.ascontiguousarray(pig[:, k])
     if f.strain is not None:
         data["strain"] = _tensor9(f.strain, plane)
@@ -142,7 +148,7 @@ def boundary_point_data(state: State, pigment_names=None, plane: str = "xz") -> 
         "saturation": np.asarray(b.saturation, np.float32),
     }
     pig, pore = np.asarray(b.pigment, np.float32), np.asarray(b.pore_pigment, np.float32)
-    for k, label in enumerate(_pigment_labels(pig.shape[1], pigment_names)):
+    for k, label in enumerate(pigment_labels(pig.shape[1], pigment_names)):
         data[f"pigment_{label}"] = np.ascontiguousarray(pig[:, k])
         data[f"pore_pigment_{label}"] = np.ascontiguousarray(pore[:, k])
     return data

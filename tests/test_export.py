@@ -85,9 +85,9 @@ def test_3d_particles_read_back_with_every_field(busy3d, tmp_path):
                         "saturation": b.saturation, "pigment_0": b.pigment[:, 0],
                         "pore_pigment_0": b.pore_pigment[:, 0]}.items():
         close32(db[name], value)
-    # the pigments can carry names
-    named = meshio.read(export.particles_to_vtk(st, tmp_path / "n.vtu", pigment_names=["ultramarine"]))
-    close32(named.point_data["pigment_ultramarine"], f.pigment[:, 0])
+    # the pigments can carry names (a library name's spaces become underscores)
+    named = meshio.read(export.particles_to_vtk(st, tmp_path / "n.vtu", pigment_names=["phthalo blue"]))
+    close32(named.point_data["pigment_phthalo_blue"], f.pigment[:, 0])
     with pytest.raises(ValueError, match="1 pigments"):
         export.particles_to_vtk(st, tmp_path / "x.vtu", pigment_names=["a", "b"])
 
@@ -147,6 +147,8 @@ def test_cli_writes_2d_frames_paraview_reads(run2d, capsys):
     assert ex["formats"] == ["vtk"] and ex["frames"] == 2
     assert ex["times"] == [0.0, pytest.approx(summary["simulated_time"], rel=1e-6)]
     assert ex["material_ids"] == {"0": "binder", "1": "solvent"}
+    names = jp.make_scene("watercolor_drop", dim=2).view.pigments  # the pigment arrays are named after them
+    assert len(names) == 1
     for i, npz in enumerate(("state0.npz", "state.npz")):  # frame 0 is the initial state, frame 1 the last
         s = np.load(out / npz)
         m = meshio.read(out / "frames" / f"particles_{i:04d}.vtu")
@@ -161,13 +163,16 @@ def test_cli_writes_2d_frames_paraview_reads(run2d, capsys):
                           ("absorbed_fraction", "absorbed_fraction"), ("penetration", "penetration_length")):
             assert d[name].shape == (n,)
             close32(d[name], s[key])
-        close32(d["pigment_0"], s["pigment"][:, 0])
+        assert [k for k in d if k.startswith("pigment_")] == [f"pigment_{name.replace(' ', '_')}" for name in names]
+        for k, name in enumerate(names):
+            close32(d[f"pigment_{name.replace(' ', '_')}"], s["pigment"][:, k])
         b = meshio.read(out / "frames" / f"boundary_{i:04d}.vtu")
         paper = b.point_data["paper"] == 1
         close32(b.points[paper][:, [0, 2]], s["paper_x"])
         close32(b.point_data["absorbed_mass"][paper], s["absorbed_mass"])
         close32(b.point_data["saturation"][paper], s["paper_saturation"])
-        close32(b.point_data["pigment_0"][paper], s["paper_pigment"][:, 0])
+        for k, name in enumerate(names):
+            close32(b.point_data[f"pigment_{name.replace(' ', '_')}"][paper], s["paper_pigment"][:, k])
     assert float(np.asarray(d["absorbed_fraction"]).max()) > 0  # the run did absorb: frame 1 is not frame 0
     for kind in ("particles", "boundary"):
         sets = ET.parse(out / f"{kind}.pvd").getroot().find("Collection").findall("DataSet")
@@ -192,3 +197,7 @@ def test_cli_refuses_bad_exports_before_building_anything(tmp_path, capsys):
         with pytest.raises(ValueError, match="needs a 3D state"):
             call()
     assert not (tmp_path / "s.ply").exists() and not (tmp_path / "f").exists()
+    # a 2D slice can also be written in the x–y plane (ParaView's default view)
+    m = meshio.read(export.particles_to_vtk(flat, tmp_path / "xy.vtu", plane="xy"))
+    close32(m.points[:, :2], flat.fluid.x)
+    assert np.all(m.points[:, 2] == 0) and np.all(m.point_data["velocity"][:, 2] == 0)
