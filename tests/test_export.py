@@ -132,9 +132,10 @@ def test_pvd_lists_the_frames_with_their_times(tmp_path):
 
 @pytest.fixture(scope="module")
 def run2d(tmp_path_factory):
-    """`jaxpaint simulate watercolor_drop --steps 2 --frames 2 --export vtk` (2D, paper and pigment)."""
+    """`jaxpaint simulate watercolor_drop --steps 2 --export vtk` (2D, paper and pigment; without
+    --frames the export is of t = 0 and the end)."""
     out = tmp_path_factory.mktemp("export_cli")
-    rc = main(["simulate", "watercolor_drop", "--steps", "2", "--frames", "2", "--drying", "off", "--quiet",
+    rc = main(["simulate", "watercolor_drop", "--steps", "2", "--drying", "off", "--quiet",
                "--export", "vtk", "--out", str(out)])
     assert rc == 0
     return out
@@ -178,6 +179,23 @@ def test_cli_writes_2d_frames_paraview_reads(run2d, capsys):
         sets = ET.parse(out / f"{kind}.pvd").getroot().find("Collection").findall("DataSet")
         assert [s.get("file") for s in sets] == [f"frames/{kind}_0000.vtu", f"frames/{kind}_0001.vtu"]
         assert [float(s.get("timestep")) for s in sets] == ex["times"]
+
+
+def test_every_frame_of_a_run_reaches_the_exporter(run2d, tmp_path):
+    """simulate(..., frames=F, on_frame=FrameExporter) writes F frames as the run goes (the path of
+    ``simulate --frames F --export``); the 2D scene and its compiled step are those of run2d."""
+    scene = jp.make_scene("watercolor_drop", dim=2)
+    ex = export.FrameExporter(tmp_path, "vtk")
+    res = jp.simulate(scene, 2, frames=3, on_frame=ex)
+    ex.close()
+    assert ex.times == pytest.approx(list(res.frames_t), rel=1e-7) and len(ex.times) == 3
+    for i in range(3):
+        m = meshio.read(tmp_path / "frames" / f"particles_{i:04d}.vtu")
+        close32(m.points[:, [0, 2]], res.frames_x[i])
+    close32(m.point_data["absorbed_fraction"], res.state.fluid.absorbed)
+    close32(m.point_data["density"], res.state.fluid.rho)
+    sets = ET.parse(tmp_path / "particles.pvd").getroot().find("Collection").findall("DataSet")
+    assert [float(s.get("timestep")) for s in sets] == ex.times
 
 
 def test_cli_refuses_bad_exports_before_building_anything(tmp_path, capsys):
