@@ -2,37 +2,43 @@
 ``[fit] tolerance`` says when a fit has converged (relative loss change, step length in u,
 gradient norm).
 
-One cheap problem is shared by every fit here: the recovery band (jaxpaint.scenes.fitting) at
-20 steps, its viscosity fitted back from 2× the truth to the band's own image (float32).
+Two problems keep this file cheap. The stopping rule itself is specified on an analytic loss
+(the FitProblem's ``loss`` and ``residuals`` replaced by r(u) = w ⊙ (ln v(u) − ln v_true) and a
+constant noise floor, so each fit takes well under a second): each criterion, for Adam and Levenberg–Marquardt, resuming, and
+the per-element stop of a batch fit. One real fit runs the simulation end to end: the recovery
+band (jaxpaint.scenes.fitting) at 20 steps, its viscosity fitted back from 2× the truth.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import warnings
 from types import SimpleNamespace
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxpaint.cli import main
-from jaxpaint.inverse.fit import NotConvergedWarning, Tolerance, differentiable, run_fit, sized_for
+from jaxpaint.inverse.fit import (
+    FitProblem,
+    NotConvergedWarning,
+    ParamSpace,
+    Tolerance,
+    differentiable,
+    run_fit,
+    sized_for,
+)
 from jaxpaint.inverse.synthetic import recovery_problem
 from jaxpaint.scenes.fitting import TRUTH, recovery_scene
 
-KEY = "paint.viscosity"
-STEPS = 20
-BUDGET = 15
-
-
-@pytest.fixture(scope="module")
-def viscosity_fit():
-    """(problem, truth, start): the 20-step recovery band, its viscosity started 2× high."""
-    scene = sized_for(differentiable(recovery_scene()), STEPS)
-    problem, truth = recovery_problem([KEY], scene=scene, steps=STEPS, pixels=32, start={KEY: 2 * TRUTH[KEY]})
-    return problem, truth, {KEY: 2 * truth[KEY]}
+BUDGET = 40
+KEYS = ("paint.diffusivity_weight", "paint.capillary_radius")
+TRUE = {"paint.diffusivity_weight": 1e-4, "paint.capillary_radius": 3e-5}
+WEIGHTS = np.array([1.0, 3.0])
 
 
 def _fit(problem, start, tolerance, budget=BUDGET, **kw):
@@ -44,91 +50,195 @@ def _fit(problem, start, tolerance, budget=BUDGET, **kw):
 
 
 def _relative_changes(losses):
-    return [abs(b - a) / abs(a) for a, b in zip(losses[:-1], losses[1:])]
+    return [abs(b - a) / abs(a) for a, b in itertools.pairwise(losses)]
 
 
-def test_a_fit_meeting_a_loose_loss_tolerance_stops_early_and_says_so(viscosity_fit):
-    """Levenberg–Marquardt with tolerance loss = 1e-3 (the others off): it stops before the
-    budget, at the first iteration whose last step changed the loss by ≤ 0.1 % (relative), with
-    converged = True, a stop reason naming "loss", no NotConvergedWarning, and the final loss
-    that of the returned parameters."""
-    problem, truth, start = viscosity_fit
-    res, warned = _fit(problem, start, {"loss": 1e-3, "step": 0.0}, method="lm")
-    assert res.converged and res.stop_reason.startswith("loss:"), res.stop_reason
+# ---- the stopping rule, on an analytic loss --------------------------------------------------
+
+@pytest.fixture(scope="module")
+def band():
+    return recovery_scene()
+
+
+def _analytic_residuals(space, u, target):
+    """r(u) = (w ⊙ (ln v(u) − ln v_true), 0.1), ln v_true in the first p pixels of ``target``: the
+    last residual, which no parameter changes, is a noise floor (minimum loss 0.01), as a real
+    target has one (a relative loss change is not a test on a loss that falls to 0)."""
+    t = jnp.ravel(jnp.asarray(target))[: len(space.keys)]
+    r = jnp.asarray(WEIGHTS, t.dtype) * (jnp.log(space.values(u)) - t)
+    return jnp.concatenate([r, jnp.full((1,), 0.1, r.dtype)])
+
+
+def _log_truth(truth):
+    """A [1, 8] "target" holding ln v_true of KEYS (what the analytic loss compares with)."""
+    t = np.zeros((1, 8))
+    t[0, :2] = np.log([truth[k] for k in KEYS])
+    return t
+
+
+def analytic(scene, truth=TRUE) -> FitProblem:
+    """A FitProblem whose loss |r|² and residuals r are :func:`_analytic_residuals`."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a stability cut of the range is not what is tested here
+        space = ParamSpace.create(KEYS, bounds={KEYS[0]: (1e-6, 1e-2), KEYS[1]: (1e-6, 1e-3)})
+        p = FitProblem(scene=scene, space=space, steps=1, target=_log_truth(truth), extent=(-0.02, 0.02, -0.5, 0.5),
+                       size_lists=False)
+    p.residuals = lambda u, target=None: _analytic_residuals(p.space, u, p.target if target is None else target)
+    p.loss = lambda u, target=None: jnp.sum(p.residuals(u, target) ** 2)
+    return p
+
+
+START = {k: 2.0 * v for k, v in TRUE.items()}
+
+
+@pytest.mark.parametrize("method, tolerance, criterion", [
+    ("adam", {"loss": 0.3, "step": 0.0}, "loss"),
+    ("lm", {"loss": 1e-3, "step": 0.0}, "loss"),
+    ("adam", {"loss": 0.0, "step": 0.02}, "step"),
+    ("lm", {"loss": 0.0, "step": 1e-3}, "step"),
+    ("adam", {"loss": 0.0, "step": 0.0, "gradient": 0.5}, "gradient"),
+    ("lm", {"loss": 0.0, "step": 0.0, "gradient": 1e-3}, "gradient"),
+])
+def test_a_fit_stops_at_the_first_point_that_meets_a_criterion_and_names_it(band, method, tolerance, criterion):
+    """Each criterion alone (the others 0, off): the fit stops before its budget, at the first
+    point where it holds — checked on the recorded losses, steps and gradient norms — with
+    converged = True, a stop reason naming it, and no NotConvergedWarning; the final loss is
+    the loss at the returned parameters. (Adam at a fixed learning rate circles the optimum at
+    steps of about lr: on this loss its relative loss change stays above 2 % for 40 iterations,
+    so its loss row is a loose 30 %, met on the way down.)"""
+    problem = analytic(band)
+    res, warned = _fit(problem, START, tolerance, method=method, lr=0.1)
+    assert res.converged and res.stop_reason.startswith(criterion + ":"), res.stop_reason
     assert NotConvergedWarning not in warned
     assert 1 <= res.iterations < BUDGET and len(res.history) == res.iterations
-    losses = [h["loss"] for h in res.history] + [res.loss]
-    changes = _relative_changes(losses)
-    assert changes[-1] <= 1e-3 and all(c > 1e-3 for c in changes[:-1]), changes  # the first one met
-    r = np.asarray(problem.jitted("residuals")(jnp.asarray(res.u)), np.float64)
-    assert res.loss == pytest.approx(float(r @ r), rel=1e-6)
-    assert res.values[KEY] == pytest.approx(truth[KEY], rel=0.05)  # and there it has converged
+    assert res.loss == pytest.approx(float(problem.loss(jnp.asarray(res.u))), rel=1e-5)
+    tol = tolerance[criterion]
+    if criterion == "loss":
+        changes = _relative_changes([h["loss"] for h in res.history] + [res.loss])
+        assert changes[-1] <= tol and all(c > tol for c in changes[:-1]), changes
+    elif criterion == "step":
+        steps = [h["step"] for h in res.history]
+        assert steps[-1] <= tol and all(s > tol for s in steps[:-1]), steps
+        last_u = problem.space.coords([res.history[-1]["params"][k] for k in KEYS])
+        assert float(np.max(np.abs(res.u - last_u))) == pytest.approx(steps[-1], rel=1e-3, abs=1e-6)
+    else:
+        assert all(h["grad_norm"] > tol for h in res.history)
+        g = jax.grad(problem.loss)(jnp.asarray(res.u))
+        assert float(jnp.linalg.norm(g)) <= tol * 1.001
+    if method == "lm" and criterion == "loss":  # Gauss–Newton steps: a 0.1 % change is at the optimum
+        for k in KEYS:
+            assert res.values[k] == pytest.approx(TRUE[k], rel=0.01)
 
 
-def test_a_fit_meeting_a_loose_step_tolerance_stops_at_the_first_short_step(viscosity_fit):
-    """Adam (lr 0.2) with tolerance step = 0.05 in u (the others off): it stops after the first
-    step no longer than 0.05, named "step"; the recorded step is the distance in u between the
-    last recorded point and the returned one."""
-    problem, _, start = viscosity_fit
-    res, warned = _fit(problem, start, {"loss": 0.0, "step": 0.05}, lr=0.2)
-    assert res.converged and res.stop_reason.startswith("step:"), res.stop_reason
-    assert NotConvergedWarning not in warned and res.iterations < BUDGET
-    steps = [h["step"] for h in res.history]
-    assert steps[-1] <= 0.05 and all(s > 0.05 for s in steps[:-1]), steps
-    last_u = problem.space.coords([res.history[-1]["params"][KEY]])
-    assert float(np.max(np.abs(res.u - last_u))) == pytest.approx(steps[-1], rel=1e-3, abs=1e-6)
+@pytest.mark.parametrize("method", ["adam", "lm"])
+def test_a_fit_that_spends_its_budget_first_is_not_converged_and_warns(band, method):
+    problem = analytic(band)
+    res, warned = _fit(problem, START, {"loss": 1e-12, "step": 1e-12}, budget=3, method=method)
+    assert NotConvergedWarning in warned
+    assert (res.converged, res.iterations) == (False, 3) and res.stop_reason.startswith("budget:")
+    assert "3 iterations" in res.stop_reason
 
 
-def test_a_fit_meeting_a_gradient_tolerance_stops_where_the_gradient_is_that_small(viscosity_fit):
-    """Levenberg–Marquardt with tolerance gradient = 1e-6 (loss units per unit u; the others off):
-    it stops, named "gradient", where the reverse-mode gradient of the loss is ≤ 1e-6, having
-    passed only larger ones."""
-    problem, _, start = viscosity_fit
-    res, _ = _fit(problem, start, {"loss": 0.0, "step": 0.0, "gradient": 1e-6}, method="lm")
-    assert res.converged and res.stop_reason.startswith("gradient:"), res.stop_reason
-    assert all(h["grad_norm"] > 1e-6 for h in res.history)
-    g = np.asarray(problem.jitted("value_and_grad")(jnp.asarray(res.u))[1])
-    assert float(np.linalg.norm(g)) <= 1e-6 * 1.01
-
-
-def test_an_interrupted_and_resumed_fit_stops_where_a_straight_one_does(viscosity_fit, tmp_path):
-    """Adam with tolerance step = 0.05: stopped after 3 iterations and resumed, it converges at
-    the same iteration, point and loss, for the same reason, as a straight run."""
-    problem, _, start = viscosity_fit
-    tol = {"loss": 0.0, "step": 0.05}
-    straight, _ = _fit(problem, start, tol, lr=0.2, out_dir=tmp_path / "a")
-    part, warned = _fit(problem, start, tol, lr=0.2, out_dir=tmp_path / "b", stop_after=3)
-    assert (part.iterations, part.converged) == (3, False) and NotConvergedWarning not in warned
-    resumed, _ = _fit(problem, start, tol, lr=0.2, out_dir=tmp_path / "b", resume=True)
-    assert straight.converged and straight.iterations > 3
+@pytest.mark.parametrize("method", ["adam", "lm"])
+def test_an_interrupted_and_resumed_fit_stops_where_a_straight_one_does(band, method, tmp_path):
+    """Stopped after 2 iterations and resumed, a fit converges at the same iteration, point and
+    loss, for the same reason, as a straight run (the test reads only history and the point)."""
+    problem = analytic(band)
+    tol = {"loss": 1e-3, "step": 0.02}
+    straight, _ = _fit(problem, START, tol, method=method, out_dir=tmp_path / "a")
+    part, warned = _fit(problem, START, tol, method=method, out_dir=tmp_path / "b", stop_after=2)
+    assert (part.iterations, part.converged) == (2, False) and NotConvergedWarning not in warned
+    assert part.stop_reason.startswith("interrupted")
+    resumed, _ = _fit(problem, START, tol, method=method, out_dir=tmp_path / "b", resume=True)
+    assert straight.converged and straight.iterations > 2
     assert (resumed.iterations, resumed.converged, resumed.stop_reason) == \
         (straight.iterations, True, straight.stop_reason)
     np.testing.assert_array_equal(resumed.u, straight.u)
     assert resumed.loss == straight.loss
     assert len((tmp_path / "b" / "history.jsonl").read_text().splitlines()) == straight.iterations
+    # resuming a converged fit takes no further step
+    again, _ = _fit(problem, START, tol, method=method, out_dir=tmp_path / "b", resume=True)
+    assert again.iterations == straight.iterations and again.converged
+    np.testing.assert_array_equal(again.u, straight.u)
+
+
+def test_each_element_of_a_batch_fit_stops_on_its_own_as_its_lone_fit_does(band, monkeypatch):
+    """Two targets, started 2× and 8× off: each element stops when its own tolerance is met, at
+    the iteration and loss of run_fit on that target alone, frozen while the other steps on."""
+    from jaxpaint.inverse import batch
+
+    problem = analytic(band)
+    targets = np.stack([_log_truth(TRUE), _log_truth({k: 3 * v for k, v in TRUE.items()})])
+    inits = [START, {k: 8.0 * v for k, v in TRUE.items()}]
+
+    def fake_evaluate(mesh):  # the vmapped analytic value and gradient in place of the rollouts
+        vg = jax.vmap(jax.value_and_grad(lambda u, t: jnp.sum(_analytic_residuals(problem.space, u, t) ** 2)))
+        return lambda prob, u, tg: (*vg(u, tg), prob)
+
+    monkeypatch.setattr(batch, "_loss_and_grad", fake_evaluate)
+    tol = {"loss": 0.0, "step": 0.02}
+    both = batch.batch_fit(problem, targets, inits, BUDGET, lr=0.1, uncertainty=False, tolerance=tol)
+    alone = [_fit(analytic(band, {k: math.exp(t[0, i]) for i, k in enumerate(KEYS)}), init, tol, lr=0.1)[0]
+             for t, init in zip(targets, inits)]
+    assert all(both.converged) and [len(h) for h in both.history] == [r.iterations for r in alone]
+    assert len(both.history[0]) != len(both.history[1])  # one stopped while the other went on
+    for i, r in enumerate(alone):
+        np.testing.assert_allclose([h["loss"] for h in both.history[i]], [h["loss"] for h in r.history], rtol=1e-5)
+        assert both.stop_reason[i].split(":")[0] == r.stop_reason.split(":")[0] == "step"
+        assert both.loss[i] == pytest.approx(r.loss, rel=1e-5)
+
+
+# ---- one real fit, end to end -------------------------------------------------------------
+
+STEPS = 20
+VISC = "paint.viscosity"
+
+
+@pytest.fixture(scope="module")
+def viscosity_fit(band):
+    """(problem, truth, start): the 20-step recovery band, its viscosity started 2× high."""
+    problem, truth = recovery_problem([VISC], scene=sized_for(differentiable(band), STEPS), steps=STEPS, pixels=32,
+                                      start={VISC: 2 * TRUTH[VISC]})
+    return problem, truth, {VISC: 2 * truth[VISC]}
+
+
+def test_a_simulated_fit_meeting_a_loose_tolerance_stops_early(viscosity_fit):
+    """Adam (lr 0.2) through the 20-step rollout with tolerance step = 0.05 in u: it stops before
+    its budget of 15 after the first step no longer than 0.05, named "step", and no warning."""
+    problem, truth, start = viscosity_fit
+    res, warned = _fit(problem, start, {"loss": 0.0, "step": 0.05}, budget=15, lr=0.2)
+    assert res.converged and res.stop_reason.startswith("step:") and NotConvergedWarning not in warned
+    steps = [h["step"] for h in res.history]
+    assert res.iterations < 15 and steps[-1] <= 0.05 and all(s > 0.05 for s in steps[:-1]), steps
+    assert abs(res.values[VISC] / truth[VISC] - 1) < abs(start[VISC] / truth[VISC] - 1)  # it went towards the truth
 
 
 @pytest.fixture(scope="module")
 def not_converged(viscosity_fit, tmp_path_factory):
-    """A 2-iteration Adam fit with a tolerance it cannot meet (1e-12 on loss and step), its
-    warnings, and the results write_results wrote: (result, warning categories, out dir)."""
-    from jaxpaint.inverse.fitdir import write_results
+    """A 2-iteration Adam fit through the rollout with a tolerance it cannot meet (1e-12 on loss
+    and step), its warnings, and the params.json write_results wrote: (result, warnings, out dir).
+    (The identifiability verdicts and compare.png, which cost a forward-mode compile and are
+    tested elsewhere, are left out.)"""
+    from jaxpaint.inverse import fitdir, identifiability
 
     problem, _, start = viscosity_fit
     res, warned = _fit(problem, start, {"loss": 1e-12, "step": 1e-12}, budget=2, lr=0.2)
     out = tmp_path_factory.mktemp("not_converged")
     target = SimpleNamespace(source="recovery band at the truth", kind="density", extent=problem.extent)
-    write_results(problem, res, start, target, out, 1.0)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(identifiability, "verdicts", lambda *a, **k: {})
+        mp.setattr(fitdir, "_figures", lambda *a, **k: None)
+        fitdir.write_results(problem, res, start, target, out, 1.0)
     return res, warned, out
 
 
-def test_a_fit_that_spends_its_budget_first_warns_and_writes_converged_false(not_converged):
+def test_a_simulated_fit_that_spends_its_budget_first_warns_and_writes_converged_false(not_converged):
     res, warned, out = not_converged
     assert NotConvergedWarning in warned
     assert not res.converged and res.iterations == 2 and res.stop_reason.startswith("budget:")
     written = json.loads((out / "params.json").read_text())
     assert written["converged"] is False and written["stop_reason"] == res.stop_reason
-    assert written["iterations"] == 2 and (out / "loss.png").exists()
+    assert written["iterations"] == 2
 
 
 def test_loss_png_marks_the_final_loss_after_the_last_iteration(not_converged, tmp_path):
@@ -139,6 +249,7 @@ def test_loss_png_marks_the_final_loss_after_the_last_iteration(not_converged, t
     res, _, _ = not_converged
     assert math.isfinite(res.loss) and res.loss < res.history[-1]["loss"]  # not already a point of the curve
     fig = _loss_figure(res, tmp_path)
+    assert (tmp_path / "loss.png").exists()
     lines = {ln.get_label(): ln for ln in fig.axes[0].get_lines()}
     final = [ln for label, ln in lines.items() if label.startswith("final")]
     assert len(final) == 1 and final[0].get_marker() not in ("", "None")
@@ -150,7 +261,7 @@ def test_loss_png_marks_the_final_loss_after_the_last_iteration(not_converged, t
 def test_the_fit_console_summary_says_a_fit_did_not_converge(not_converged, monkeypatch, capsys, tmp_path):
     """``jaxpaint fit`` prints the stop reason of params.json, and "NOT CONVERGED" when the budget
     ran out first (the fit itself is replaced by the results written above)."""
-    import jaxpaint.inverse.fitdir as fitdir
+    from jaxpaint.inverse import fitdir
 
     _, _, out = not_converged
     written = json.loads((out / "params.json").read_text())
@@ -164,6 +275,8 @@ def test_the_fit_console_summary_says_a_fit_did_not_converge(not_converged, monk
     err = capsys.readouterr().err
     assert "converged: loss: relative change 1e-05" in err and "NOT CONVERGED" not in err
 
+
+# ---- fit.toml ---------------------------------------------------------------------------------
 
 GOOD = """
 [scene]
@@ -191,8 +304,8 @@ iterations = 2
 ])
 def test_bad_tolerance_keys_and_values_are_named_before_anything_is_built(tmp_path, capsys, monkeypatch,
                                                                          tolerance, fragments):
-    import jaxpaint.inverse.fitdir as fitdir
-    import jaxpaint.scenes as scenes
+    from jaxpaint import scenes
+    from jaxpaint.inverse import fitdir
 
     built = []
     monkeypatch.setattr(fitdir, "build_problem", lambda *a, **k: built.append("problem"))
