@@ -326,7 +326,7 @@ def _write_images(out: Path, res, args, drying) -> dict:
         animate(res.frames_x, out / f"rollout.{args.animation}", material=np.asarray(st.fluid.material),
                 boundary_x=np.asarray(st.boundary.x), times=res.frames_t)
     return {"extent": [float(v) for v in img["extent"]], "shape": [int(v) for v in img["shape"]],
-            "units": "m", "png": "final.png", **extra}
+            "units": "m", "png": "final.png", "pigments": img["pigments"], **extra}
 
 
 def _drying_settings(drying) -> dict:
