@@ -408,7 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--time", type=float, help="simulated time in seconds")
     s.add_argument("--dt", type=float, help="time step in seconds (overrides the scene's)")
     s.add_argument("--spacing", type=float, help="particle spacing in metres")
-    s.add_argument("--set", action="append", metavar="MATERIAL.PARAM=VALUE", help="set a material parameter (repeatable)")
+    s.add_argument("--set", action="append", metavar="MATERIAL.PARAM=VALUE",
+                   help="set a material parameter, or a material's library pigment "
+                        "(binder.pigment=\"burnt sienna\"; repeatable)")
     s.add_argument("--frames", type=int, default=0, help="record F frames evenly spaced over the run (first at t=0)")
     s.add_argument("--full", action="store_true", help="the preset's full size instead of the small default")
     s.add_argument("--animation", choices=("gif", "mp4"), default="gif",
