@@ -188,51 +188,27 @@ def test_each_element_of_a_batch_fit_stops_on_its_own_as_its_lone_fit_does(band,
         assert both.loss[i] == pytest.approx(r.loss, rel=1e-5)
 
 
-# ---- one real fit, end to end -------------------------------------------------------------
-
-STEPS = 20
-VISC = "paint.viscosity"
-
+# ---- the results of a fit that did not converge ----------------------------------------------
 
 @pytest.fixture(scope="module")
-def viscosity_fit(band):
-    """(problem, truth, start): the 20-step recovery band, its viscosity started 2× high."""
-    problem, truth = recovery_problem([VISC], scene=sized_for(differentiable(band), STEPS), steps=STEPS, pixels=32,
-                                      start={VISC: 2 * TRUTH[VISC]})
-    return problem, truth, {VISC: 2 * truth[VISC]}
-
-
-def test_a_simulated_fit_meeting_a_loose_tolerance_stops_early(viscosity_fit):
-    """Adam (lr 0.2) through the 20-step rollout with tolerance step = 0.05 in u: it stops before
-    its budget of 15 after the first step no longer than 0.05, named "step", and no warning."""
-    problem, truth, start = viscosity_fit
-    res, warned = _fit(problem, start, {"loss": 0.0, "step": 0.05}, budget=15, lr=0.2)
-    assert res.converged and res.stop_reason.startswith("step:") and NotConvergedWarning not in warned
-    steps = [h["step"] for h in res.history]
-    assert res.iterations < 15 and steps[-1] <= 0.05 and all(s > 0.05 for s in steps[:-1]), steps
-    assert abs(res.values[VISC] / truth[VISC] - 1) < abs(start[VISC] / truth[VISC] - 1)  # it went towards the truth
-
-
-@pytest.fixture(scope="module")
-def not_converged(viscosity_fit, tmp_path_factory):
-    """A 2-iteration Adam fit through the rollout with a tolerance it cannot meet (1e-12 on loss
-    and step), its warnings, and the params.json write_results wrote: (result, warnings, out dir).
-    (The identifiability verdicts and compare.png, which cost a forward-mode compile and are
-    tested elsewhere, are left out.)"""
+def not_converged(band, tmp_path_factory):
+    """A 2-iteration Adam fit with a tolerance it cannot meet (1e-12 on loss and step), its
+    warnings, and the params.json that write_results wrote: (result, warnings, out dir). (The
+    identifiability verdicts and compare.png need the rollout; they are tested elsewhere.)"""
     from jaxpaint.inverse import fitdir, identifiability
 
-    problem, _, start = viscosity_fit
-    res, warned = _fit(problem, start, {"loss": 1e-12, "step": 1e-12}, budget=2, lr=0.2)
+    problem = analytic(band)
+    res, warned = _fit(problem, START, {"loss": 1e-12, "step": 1e-12}, budget=2, lr=0.1)
     out = tmp_path_factory.mktemp("not_converged")
-    target = SimpleNamespace(source="recovery band at the truth", kind="density", extent=problem.extent)
+    target = SimpleNamespace(source="analytic", kind="density", extent=problem.extent)
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(identifiability, "verdicts", lambda *a, **k: {})
         mp.setattr(fitdir, "_figures", lambda *a, **k: None)
-        fitdir.write_results(problem, res, start, target, out, 1.0)
+        fitdir.write_results(problem, res, START, target, out, 1.0)
     return res, warned, out
 
 
-def test_a_simulated_fit_that_spends_its_budget_first_warns_and_writes_converged_false(not_converged):
+def test_a_fit_that_spends_its_budget_first_writes_converged_false_to_params_json(not_converged):
     res, warned, out = not_converged
     assert NotConvergedWarning in warned
     assert not res.converged and res.iterations == 2 and res.stop_reason.startswith("budget:")
@@ -274,6 +250,30 @@ def test_the_fit_console_summary_says_a_fit_did_not_converge(not_converged, monk
     assert main(["fit", str(tmp_path), "--quiet"]) == 0
     err = capsys.readouterr().err
     assert "converged: loss: relative change 1e-05" in err and "NOT CONVERGED" not in err
+
+
+# ---- one fit through the simulation --------------------------------------------------------
+
+STEPS = 20
+VISC = "paint.viscosity"
+
+
+def test_a_fit_through_the_rollout_stops_early_at_a_loose_tolerance_and_warns_at_a_tight_one(band):
+    """The recovery band at 20 steps, its viscosity fitted by Adam (lr 0.2) from 2× the truth to
+    its own image: with tolerance step = 0.05 in u it stops before its budget of 15, after the
+    first step no longer than 0.05, named "step", nearer the truth; with 1e-12 on loss and step
+    and a budget of 2 it is not converged and warns."""
+    problem, truth = recovery_problem([VISC], scene=sized_for(differentiable(band), STEPS), steps=STEPS, pixels=32,
+                                      start={VISC: 2 * TRUTH[VISC]})
+    start = {VISC: 2 * truth[VISC]}
+    res, warned = _fit(problem, start, {"loss": 0.0, "step": 0.05}, budget=15, lr=0.2)
+    assert res.converged and res.stop_reason.startswith("step:") and NotConvergedWarning not in warned
+    steps = [h["step"] for h in res.history]
+    assert res.iterations < 15 and steps[-1] <= 0.05 and all(s > 0.05 for s in steps[:-1]), steps
+    assert abs(res.values[VISC] / truth[VISC] - 1) < abs(start[VISC] / truth[VISC] - 1)
+    tight, warned = _fit(problem, start, {"loss": 1e-12, "step": 1e-12}, budget=2, lr=0.2)
+    assert NotConvergedWarning in warned and not tight.converged and tight.stop_reason.startswith("budget:")
+    assert tight.loss == pytest.approx(float(problem.jitted("value_and_grad")(jnp.asarray(tight.u))[0]), rel=1e-6)
 
 
 # ---- fit.toml ---------------------------------------------------------------------------------

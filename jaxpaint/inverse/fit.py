@@ -198,13 +198,15 @@ def _last_change(history: Sequence[dict], loss: float | None) -> str:
 
 
 def finish(tol: Tolerance, history: Sequence[dict], iterations: int, loss: float | None,
-           stop: str | None, interrupted: bool = False, what: str = "fit") -> tuple[bool, str]:
-    """(converged, stop_reason) of a fit that ends after ``iterations`` with ``loss`` at its
-    final point: ``stop`` (the criterion met in the loop), else the criterion met at the final
-    point (loss and step criteria), else "budget: …" with a :class:`NotConvergedWarning`. An
-    ``interrupted`` fit (``stop_after``) is not converged and not warned: it is resumed."""
+           stop: str | None, interrupted: bool = False, what: str = "fit",
+           grad_norm: float | None = None) -> tuple[bool, str]:
+    """(converged, stop_reason) of a fit that ends after ``iterations`` with ``loss`` (and
+    gradient norm, where known) at its final point: ``stop`` (the criterion met in the loop),
+    else the criterion met at the final point, else "budget: …" with a
+    :class:`NotConvergedWarning`. An ``interrupted`` fit (``stop_after``) is not converged and
+    not warned: it is resumed."""
     if stop is None and not interrupted:
-        stop = tol.met(history, loss)
+        stop = tol.met(history, loss, grad_norm)
     if stop is not None:
         return True, f"{stop} after {iterations} iterations"
     if interrupted:
@@ -725,9 +727,13 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
                        lambda: _save_checkpoint(ckpt, it, u, state, cur_lr))
     if bar is not None:
         bar.close()
-    if final_loss is None:
-        final_loss = float(problem.jitted("loss")(u))
-    converged, reason = finish(tol, history, it, final_loss if math.isfinite(final_loss) else None, stop, interrupted)
+    final_grad = None
+    if final_loss is None:  # the budget spent: the loss (and gradient, compiled already) at the final point
+        loss, g = value_and_grad(u)
+        final_loss = float(loss)
+        final_grad = float(jnp.linalg.norm(g)) if bool(jnp.all(jnp.isfinite(g))) else None
+    converged, reason = finish(tol, history, it, final_loss if math.isfinite(final_loss) else None, stop, interrupted,
+                               grad_norm=final_grad)
     return _result(problem, u, final_loss, it, history, uncertainty and not interrupted, converged, reason)
 
 
