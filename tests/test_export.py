@@ -148,6 +148,9 @@ def test_cli_writes_2d_frames_paraview_reads(run2d, capsys):
     assert ex["formats"] == ["vtk"] and ex["frames"] == 2
     assert ex["times"] == [0.0, pytest.approx(summary["simulated_time"], rel=1e-6)]
     assert ex["material_ids"] == {"0": "binder", "1": "solvent"}
+    parts = summary["command_wall_time_parts"]  # the export's own part, the parts still summing to the whole
+    assert parts["export"] == ex["seconds"] > 0
+    assert summary["command_wall_time"] == pytest.approx(sum(parts.values()), rel=1e-9)
     names = jp.make_scene("watercolor_drop", dim=2).view.pigments  # the pigment arrays are named after them
     assert len(names) == 1
     for i, npz in enumerate(("state0.npz", "state.npz")):  # frame 0 is the initial state, frame 1 the last
