@@ -121,46 +121,66 @@ def test_dispersion_spreads_pigment_with_variance_growing_as_two_omega_t(line):
 
 @pytest.fixture(scope="module")
 def drop(x64):
-    """The 2D watercolour drop on a thick, thirsty paper after 100 SPH steps, handed over."""
+    """The 2D watercolour drop on a thick, thirsty paper after 100 SPH steps, then 60 s of film
+    (three frames, :func:`phase.after_sph`)."""
     scene = jp.make_scene("watercolor_drop", dim=2, paper_thickness=3e-4)
     scene = scene.with_params(scene.params.set("solvent.capillary_radius", 1e-6))
     res = jp.simulate(scene, 100, chunk=100)
-    grid = phase.grid_for(res.scene, res.state)
-    from jaxpaint.render import drying_for
-
-    drying = drying_for(res.scene, params=res.scene.params)[0]
-    return res, grid, phase.hand_off(res.state, res.scene.params, grid, drying=drying)
+    seen = []
+    film = phase.after_sph(res.scene, res.state, 60.0, frames=3, progress=lambda t, end: seen.append(t))
+    return res, film, seen
 
 
 def test_hand_off_keeps_the_liquid_and_the_pigment_of_the_sph_state(drop):
-    res, grid, ho = drop
+    res, film, _ = drop
     c = conservation(res.state)
     f = res.state.fluid
     rho0 = np.asarray(res.scene.params.rest_density)[np.asarray(f.material)]
     liquid = np.sum(np.asarray(f.mass) * (1 - np.asarray(f.absorbed)) / rho0)
     pores = np.asarray(res.state.boundary.pore_liquid).sum()
     assert pores > 0.01 * liquid  # the paper has drunk: the pores' liquid is handed over too
-    b = phase.budgets(ho.state, grid)
+    b = phase.budgets(film.handoff.state, film.grid)
     assert b["liquid_total"] == pytest.approx(liquid + pores, rel=1e-12)
     assert b["pigment_total"][0] == pytest.approx(c["pigment_total_kg"][0], rel=1e-12)
     assert b["pigment_paper"][0] == pytest.approx(c["pigment_paper_kg"][0], rel=1e-12)
     # the mixture is between its materials (solvent water, binder gum): its viscosity in between
     mus = np.asarray(res.scene.params.viscosity)
-    assert mus.min() <= float(ho.paint.viscosity) <= mus.max()
+    assert mus.min() <= float(film.paint.viscosity) <= mus.max()
 
 
 def test_a_film_run_from_the_hand_off_conserves_liquid_and_pigment_to_round_off(drop):
-    res, grid, ho = drop
-    b0 = phase.budgets(ho.state, grid)
-    run = jax.jit(phase.run, static_argnames=("grid", "max_steps", "controller"))
-    st, stats = run(ho.state, 60.0, ho.paint, grid=grid, max_steps=200)
-    b1 = phase.budgets(st, grid)
-    assert bool(stats.finished)
+    _, film, seen = drop
+    b0, b1 = phase.budgets(film.handoff.state, film.grid), phase.budgets(film.state, film.grid)
+    assert float(film.state.time) == pytest.approx(60.0, rel=1e-12)
+    assert seen and seen[-1] == pytest.approx(60.0) and seen == sorted(seen)  # progress as it went
+    assert [float(s.time) for s in film.frames] == pytest.approx([0.0, 30.0, 60.0])
     assert b1["pore_liquid"] > b0["pore_liquid"] and b1["evaporated"] > 0  # it soaked and dried
     assert b1["pigment_paper"][0] > b0["pigment_paper"][0]
     assert b1["liquid_total"] == pytest.approx(b0["liquid_total"], rel=1e-12)
     assert b1["pigment_total"][0] == pytest.approx(b0["pigment_total"][0], rel=1e-12)
-    assert np.all(np.asarray(st.depth) <= grid.paper_thickness * (1 + 1e-9))
+    assert np.all(np.asarray(film.state.depth) <= film.grid.paper_thickness * (1 + 1e-9))
+
+
+def test_the_film_writes_its_fields_the_dried_paper_and_an_animation(drop, tmp_path):
+    from PIL import Image
+
+    from jaxpaint.film.output import write_film
+
+    res, film, _ = drop
+    rec = write_film(film, tmp_path, pigment_names=res.scene.view.pigments)
+    assert sorted(rec["files"]) == ["film.gif", "film.npz", "film_final.png"]
+    with np.load(tmp_path / "film.npz") as z:
+        np.testing.assert_array_equal(z["dried"], np.asarray(phase.dried(film.state, film.grid)))
+    png = np.asarray(Image.open(tmp_path / "film_final.png").convert("RGB"), float) / 255
+    assert png.shape[1] == film.grid.shape[1] and png.shape[0] >= 64
+    assert png.std() > 0.02  # the paint shows on the paper
+    assert abs(rec["liquid_drift"]) < 1e-12 and rec["seconds"] == pytest.approx(60.0)
+
+
+def test_after_sph_names_a_bad_duration_before_any_work(drop):
+    res, _, _ = drop
+    with pytest.raises(ValueError, match="seconds must be > 0"):
+        phase.after_sph(res.scene, res.state, 0.0)
 
 
 # -- gradients ---------------------------------------------------------------------------------

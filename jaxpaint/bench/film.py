@@ -1,0 +1,140 @@
+"""Benchmark of the film phase (issue 14): a brush stroke on absorbent paper from wet to dry.
+
+``python -m jaxpaint.bench.film [--quick] [--json FILE]`` measures, on a 30 × 8 mm stroke
+0.1 mm thick on a 40 × 30 mm grid at 0.25 mm (160 × 120 cells), 10 simulated minutes:
+
+- the forward run's wall time (compiled; compile time apart) and one reverse-mode gradient of a
+  dried-image loss in (ln μ, ln r_c, ln ω_D);
+- the sensitivity of the dried image to each of ln ω_D, ln μ, ln r_c: ‖I(p e^{+0.3}) −
+  I(p e^{−0.3})‖ / (0.6 ‖I(p)‖), the relative image change per unit log-parameter, by central
+  differences at a scale that round-off and step-size switching do not dominate;
+- the liquid and pigment budgets over the run.
+
+The stroke starts in the film phase from a brush deposit of physical thickness (a band with
+edges softened over 0.5 mm); its parameters are those of a watercolour on cold-pressed paper
+(:data:`STROKE`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..film import phase
+
+# watercolour paint and paper: gum-water viscosity, sized paper (effective capillary radius of a
+# few nm: a 0.2 mm sheet takes seconds to soak), pigment dispersion ω_D ~ 1e-9 m²/s
+STROKE = dict(viscosity=0.05, surface_tension=0.07, density=1000.0, capillary_radius=3e-9, contact_angle=0.0,
+              diffusivity=2e-9, evaporation_rate=2e-7, edge_exponent=0.5, settling_velocity=5e-7)
+FITTED = ("diffusivity", "viscosity", "capillary_radius")
+PAPER_THICKNESS = 1e-4  # its pores hold half the stroke's 0.1 mm: the rest dries on top
+
+
+def stroke_deposit(grid: phase.FilmGrid, length=30e-3, width=8e-3, thickness=1e-4, concentration=50.0,
+                   edge=0.5e-3, streaks=0.5, streak_period=1.5e-3, dtype=jnp.float32) -> phase.FilmState:
+    """A brush deposit: a band ``length`` × ``width`` (m) of liquid ``thickness`` (m) carrying
+    pigment at ``concentration`` (kg/m³), centred on the grid, edges softened over ``edge`` (m),
+    with the brush's streaks along the stroke: the pigment load varies across it by
+    ``1 + streaks · sin(2π y / streak_period)`` (the bristles' spacing)."""
+    h, w = grid.shape
+    x0, x1, y0, y1 = grid.extent
+    x = x0 + (np.arange(w) + 0.5) * grid.dx
+    y = y0 + (np.arange(h) + 0.5) * grid.dy
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    fx = 0.5 * (1 - np.tanh((np.abs(x - cx) - 0.5 * length) / edge))
+    fy = 0.5 * (1 - np.tanh((np.abs(y - cy) - 0.5 * width) / edge)) if h > 1 else np.ones(1)
+    film = thickness * fy[:, None] * fx[None, :]
+    height = jnp.asarray(film + grid.precursor, dtype)
+    load = 1.0 + streaks * np.sin(2 * np.pi * (y - cy) / streak_period) if h > 1 else np.ones(1)
+    sigma = jnp.asarray(concentration * film * load[:, None], dtype)[..., None]
+    zeros = jnp.zeros((h, w), dtype)
+    return phase.FilmState(height=height, suspended=sigma, deposited=jnp.zeros_like(sigma), depth=zeros,
+                           evaporated=zeros, time=jnp.zeros((), dtype))
+
+
+def stroke_grid(quick: bool = False, paper_thickness: float = PAPER_THICKNESS) -> phase.FilmGrid:
+    shape = (60, 80) if quick else (120, 160)
+    dx = 0.5e-3 if quick else 0.25e-3
+    return phase.FilmGrid(extent=(0.0, shape[1] * dx, 0.0, shape[0] * dx), shape=shape,
+                          paper_thickness=paper_thickness, paper_porosity=0.5)
+
+
+def measure(quick: bool = False, t_end: float = 600.0, max_steps: int = 400, dtype=jnp.float32,
+            paint: dict | None = None, paper_thickness: float = PAPER_THICKNESS, gradient: bool = True) -> dict:
+    grid = stroke_grid(quick, paper_thickness)
+    state = stroke_deposit(grid, dtype=dtype)
+    base = {k: jnp.asarray(v, dtype) for k, v in {**STROKE, **(paint or {})}.items()}
+
+    def image(logs):
+        p = dict(base)
+        for k, lv in zip(FITTED, logs):
+            p[k] = jnp.exp(lv)
+        st, stats = phase.run(state, t_end, phase.FilmPaint(**p), grid, max_steps=max_steps)
+        return phase.dried(st, grid)[..., 0], st, stats
+
+    logs0 = jnp.log(jnp.asarray([float(base[k]) for k in FITTED], dtype))
+    fwd = jax.jit(image)
+    t0 = time.perf_counter()
+    img, st, stats = jax.block_until_ready(fwd(logs0))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    img, st, stats = jax.block_until_ready(fwd(logs0))
+    forward = time.perf_counter() - t0
+    b0, b1 = phase.budgets(state, grid), phase.budgets(st, grid)
+
+    target = jnp.asarray(np.asarray(img) * 1.1)
+
+    def loss(logs):
+        return jnp.sum((image(logs)[0] - target) ** 2)
+
+    g, grad_first, grad_time = np.full(3, np.nan), np.nan, np.nan
+    if gradient:
+        grad = jax.jit(jax.grad(loss))
+        t0 = time.perf_counter()
+        g = jax.block_until_ready(grad(logs0))
+        grad_first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        g = jax.block_until_ready(grad(logs0))
+        grad_time = time.perf_counter() - t0
+
+    norm = float(jnp.linalg.norm(img))
+    sens = {}
+    for i, k in enumerate(FITTED):
+        du = jnp.zeros(3, dtype).at[i].set(0.3)
+        plus, minus = fwd(logs0 + du)[0], fwd(logs0 - du)[0]
+        sens[k] = float(jnp.linalg.norm(plus - minus)) / (0.6 * norm)
+    return {
+        "grid": list(grid.shape), "cell_m": grid.dx, "t_end_s": t_end, "dtype": str(np.dtype(dtype)),
+        "accepted": int(stats.accepted), "rejected": int(stats.rejected), "finished": bool(stats.finished),
+        "forward_s": forward, "forward_first_s": first, "gradient_s": grad_time, "gradient_first_s": grad_first,
+        "gradient": np.asarray(g).tolist(), "sensitivity": sens,
+        "liquid_drift": float((b1["liquid_total"] - b0["liquid_total"]) / b0["liquid_total"]),
+        "pigment_drift": float((b1["pigment_total"][0] - b0["pigment_total"][0]) / b0["pigment_total"][0]),
+        "evaporated_share": float(b1["evaporated"] / b0["liquid_total"]),
+        "pore_share": float(b1["pore_liquid"] / b0["liquid_total"]),
+        "film_left_share": float(b1["film_liquid"] / b0["liquid_total"]),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m jaxpaint.bench.film", description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="80 × 60 cells at 0.5 mm")
+    ap.add_argument("--t-end", type=float, default=600.0)
+    ap.add_argument("--max-steps", type=int, default=400)
+    ap.add_argument("--json", help="write the record to this file")
+    args = ap.parse_args(argv)
+    rec = measure(args.quick, args.t_end, args.max_steps)
+    print(json.dumps(rec, indent=2))
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rec, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
