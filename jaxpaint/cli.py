@@ -140,6 +140,17 @@ def _process_age() -> float | None:
         return None
 
 
+def _positive_seconds(text: str) -> float:
+    """argparse type of ``--film``: a duration in seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"{text!r}: the film phase needs a duration > 0 s")
+    return value
+
+
 def cmd_simulate(args) -> int:
     """`jaxpaint simulate`: run a preset or scene file and write DIR/ (summary.json, states,
     images); returns the exit code (0 ok, 2 bad input, 3 unstable). Every argument is checked
@@ -204,6 +215,7 @@ def cmd_simulate(args) -> int:
     if args.frames:
         write_npz(out / "frames.npz", t=res.frames_t, x=res.frames_x)
     image = _write_images(out, res, args, drying)
+    film = _run_film(args, res, out) if getattr(args, "film", None) else None
     t_out = time.perf_counter()
     h = st.health
     summary = {
@@ -232,6 +244,7 @@ def cmd_simulate(args) -> int:
         "adaptive_dt": _adaptive_summary(res),
         "export": export,
         "image": image,
+        "film": film,
         "machine": {"platform": platform.platform(), "python": platform.python_version()},
         "jaxpaint_version": __version__,
     }
@@ -240,6 +253,36 @@ def cmd_simulate(args) -> int:
           f"{res.compile_s:.2f} s compile; "
           f"whole command {summary['command_wall_time']:.2f} s)", file=sys.stderr)
     return 0
+
+
+def _run_film(args, res, out: Path) -> dict:
+    """``--film SECONDS``: hand the run's end state over to the film phase (docs/model.md §12.2)
+    and carry it SECONDS on, writing film_final.png, film.npz (and film.gif with --frames);
+    returns summary.json's ``"film"``."""
+    from .film.output import write_film
+    from .film.phase import after_sph
+
+    bar = None
+    if not args.quiet:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=float(args.film), unit="s", desc="film phase", file=sys.stderr)
+
+    def progress(t, end):
+        if bar is not None:
+            bar.n = min(t, end)
+            bar.refresh()
+
+    resolution = None if args.resolution is None else 1.0 / float(args.resolution)
+    run = after_sph(res.scene, res.state, float(args.film), resolution=resolution, frames=args.frames or 0,
+                    progress=progress)
+    if bar is not None:
+        bar.close()
+    rec = write_film(run, out, pigment_names=res.scene.view.pigments)
+    print(f"film phase: {rec['seconds']:g} s on a {rec['grid'][0]} x {rec['grid'][1]} grid of {rec['cell_m'] * 1e3:.3g} mm "
+          f"({rec['accepted']} steps, {rec['rejected']} rejected); liquid drift {rec['liquid_drift']:.1e}; wrote "
+          f"{', '.join(str(out / f) for f in rec['files'])}", file=sys.stderr)
+    return rec
 
 
 def _make_coloured(args, pigments: dict[str, str]):
@@ -435,6 +478,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "formats, comma separated: vtk = particles as VTK (particles_NNNN.vtu, boundary_NNNN.vtu, "
                         "with DIR/particles.pvd and DIR/boundary.pvd for ParaView; SI units), ply / obj = the liquid "
                         "surface mesh for Blender (surface_NNNN.ply / .obj; 3D runs only), e.g. --export vtk,ply")
+    s.add_argument("--film", type=_positive_seconds, metavar="SECONDS",
+                   help="after the SPH run, hand the paint on the paper over to the film phase (docs/model.md "
+                        "§12.2: flow, uptake, wicking, dispersion, evaporation, settling on the image grid) and run "
+                        "it SECONDS on, e.g. --film 600 to dry a stroke; writes DIR/film_final.png, DIR/film.npz "
+                        "(and DIR/film.gif with --frames); --resolution sets its grid")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 

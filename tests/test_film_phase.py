@@ -210,3 +210,32 @@ def test_dried_image_gradients_in_viscosity_capillary_radius_and_diffusivity_mat
         fd = float((f(logs + du) - f(logs - du)) / (2 * e))
         assert abs(g[i]) > 1e-6 * abs(float(f(logs))), name
         assert g[i] == pytest.approx(fd, rel=1e-4), name
+
+
+# -- the command -------------------------------------------------------------------------------
+
+def test_simulate_film_runs_both_phases_and_reports_the_film(tmp_path, capsys):
+    import json
+
+    from jaxpaint.cli import main
+
+    out = tmp_path / "run"
+    code = main(["simulate", "watercolor_drop", "--dim", "2", "--steps", "10", "--chunk", "10", "--film", "5",
+                 "--drying", "off", "--quiet", "--out", str(out)])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    film = summary["film"]
+    assert film["seconds"] == pytest.approx(5.0) and film["accepted"] > 0
+    assert abs(film["liquid_drift"]) < 1e-5  # float32 run
+    assert (out / "film_final.png").exists() and (out / "film.npz").exists()
+    assert "film phase: 5 s" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("bad", ["0", "-3", "soon", "inf"])
+def test_simulate_film_names_a_bad_duration_before_any_work(bad, capsys):
+    from jaxpaint.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "watercolor_drop", "--film", bad])
+    assert e.value.code == 2
+    assert "--film" in capsys.readouterr().err
