@@ -365,7 +365,7 @@ def test_a_fit_that_ends_on_a_bound_says_so_by_name(recovery):
     p.loss = loss
     with pytest.warns(AtBoundWarning) as rec:
         res = run_fit(p, {"paint.diffusivity_weight": 3e-5, "paint.viscosity": 0.05, "paint.capillary_radius": 1e-5},
-                      40, lr=0.5, uncertainty=False)
+                      40, lr=0.5, uncertainty=False, tolerance={"loss": 0.0, "step": 0.0})  # all 40 steps
     limit = _explicit_viscous_limit(recovery)
     assert res.values["paint.viscosity"] == pytest.approx(limit, rel=0.05)
     assert res.bound["paint.viscosity"].startswith("at the explicit-viscosity stability limit 0.56 Pa s")
