@@ -645,8 +645,8 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
     ``iterations`` is the budget: before each step the fit tests ``tolerance`` (a
     :class:`Tolerance` or a mapping of its fields; None: the defaults, loss 1e-4 and step 1e-4)
     at the current point and stops there when a criterion is met (``FitResult.converged``,
-    ``stop_reason`` names it); a fit that spends the budget first tests the loss and step
-    criteria once more at its final point and, when none is met, warns
+    ``stop_reason`` names it); a fit that spends the budget first tests the criteria once more
+    at its final point (the gradient criterion there with Adam only) and, when none is met, warns
     :class:`NotConvergedWarning`. The test reads only ``history`` and the current point, so a
     resumed fit stops where a straight one does.
 
