@@ -84,13 +84,15 @@ def test_evaporation_is_faster_at_the_contact_line_and_its_mean_is_j0(line):
     x = (np.arange(W) + 0.5) * DX
     R, centre = 5e-3, W * DX / 2
     cap = np.maximum(1e-4 * (1 - ((x - centre) / R) ** 2), 0.0)  # a drop 10 mm wide, 0.1 mm high
+    cap[cap < 4 * 2e-6] = 0.0  # its edge cells well inside the wet weight's w = 1 (> 3/2 h_p) all run long
     J, t = 1e-7, 0.5  # short enough that no cell at the edge runs dry (it would then lose less)
     viscous = paint(evaporation_rate=J, edge_exponent=0.5, viscosity=1e6)  # it cannot flow in 0.5 s
     st, _ = run(flat(grid, cap), t, viscous, grid=grid, max_steps=100)
     lost = np.asarray(st.evaporated)[0]
-    wet = cap > 0.5 * grid.precursor
+    ramp = np.clip(cap / grid.precursor - 0.5, 0, 1)
+    wet = ramp * ramp * (3 - 2 * ramp)  # the wet weight of Eq. 40: 1 on the drop, 0 off it
     np.testing.assert_allclose(lost.sum(), J * t * wet.sum(), rtol=1e-9)  # mean flux J₀ over the wet film
-    edge, middle = lost[np.flatnonzero(wet)[0]], lost[W // 2]
+    edge, middle = lost[np.flatnonzero(cap > 0)[0]], lost[W // 2]
     assert edge > 3 * middle  # Deegan: J ∝ d^(−1/2), the edge cell is ~1/50 of the half width away
 
 
@@ -239,3 +241,35 @@ def test_simulate_film_names_a_bad_duration_before_any_work(bad, capsys):
         main(["simulate", "watercolor_drop", "--film", bad])
     assert e.value.code == 2
     assert "--film" in capsys.readouterr().err
+
+
+def test_the_dried_film_is_differentiable_through_sph_hand_off_and_film(x64):
+    """d(dried image)/d ln r_c through 10 SPH steps, the hand-off and 1 s of film (forward mode,
+    float64) against central differences."""
+    from jaxpaint.inverse.fit import differentiable
+
+    scene = jp.make_scene("watercolor_drop", dim=2, paper_thickness=3e-4, fitted=["solvent.capillary_radius"])
+    scene = jp.sized_for(differentiable(scene), 10)
+    grid = phase.grid_for(scene, scene.state, flow_tolerance=1e-13)
+    radius = 2.0 * scene.cfg.spacing
+    # Δt fixed (no step switching), small, and the flow's pressure solve tight: the derivative of
+    # a linear solve is taken as that of its exact solution, so a loose iterate (on this 9 mm
+    # thick 2D film the true residual stalls near 3e-5 at Δt = 0.1 s) misses it by ~1 %
+    fixed = Controller(change=1e9, growth=1.0, shrink=1.0, dt_min=0.01, dt_max=0.01)
+    w = grid.shape[1]
+    weights = jnp.asarray(np.cos(5 * np.arange(w) / w) + 1.5)
+
+    def dried(log_rc):
+        params = scene.params.set("solvent.capillary_radius", jnp.exp(log_rc))
+        st = jp.rollout(scene.cfg, params, scene.state, 10)[0]
+        ho = phase.hand_off(st, params, grid, radius=radius)
+        film, _ = phase.run(ho.state, 1.0, ho.paint, grid, dt0=0.01, controller=fixed, max_steps=100)
+        return jnp.sum(weights * phase.dried(film, grid)[0, :, 0] * (1.0 + film.depth[0] / grid.paper_thickness))
+
+    x = jnp.log(jnp.asarray(1e-9))  # a paper that is not saturated within the second of film
+    f = jax.jit(dried)
+    _, tangent = jax.jit(lambda u: jax.jvp(dried, (u,), (jnp.ones(()),)))(x)
+    e = 1e-4
+    fd = float((f(x + e) - f(x - e)) / (2 * e))
+    assert abs(float(tangent)) > 1e-4 * abs(float(f(x)))  # the paper's capillary radius shows in the image
+    assert float(tangent) == pytest.approx(fd, rel=1e-3)

@@ -54,7 +54,7 @@ def write_film(run: phase.FilmRun, out, pigment_names=(), min_height: int = 64) 
         return {k: (v.tolist() if isinstance(v, np.ndarray) else float(v)) for k, v in b.items()}
 
     return {"seconds": float(st.time), "grid": list(grid.shape), "extent_m": list(grid.extent), "cell_m": grid.dx,
-            "accepted": run.accepted, "rejected": run.rejected, "moving_at_hand_off": run.handoff.moving,
+            "accepted": run.accepted, "rejected": run.rejected, "moving_at_hand_off": float(run.handoff.moving),
             "paint": {k: float(np.asarray(getattr(run.paint, k))) for k in
                       ("viscosity", "surface_tension", "density", "capillary_radius", "contact_angle", "diffusivity",
                        "evaporation_rate", "edge_exponent", "settling_velocity")},

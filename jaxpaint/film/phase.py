@@ -13,8 +13,9 @@ and one film model carries it through seconds to minutes until it is dry (:func:
   carries in is filtered and held by the paper (Eq. 38);
 - **wicking** of the absorbed liquid sideways in the paper, ∂s/∂t = ∇·(D_w s³ ∇s) (Eq. 9e on the
   grid, backward Euler with the coefficient of the old step, flux form; Eq. 39);
-- **evaporation** at J₀ per unit area, enhanced toward the contact line as d^(−λ) (Deegan 2000;
-  the drying stage's profile, §13), never below the precursor (Eq. 40);
+- **evaporation** at J₀ per unit area of wet film, enhanced where the film thins toward its
+  contact line as (h/h̄)^(−λ) (a wedge: the d^(−λ) of Deegan 2000), never below the
+  precursor (Eq. 40);
 - **settling** of the suspended pigment onto the paper at the Stokes velocity v_s: a share
   1 − exp(−v_s Δt / h_liquid) per step, all of it once the film has dried (Eq. 41).
 
@@ -45,7 +46,6 @@ from jaxtyping import Array, Float
 from ..physics.absorption import washburn_coefficient
 from ..physics.wicking import wicking_diffusivity
 from . import thin_film as tf
-from .drying import edge_distance
 
 GRAVITY = 9.81
 
@@ -79,7 +79,8 @@ class FilmGrid(eqx.Module):
     ``precursor`` h_p (m, Eq. 33); ``dispersion``, ``absorption``, ``wicking``, ``evaporation``:
     which terms are compiled (a scene pays only for the physics it uses); ``solver_iterations``:
     the cap of the conjugate gradients of Eqs. 37 and 39; ``max_enhancement``: the cap of the
-    contact-line factor of Eq. 40."""
+    contact-line factor of Eq. 40; ``flow_tolerance``: the relative residual of the flow's
+    pressure solve (None: :class:`.thin_film.ThinFilm`'s default)."""
 
     extent: tuple[float, float, float, float] = eqx.field(static=True)
     shape: tuple[int, int] = eqx.field(static=True)
@@ -92,6 +93,7 @@ class FilmGrid(eqx.Module):
     evaporation: bool = eqx.field(static=True, default=True)
     solver_iterations: int = eqx.field(static=True, default=200)
     max_enhancement: float = eqx.field(static=True, default=10.0)
+    flow_tolerance: float | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         h, w = self.shape
@@ -155,7 +157,7 @@ class HandOff(NamedTuple):
 
     state: FilmState
     paint: FilmPaint
-    moving: float
+    moving: Float[Array, ""]
 
 
 def hand_off(sph_state, params, grid: FilmGrid, radius: float | None = None, drying=None,
@@ -171,7 +173,9 @@ def hand_off(sph_state, params, grid: FilmGrid, radius: float | None = None, dry
     parameter of ``params`` (:class:`jaxpaint.params.Materials`) weighted by the liquid volume of
     each material; ``drying`` (:class:`jaxpaint.film.drying.Drying`) gives J₀, λ and v_s.
     Every particle is handed over below where it is (one still falling lands there); the share
-    of the liquid moving faster than ``flight_speed`` (m/s) is reported (``HandOff.moving``)."""
+    of the liquid moving faster than ``flight_speed`` (m/s) is reported (``HandOff.moving``).
+    Traceable: under ``jit``/``grad`` with ``grid`` static, the film is differentiable in the SPH
+    state and ``params``."""
     from .. import render
 
     f, b = sph_state.fluid, sph_state.boundary
@@ -206,9 +210,8 @@ def hand_off(sph_state, params, grid: FilmGrid, radius: float | None = None, dry
                       density=mix(params.rest_density), capillary_radius=mix(params.capillary_radius),
                       contact_angle=mix(params.contact_angle), diffusivity=mix(params.diffusivity_weight), **dry)
     # what was still moving at the hand-off (a hint that the SPH phase ended early)
-    speed = np.linalg.norm(np.asarray(f.v, np.float64), axis=1)
-    vol = np.asarray(volume, np.float64)
-    moving = float(vol[speed > flight_speed].sum() / max(vol.sum(), 1e-300))
+    speed = jnp.sqrt(jnp.sum(f.v * f.v, axis=1))
+    moving = jnp.sum(jnp.where(speed > flight_speed, volume, 0.0)) / jnp.maximum(jnp.sum(volume), jnp.finfo(dtype).tiny)
     zeros = jnp.zeros(shape, dtype)
     state = FilmState(height=height.astype(dtype), suspended=suspended.astype(dtype),
                       deposited=deposited.astype(dtype), depth=depth.astype(dtype), evaporated=zeros,
@@ -267,7 +270,7 @@ def step(state: FilmState, dt, paint: FilmPaint, grid: FilmGrid) -> tuple[FilmSt
     dx, dy, hp = grid.dx, grid.dy, grid.precursor
     h, sig, dep, depth, evap = state.height, state.suspended, state.deposited, state.depth, state.evaporated
     film = tf.ThinFilm(viscosity=paint.viscosity, surface_tension=paint.surface_tension, density=paint.density,
-                       gravity=paint.gravity, precursor=hp)
+                       gravity=paint.gravity, precursor=hp, solver_tolerance=grid.flow_tolerance)
     flow = tf.step(h, dt, film, dx, dy)
     sig = tf.advect_pigment(sig, h, flow.qx, flow.qy, dt, dx, dy)
     h = flow.h
@@ -294,14 +297,18 @@ def step(state: FilmState, dt, paint: FilmPaint, grid: FilmGrid) -> tuple[FilmSt
         ky = None if sy is None else phi * H * d_w * sy ** 3
         depth = implicit_exchange(phi * H * s, jnp.full_like(s, phi * H), kx, ky, dt, grid) / phi
     if grid.evaporation:
-        # Eq. 40: J = J₀ (d / d̄)^(−λ) over the wet film (d: distance to its contact line), mean J₀
-        liquid = h - hp
-        wet = jax.lax.stop_gradient(liquid > 0.5 * hp)  # thinner than half the precursor is dry
-        d = jax.lax.stop_gradient(edge_distance(wet, dx, dy if grid.shape[0] > 1 else 1.0))
-        d_mean = jnp.sum(jnp.where(wet, d, 0.0)) / jnp.maximum(jnp.sum(wet), 1)
-        profile = jnp.where(wet, jnp.minimum((jnp.maximum(d, 1e-30) / jnp.maximum(d_mean, 1e-30)) ** (-paint.edge_exponent),
-                                             grid.max_enhancement), 0.0)
-        profile = profile * jnp.sum(wet) / jnp.maximum(jnp.sum(profile), 1e-30)
+        # Eq. 40: J = J₀ w g / ⟨w g⟩_w, wet weight w the smoothstep of the liquid ℓ = h − h_p
+        # from 0 at ℓ = h_p/2 to 1 at 3 h_p/2,
+        # enhancement g = min((ℓ/ℓ̄)^(−λ), cap) with ℓ̄ the wet film's mean thickness: near a
+        # contact line a thin film is a wedge, ℓ ∝ d, so g ∝ d^(−λ) (Deegan 2000) — smooth in the
+        # fields, so the dried image is differentiable (no wet/dry switch, no distance map)
+        liquid = jnp.maximum(h - hp, 0.0)
+        ramp = jnp.clip(liquid / hp - 0.5, 0.0, 1.0)
+        wet = ramp * ramp * (3.0 - 2.0 * ramp)
+        mean = jnp.sum(wet * liquid) / jnp.maximum(jnp.sum(wet), 1e-30)
+        enhance = jnp.minimum((jnp.maximum(liquid, 1e-3 * hp) / jnp.maximum(mean, 1e-30)) ** (-paint.edge_exponent),
+                              grid.max_enhancement)
+        profile = wet * enhance * jnp.sum(wet) / jnp.maximum(jnp.sum(wet * enhance), 1e-30)
         lost = jnp.minimum(paint.evaporation_rate * profile * dt, liquid)
         h, evap = h - lost, evap + lost
     # Eq. 41: settling, a share 1 − exp(−v_s Δt / h_liquid), everything once the film has dried
