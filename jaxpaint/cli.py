@@ -417,6 +417,10 @@ def cmd_bench(args) -> int:
         from .bench.gradient import main as bench_fit
 
         return bench_fit(args)
+    if args.kind == "film":  # the film phase on a brush stroke, wet to dry (issue 14)
+        from .bench.film import main as bench_film
+
+        return bench_film((["--quick"] if args.quick else []) + (["--json", args.json] if args.json else []))
     from .bench import run_bench
 
     return run_bench(args)
@@ -500,10 +504,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=cmd_fit)
 
     b = sub.add_parser("bench", help="benchmarks: accuracy (run time vs error), stability (largest stable dt), speed")
-    b.add_argument("kind", choices=("accuracy", "stability", "speed", "report", "fit"),
+    b.add_argument("kind", choices=("accuracy", "stability", "speed", "report", "fit", "film"),
                    help="accuracy: error vs run time per validation case; stability: dt x viscosity x elasticity x "
                         "resolution grid for the paint presets; speed: ms per step; report: write the README tables from "
-                        "their JSON")
+                        "their JSON; film: the film phase on a 30 x 8 mm brush stroke over 10 minutes, wet to dry "
+                        "(forward and gradient time, sensitivities of the dried image; jaxpaint.bench.film)")
     b.add_argument("--quick", action="store_true", help="small sizes, a few minutes on 2 cores")
     b.add_argument("--json", help="write the records to this JSON file")
     b.add_argument("--out", help="directory for plots")

@@ -1,6 +1,6 @@
 """Benchmark of the film phase (issue 14): a brush stroke on absorbent paper from wet to dry.
 
-``python -m jaxpaint.bench.film [--quick] [--json FILE]`` measures, on a 30 × 8 mm stroke
+``jaxpaint bench film [--quick] [--json FILE]`` (or ``python -m jaxpaint.bench.film``) measures, on a 30 × 8 mm stroke
 0.1 mm thick on a 40 × 30 mm grid at 0.25 mm (160 × 120 cells), 10 simulated minutes:
 
 - the forward run's wall time (compiled; compile time apart) and one reverse-mode gradient of a
