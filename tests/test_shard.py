@@ -186,6 +186,7 @@ pixels = 24
 [fit]
 params = ["solvent.capillary_radius"]
 iterations = 2
+tolerance = {{ loss = 0, step = 0 }}  # both iterations run: this is about the batch, not convergence
 [fit.init]
 "solvent.capillary_radius" = {start}
 [fit.bounds]
