@@ -223,7 +223,7 @@ def _splat(u, amount, extent, shape, radius):
     return (img / area).reshape(h, w, amount.shape[-1])
 
 
-def _plane(x: Float[Array, "n dim"]) -> Float[Array, "n k"]:
+def plane_coordinates(x: Float[Array, "n dim"]) -> Float[Array, "n k"]:
     """Paper-plane coordinates: (x, y) in 3D, x in a 2D x–z slice."""
     return x[:, :2] if x.shape[-1] == 3 else x[:, :1]
 
@@ -250,8 +250,8 @@ def density_layers(state: State, extent: Extent, shape: tuple[int, int], radius:
     σ_wet), each splatted with the 2D poly6 profile of radius ``radius`` (m; default
     :func:`default_radius`). In 2D scenes ``[1, W, P]`` (module docstring)."""
     r = _radius(state, radius)
-    dep = splat(_plane(state.boundary.x), paper_pigment(state), extent, shape, r)
-    wet = splat(_plane(state.fluid.x), fluid_pigment_mass(state), extent, shape, r)
+    dep = splat(plane_coordinates(state.boundary.x), paper_pigment(state), extent, shape, r)
+    wet = splat(plane_coordinates(state.fluid.x), fluid_pigment_mass(state), extent, shape, r)
     return dep, wet
 
 
@@ -262,7 +262,7 @@ def density_image(state: State, extent: Extent, shape: tuple[int, int], radius: 
     deposited pigment to round-off when ``extent`` covers every splat (docs/model.md §10.1).
     2D scenes give ``[1, W, P]`` (kg/m², per unit depth)."""
     r = _radius(state, radius)
-    u = jnp.concatenate([_plane(state.boundary.x), _plane(state.fluid.x)])
+    u = jnp.concatenate([plane_coordinates(state.boundary.x), plane_coordinates(state.fluid.x)])
     amount = jnp.concatenate([paper_pigment(state), fluid_pigment_mass(state)])
     return splat(u, amount, extent, shape, r)
 
@@ -294,7 +294,7 @@ def height_map(state: State, extent: Extent, shape: tuple[int, int], radius: flo
     ``Σ height × pixel_area`` is the remaining liquid volume (m³; m² per unit depth in 2D)."""
     r = _radius(state, radius)
     vol = liquid_volume(state, rest_density)[:, None]
-    return splat(_plane(state.fluid.x), vol, extent, shape, r)[..., 0]
+    return splat(plane_coordinates(state.fluid.x), vol, extent, shape, r)[..., 0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -331,11 +331,11 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
         share = jnp.ones_like(f.mass)[:, None]
     else:
         share = jnp.asarray(volatile, f.mass.dtype)[f.material][:, None]
-    u = _plane(f.x)
+    u = plane_coordinates(f.x)
     pig = fluid_pigment_mass(state)
     vol = liquid_volume(state, rest_density)[:, None]
     if paper_deposit is None:
-        paper_deposit = splat(_plane(state.boundary.x), paper_pigment(state), extent, shape, r)
+        paper_deposit = splat(plane_coordinates(state.boundary.x), paper_pigment(state), extent, shape, r)
     # one splat of [volatile volume, staying volume, volatile pigment, staying pigment]
     layers = splat(u, jnp.concatenate([vol * share, vol * (1 - share), pig * share, pig * (1 - share)], axis=1),
                    extent, shape, r)
@@ -483,4 +483,4 @@ def batch_density_images(states: State, extent: Extent, shape: tuple[int, int], 
 __all__: Sequence[str] = ("density_image", "density_layers", "height_map", "image_extent", "image_shape", "pixel_area",
                           "pixel_centres", "splat", "shade", "render_state", "total_pigment", "fluid_pigment_mass",
                           "liquid_volume", "default_radius", "estimate_spacing", "batch_density_images", "dried_layers",
-                          "drying_for", "drying_summary")
+                          "drying_for", "drying_summary", "plane_coordinates")

@@ -180,17 +180,15 @@ def hand_off(sph_state, params, grid: FilmGrid, radius: float | None = None, dry
 
     f, b = sph_state.fluid, sph_state.boundary
     dtype = f.x.dtype
-    rho0 = jnp.asarray(params.rest_density, dtype)[f.material]
-    volume = f.mass * (1.0 - f.absorbed) / rho0  # m³ (m² in 2D)
+    volume = render.liquid_volume(sph_state, params.rest_density)  # m³ (m² in 2D)
     pig = render.fluid_pigment_mass(sph_state)
     r = render.default_radius(sph_state) if radius is None else float(radius)
     shape, extent = tuple(grid.shape), tuple(map(float, grid.extent))
-    fluid_u = f.x[:, :2] if f.x.shape[-1] == 3 else f.x[:, :1]  # paper-plane coordinates
-    paper_u = b.x[:, :2] if b.x.shape[-1] == 3 else b.x[:, :1]
-    film = render.splat(fluid_u, jnp.concatenate([volume[:, None], pig], axis=1), extent, shape, r)
+    film = render.splat(render.plane_coordinates(f.x), jnp.concatenate([volume[:, None], pig], axis=1), extent,
+                        shape, r)
     height, suspended = film[..., 0], film[..., 1:]
     pore_volume = jnp.sum(b.pore_liquid, axis=1)
-    paper = render.splat(paper_u, jnp.concatenate([pore_volume[:, None], b.pigment + b.pore_pigment], axis=1),
+    paper = render.splat(render.plane_coordinates(b.x), jnp.concatenate([pore_volume[:, None], b.pigment + b.pore_pigment], axis=1),
                          extent, shape, r)
     pore_depth = paper[..., 0] / grid.paper_porosity
     depth = jnp.minimum(pore_depth, grid.paper_thickness)

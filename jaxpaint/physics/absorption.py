@@ -174,16 +174,6 @@ def _expm1_ratio(x: Array) -> Array:
     return jnp.where(small, 1.0 - 0.5 * x + x * x / 6.0, -jnp.expm1(-safe) / safe)
 
 
-def soft_min(a: Array, b: Array, p: float = SOFT_P) -> Array:
-    """``a b / (a^p + b^p)^(1/p)`` for a, b ≥ 0 (0 where both are 0): never more than either,
-    within (min/max)^p / p of the smaller, and smooth where the plain minimum has a kink."""
-    big = jnp.maximum(a, b)
-    ok = big > 0
-    scale = jnp.where(ok, big, 1.0)
-    x, y = jnp.where(ok, a / scale, 1.0), jnp.where(ok, b / scale, 1.0)  # (finite gradients at 0, 0)
-    return jnp.where(ok, scale * x * y / (x ** p + y ** p) ** (1.0 / p), 0.0)
-
-
 class Uptake(NamedTuple):
     """One step's uptake (docs/model.md §5, Eqs. 9a–9d).
 
@@ -213,7 +203,7 @@ def uptake(fb: Pairs, pore_volume: Float[Array, " m"], saturation: Float[Array, 
     (w_ib of :func:`deposition_weights`, or ``weights`` if the caller has them); column b sees
     L_b = Σ_i o_ib, covered to c_b = 1 − exp(−L_b / (0.1 d_p A_b)) (Eq. 9b), with the
     offer-weighted K_b; its depth advances l_b = s_b H → min(H, sqrt(l_b² + 2 c_b K_b Δt))
-    (Eq. 9c) and it takes U_b = softmin(φ A_b Δl_b, L_b) (:func:`soft_min`: smooth, never more
+    (Eq. 9c) and it takes U_b = softmin(φ A_b Δl_b, L_b) (softmin(a, b) = ab/(a⁴ + b⁴)^¼: smooth, never more
     than either), drawn from each i in proportion to o_ib (Eq. 9d). Of the pigment that comes in
     (mass fraction C_i of the liquid's mass), the share ``f_dep`` is filtered at the surface, the
     rest enters the pores with the liquid.
