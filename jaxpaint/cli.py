@@ -13,12 +13,22 @@ from . import __version__
 
 def _parse_set(items: list[str] | None) -> dict[str, float | str]:
     """``--set MATERIAL.PARAM=VALUE`` items as ``{key: value}`` (a malformed item: ValueError);
-    ``MATERIAL.pigment=NAME`` keeps NAME, a library pigment (quotes stripped), as a string."""
+    ``MATERIAL.pigment=NAME`` keeps NAME, a library pigment (quotes stripped), as a string;
+    ``paper.NAME=VALUE`` (the picture's paper: kind, colour, grain, seed, contrast) is parsed and
+    checked by :func:`jaxpaint.colour.parse_paper_setting`."""
+    from .colour import parse_paper_setting
+
     out = {}
     for item in items or []:
         if "=" not in item:
             raise ValueError(f"--set expects MATERIAL.PARAM=VALUE, got {item!r}")
         key, value = item.split("=", 1)
+        if key.strip().startswith("paper."):
+            try:
+                out[key.strip()] = parse_paper_setting(key.strip()[len("paper."):], value)
+            except ValueError as e:
+                raise ValueError(f"--set {e}") from None
+            continue
         if key.strip().endswith(".pigment"):
             out[key.strip()] = value.strip().strip("\"'")
             continue
@@ -64,6 +74,8 @@ def _check_simulate(args):
             raise ValueError(f"--dim {args.dim}: {args.scene} describes a {preset.default_dim}D scene")
     sets = _parse_set(args.set)
     for key, value in sets.items():
+        if key.startswith("paper."):  # checked by _parse_set
+            continue
         if isinstance(value, str):  # MATERIAL.pigment=NAME: a known material and a library pigment
             mat = key.rsplit(".", 1)[0]
             if mat not in preset.materials:
@@ -167,10 +179,15 @@ def cmd_simulate(args) -> int:
 
     try:
         _, sets, dry = _check_simulate(args)
+        papers = {k[len("paper."):]: sets.pop(k) for k in list(sets) if k.startswith("paper.")}
         scene = _make_coloured(args, {k.rsplit(".", 1)[0]: v for k, v in sets.items() if isinstance(v, str)})
         for key, value in sets.items():
             if not isinstance(value, str):
                 scene = scene.with_params(scene.params.set(key, value))
+        if papers:  # --set paper.NAME=VALUE: the picture's paper
+            from dataclasses import replace
+
+            scene = replace(scene, view=replace(scene.view, paper=scene.view.paper.with_settings(**papers)))
         spec = _drying_spec(scene.drying, args, dry, scene.name)
         drying = None if spec is None else spec.resolve(scene.materials, params=scene.params, **dry)
     except ValueError as e:
@@ -353,7 +370,7 @@ def _write_images(out: Path, res, args, drying) -> dict:
     img = render_state(st, res.scene.view.pigments, resolution=args.resolution,
                        rest_density=res.scene.params.rest_density,
                        relief=relief, drying=None if drying is None else drying[0],
-                       volatile=None if drying is None else drying[1])
+                       volatile=None if drying is None else drying[1], paper=res.scene.view.paper)
     save_image(img["srgb"], out / "final.png", min_height=32)
     extra = {}
     if "before_drying" in img:
@@ -457,7 +474,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--spacing", type=float, help="particle spacing in metres")
     s.add_argument("--set", action="append", metavar="MATERIAL.PARAM=VALUE",
                    help="set a material parameter, or a material's library pigment "
-                        "(binder.pigment=\"burnt sienna\"; repeatable)")
+                        "(binder.pigment=\"burnt sienna\"), or the picture's paper "
+                        "(paper.kind=watercolour|canvas, paper.colour=R,G,B, paper.grain=M, paper.seed=N, "
+                        "paper.contrast=C; repeatable)")
     s.add_argument("--frames", type=int, default=0, help="record F frames evenly spaced over the run (first at t=0)")
     s.add_argument("--full", action="store_true", help="the preset's full size instead of the small default")
     s.add_argument("--animation", choices=("gif", "mp4"), default="gif",

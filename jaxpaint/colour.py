@@ -25,6 +25,8 @@ i.e. exactly the paper's colour.
 from __future__ import annotations
 
 import difflib
+import math
+from dataclasses import dataclass
 from typing import Mapping, Sequence
 
 import equinox as eqx
@@ -181,14 +183,18 @@ def layer_rt(density, pigments: Pigments, binder_scattering=0.0):
 
 
 def _paper(paper_reflectance, dtype):
-    return jnp.broadcast_to(jnp.asarray(paper_reflectance, dtype), (3,))
+    """The ground's reflectance: a scalar or one value per band (broadcast to ``[3]``), or an
+    image ``[H, W, 3]`` (a textured paper, :func:`paper_reflectance`), kept as it is."""
+    p = jnp.asarray(paper_reflectance, dtype)
+    return p if p.ndim >= 2 else jnp.broadcast_to(p, (3,))
 
 
 def render_colour(density: Float[ArrayLike, "... p"], pigments: Pigments,
                   paper_reflectance: float | Float[ArrayLike, " 3"] = DEFAULT_PAPER_REFLECTANCE,
                   binder_scattering: float = 0.0) -> Float[Array, "... 3"]:
     """Linear-sRGB reflectance of one pigment layer (densities kg/m², e.g. ``[H, W, P]``) on
-    paper of reflectance ``paper_reflectance`` (scalar or per band). docs/model.md §9.1.
+    paper of reflectance ``paper_reflectance`` (scalar, per band, or an ``[H, W, 3]`` image of a
+    textured paper, :func:`paper_reflectance`). docs/model.md §9.1.
 
     Zero density gives exactly the paper colour. Use :func:`render_layers` to keep deposited
     and wet pigment as separate layers.
@@ -359,3 +365,174 @@ def suggest_reference_density(density, quantile: float = 0.9) -> float:
     if tot.size == 0:
         return DEFAULT_REFERENCE_DENSITY
     return float(np.quantile(tot, quantile))
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper: its colour and its surface texture (docs/model.md §9.3)
+# ---------------------------------------------------------------------------------------------
+
+PAPER_KINDS = ("watercolour", "canvas")
+PAPER_KEYS = ("kind", "colour", "grain", "seed", "contrast")  # the settings of a Paper, by name
+# per kind: linear reflectance (R, G, B), grain (m), contrast (relative reflectance std)
+PAPER_DEFAULTS: Mapping[str, dict] = {
+    # cold-pressed watercolour paper: a warm white (display sRGB ≈ 242, 238, 227; R as the
+    # 0.88 of DEFAULT_PAPER_REFLECTANCE), bumps of ~0.7 mm (the peak of its height spectrum)
+    "watercolour": {"colour": (0.88, 0.85, 0.76), "grain": 7e-4, "contrast": 0.05},
+    # acrylic-primed cotton canvas: a greyer white (display sRGB ≈ 225, 225, 222), threads
+    # 1 mm apart (10 threads per cm, a medium cotton duck) woven over and under
+    "canvas": {"colour": (0.74, 0.74, 0.72), "grain": 1e-3, "contrast": 0.07},
+}
+_PAPER_WAVES = 384      # random plane waves of the watercolour paper's bumps
+_PAPER_LOG_WIDTH = 0.35  # standard deviation of ln|k| of those waves
+_CANVAS_NOISE = 0.35     # the canvas's irregularity: this share (in std) of bumpy noise at its thread pitch
+
+
+@dataclass(frozen=True)
+class Paper:
+    """What the paint lies on, as the picture shows it (docs/model.md §9.3): ``kind``
+    (``"watercolour"``, cold-pressed paper with isotropic bumps, or ``"canvas"``, a plain weave),
+    ``colour`` (linear reflectance per band, R, G, B in (0, 1]; or one number, grey), ``grain``
+    (m: the wavelength at which the watercolour paper's height spectrum peaks, or the canvas's
+    thread pitch), ``seed`` (a whole number ≥ 0: which sheet) and ``contrast`` (the standard
+    deviation of the reflectance relative to its mean, in [0, 0.5)). None takes the kind's
+    default (:data:`PAPER_DEFAULTS`). Host-side configuration, hashable: the texture it gives is a
+    constant of the image, not a parameter. A bad value is a ValueError naming the setting."""
+
+    kind: str = "watercolour"
+    colour: tuple[float, float, float] | None = None
+    grain: float | None = None
+    seed: int = 0
+    contrast: float | None = None
+
+    def __post_init__(self):
+        kind = self.kind
+        if not isinstance(kind, str) or kind.lower() not in PAPER_KINDS + ("watercolor",):
+            near = difflib.get_close_matches(str(kind).lower(), PAPER_KINDS, n=1, cutoff=0.0)
+            raise ValueError(f"paper.kind: unknown kind {kind!r}; known: {', '.join(PAPER_KINDS)}"
+                             + (f" (did you mean {near[0]!r}?)" if near else ""))
+        kind = "watercolour" if kind.lower() == "watercolor" else kind.lower()
+        d = PAPER_DEFAULTS[kind]
+        colour = d["colour"] if self.colour is None else self.colour
+        try:
+            colour = tuple(float(c) for c in np.broadcast_to(np.asarray(colour, np.float64), (3,)))
+        except (TypeError, ValueError):
+            raise ValueError(f"paper.colour: must be one number or three (linear reflectance R, G, B in (0, 1]), "
+                             f"got {self.colour!r}") from None
+        if not all(0.0 < c <= 1.0 for c in colour):
+            raise ValueError(f"paper.colour: each band must be a linear reflectance in (0, 1], got {self.colour!r}")
+        grain = d["grain"] if self.grain is None else self.grain
+        if isinstance(grain, bool) or not isinstance(grain, (int, float, np.floating, np.integer)) or \
+                not (np.isfinite(grain) and grain > 0):
+            raise ValueError(f"paper.grain: must be a length > 0 in metres, got {self.grain!r}")
+        seed = self.seed
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            if isinstance(seed, float) and seed.is_integer() and seed >= 0:
+                seed = int(seed)
+            else:
+                raise ValueError(f"paper.seed: must be a whole number >= 0, got {self.seed!r}")
+        contrast = d["contrast"] if self.contrast is None else self.contrast
+        if isinstance(contrast, bool) or not isinstance(contrast, (int, float, np.floating, np.integer)) or \
+                not (0.0 <= contrast < 0.5):
+            raise ValueError(f"paper.contrast: must be in [0, 0.5), got {self.contrast!r}")
+        for name, value in (("kind", kind), ("colour", colour), ("grain", float(grain)), ("seed", int(seed)),
+                            ("contrast", float(contrast))):
+            object.__setattr__(self, name, value)
+
+    def with_settings(self, **settings) -> Paper:
+        """This paper with ``settings`` (names of :data:`PAPER_KEYS`) replaced; a new ``kind``
+        takes that kind's colour, grain and contrast unless they are given too. An unknown name
+        or a bad value is a ValueError naming it (``paper.NAME``)."""
+        bad = [k for k in settings if k not in PAPER_KEYS]
+        if bad:
+            near = difflib.get_close_matches(bad[0], PAPER_KEYS, n=1)
+            raise ValueError(f"paper.{bad[0]}: unknown paper setting{f'; did you mean {near[0]!r}?' if near else ''} "
+                             f"(known: {', '.join(PAPER_KEYS)})")
+        now = {k: getattr(self, k) for k in PAPER_KEYS}
+        if "kind" in settings:
+            now.update(colour=None, grain=None, contrast=None)
+        now.update(settings)
+        return Paper(**now)
+
+
+def paper_waves(paper: Paper) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The paper's height as a sum of plane waves ``Σ a cos(2π(k_x x + k_y y) + φ)``: returns
+    ``(k_x, k_y, a, φ)`` (1/m, 1/m, -, rad), with ``Σ a²/2 = 1`` (unit variance). Eq. (19a)/(19b)
+    of docs/model.md §9.3; deterministic in ``paper`` (host side)."""
+    g = paper.grain
+    if paper.kind == "watercolour":
+        return _bumps(g, paper.seed, 1.0)
+    # canvas, Eq. (19b): a plain weave of pitch p, threads along x centred on y = n p and along y
+    # on x = m p, the x-thread on top where m + n is even, shifted by the seed
+    rng = np.random.default_rng([paper.seed, 1])
+    ox, oy = rng.uniform(0.0, 2 * g, 2)
+    f, h = 1.0 / g, 0.5 / g
+    kx = np.array([f, 0.0, h, h, 3 * h, 3 * h])
+    ky = np.array([0.0, f, 3 * h, -3 * h, h, -h])
+    a = np.array([0.25, 0.25, 1 / 16, 1 / 16, -1 / 16, -1 / 16]) / math.sqrt(9 / 128)
+    phase = -2 * np.pi * (kx * ox + ky * oy)
+    e = _CANVAS_NOISE
+    nkx, nky, na, nph = _bumps(g, paper.seed, 1.0, stream=2)
+    return (np.concatenate([kx, nkx]), np.concatenate([ky, nky]),
+            np.concatenate([a, e * na]) / math.sqrt(1 + e * e), np.concatenate([phase, nph]))
+
+
+def _bumps(grain: float, seed: int, scale: float, stream: int = 0):
+    """Eq. (19a): J random plane waves, directions uniform, ln|k| normal with standard deviation
+    w = 0.35 about ln(1/grain) + 2w², so that the radially averaged power spectrum (the mean
+    over an annulus, ∝ p(|k|)/|k|) peaks at |k| = 1/grain; amplitudes √(2/J) (unit variance)."""
+    rng = np.random.default_rng([seed, stream])
+    w = _PAPER_LOG_WIDTH
+    k = np.exp(math.log(1.0 / grain) + 2 * w * w + w * rng.standard_normal(_PAPER_WAVES))
+    theta = rng.uniform(0.0, 2 * np.pi, _PAPER_WAVES)
+    phase = rng.uniform(0.0, 2 * np.pi, _PAPER_WAVES)
+    a = np.full(_PAPER_WAVES, scale * math.sqrt(2.0 / _PAPER_WAVES))
+    return k * np.cos(theta), k * np.sin(theta), a, phase
+
+
+def paper_height(paper: Paper, xs, ys, dx: float, dy: float) -> np.ndarray:
+    """The paper's height texture τ ``[H, W]`` (dimensionless: zero mean, unit variance before
+    pixel averaging) at the pixels centred on ``xs`` [W] and ``ys`` [H] (m) of size ``dx`` × ``dy``
+    (m; ``dy`` = 0 for a line, the one row of a 2D scene): each wave of :func:`paper_waves`
+    averaged over the pixel (times sinc(k_x Δx) sinc(k_y Δy)) and dropped where the grid cannot
+    hold it (|k_x| Δx > ½ or |k_y| Δy > ½), so a grain finer than two pixels fades instead of
+    aliasing. The field lives in paper coordinates: another extent shows the same sheet. Eq. (19)."""
+    kx, ky, a, ph = paper_waves(paper)
+    keep = (np.abs(kx) * dx <= 0.5) & (np.abs(ky) * dy <= 0.5)
+    kx, ky, ph = kx[keep], ky[keep], ph[keep]
+    amp = a[keep] * np.sinc(kx * dx) * np.sinc(ky * dy)
+    ex = np.exp(2j * np.pi * np.outer(np.asarray(xs, np.float64), kx))              # [W, J]
+    ey = np.exp(2j * np.pi * np.outer(np.asarray(ys, np.float64), ky) + 1j * ph) * amp  # [H, J]
+    return np.real(ey @ ex.T)
+
+
+def paper_reflectance(paper: Paper, height) -> np.ndarray:
+    """The paper's linear colour ``[H, W, 3]`` over its height texture τ (:func:`paper_height`):
+    ``R = clip(R̄ (1 + c τ), 0, 1)`` with R̄ = ``paper.colour`` and c = ``paper.contrast``, so the
+    valleys (τ < 0), where granulating pigment settles, are the darker paper. Eq. (20)."""
+    tau = np.asarray(height, np.float64)[..., None]
+    return np.clip(np.asarray(paper.colour) * (1.0 + paper.contrast * tau), 0.0, 1.0)
+
+
+def parse_paper_setting(name: str, text: str):
+    """The value of ``paper.NAME=TEXT`` (``--set``): ``kind`` a string, ``colour`` one number or
+    three separated by commas, ``grain`` and ``contrast`` numbers, ``seed`` a whole number; an
+    unknown NAME or a bad value is a ValueError naming ``paper.NAME`` (checked as :class:`Paper`
+    checks it)."""
+    text = text.strip().strip("\"'")
+    try:
+        if name == "kind":
+            value = text
+        elif name == "colour":
+            value = tuple(float(c) for c in text.strip("()[]").split(","))
+            value = value[0] if len(value) == 1 else value
+        elif name == "seed":
+            value = int(text)
+        elif name in PAPER_KEYS:
+            value = float(text)
+        else:
+            value = None
+    except ValueError:
+        raise ValueError(f"paper.{name}: {text!r} is not {'a whole number' if name == 'seed' else 'a number'}"
+                         f"{' (or three, R,G,B)' if name == 'colour' else ''}") from None
+    Paper().with_settings(**{name: value})  # an unknown name, or the value's range, named
+    return value

@@ -54,13 +54,14 @@ import functools
 import math
 from typing import Sequence
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 from . import colour as km
-from .film.drying import Drying, dry
+from .film.drying import Drying, dry, granulate
 from .scene import DryingSpec
 from .state import State
 
@@ -315,7 +316,7 @@ def drying_for(scene, params=None, **overrides) -> tuple[Drying, tuple[float, ..
 
 
 def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: Drying, volatile=None,
-                 radius: float | None = None, rest_density=None, paper_deposit=None) -> dict:
+                 radius: float | None = None, rest_density=None, paper_deposit=None, texture=None) -> dict:
     """The paper once the volatile liquid has dried (:func:`jaxpaint.film.drying.dry`).
 
     ``volatile`` is the evaporating fraction per material (``[n_materials]``, default all 1):
@@ -324,7 +325,12 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
     the liquid that stays), ``height`` (m, that liquid's thickness) and ``result`` (the
     :class:`~jaxpaint.film.drying.DryingResult`). Pigment is conserved: Σ (deposited + wet)
     equals :func:`density_image`'s sum to round-off. ``paper_deposit`` is the SPH deposit
-    already splatted on this grid (the first of :func:`density_layers`), if the caller has it."""
+    already splatted on this grid (the first of :func:`density_layers`), if the caller has it.
+
+    ``texture`` [H, W] is the paper's height on this grid (:func:`paper_layers`, the field its
+    picture shows): granulation (docs/model.md Eq. 26) then runs down it, so the pigment settles
+    in the valleys the picture shows darker, instead of down the drying stage's own texture of
+    ``drying.paper_grain`` and ``drying.paper_seed`` (used when ``texture`` is None)."""
     r = _radius(state, radius)
     f = state.fluid
     if volatile is None:
@@ -342,13 +348,22 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
     n_pig = pig.shape[1]
     film, height = layers[..., 0], layers[..., 1]
     suspended, staying = layers[..., 2:2 + n_pig], layers[..., 2 + n_pig:]
-    res = _dry(film, suspended, tuple(map(float, extent)), drying)
+    if texture is None:
+        res = _dry(film, suspended, tuple(map(float, extent)), drying)
+    else:  # dry without granulation (a traced 0 passes through exactly), then granulate down the paper's height
+        g = drying.granulation
+        res = _dry(film, suspended, tuple(map(float, extent)), eqx.tree_at(lambda d: d.granulation, drying, 0.0 * g))
+        tex = jnp.asarray(texture, res.deposited.dtype).reshape(res.deposited.shape[:2])
+        res = res._replace(deposited=_granulate(res.deposited, tex, res.wet, g, drying.granulation_steps))
     return {"deposited": paper_deposit + res.deposited, "wet": staying, "height": height, "result": res}
 
 
 @functools.partial(jax.jit, static_argnums=(2,))
 def _dry(film, suspended, extent, drying):
     return dry(film, suspended, extent, drying)
+
+
+_granulate = jax.jit(granulate, static_argnums=(4,))
 
 
 def drying_summary(result) -> dict:
@@ -358,6 +373,30 @@ def drying_summary(result) -> dict:
             "flow_residual": float(result.flow_residual), "wet_pixels": int(np.asarray(result.wet).sum()),
             "relaxation_ratio": float(result.relaxation_ratio),
             "quasi_static": bool(float(result.relaxation_ratio) < 0.1)}
+
+
+# ---------------------------------------------------------------------------------------------
+# The paper under the paint (docs/model.md §9.3)
+# ---------------------------------------------------------------------------------------------
+
+def paper_layers(paper: km.Paper, extent: Extent, shape: tuple[int, int], dim: int = 3
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The paper on an image grid: its height texture τ ``[H, W]`` (dimensionless, zero mean,
+    unit variance before pixel averaging; :func:`jaxpaint.colour.paper_height`, Eq. 19) and its
+    linear colour ``[H, W, 3]`` (:func:`jaxpaint.colour.paper_reflectance`, Eq. 20). The one
+    row of a 2D scene (an x–z slice) is the paper along the line y = 0. Host side: a constant
+    of the image (no gradient flows into it), the same for the same paper and grid."""
+    extent, shape = _check(extent, shape, dim)
+    x0, x1, y0, y1 = extent
+    h, w = shape
+    xs, ys = pixel_centres(extent, shape)
+    dx = (x1 - x0) / w
+    if dim == 2:
+        ys, dy = np.zeros(1), 0.0
+    else:
+        dy = (y1 - y0) / h
+    tau = km.paper_height(paper, xs, ys, dx, dy)
+    return tau, km.paper_reflectance(paper, tau)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -409,7 +448,7 @@ def _shade(rgb, height, extent, light, relief, ambient, gloss, coverage):
 def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = None, extent: Extent | None = None,
                  shape: tuple[int, int] | None = None, radius: float | None = None, resolution: float | None = None,
                  paper_reflectance=km.DEFAULT_PAPER_REFLECTANCE, rest_density=None, relief: float = 0.0,
-                 drying: Drying | None = None, volatile=None) -> dict:
+                 drying: Drying | None = None, volatile=None, paper: km.Paper | None = None) -> dict:
     """Everything the CLI writes for one state (host side): ``density`` [H, W, P] (kg/m²),
     ``deposited``, ``wet``, ``height`` [H, W] (m), ``linear`` and ``srgb`` [H, W, 3], the
     ``extent`` (m) and ``shape``. Colour: paper, deposited layer, wet layer (docs/model.md §9.1).
@@ -426,6 +465,12 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
     ``density``/``deposited``/``wet``/``height``/colour describe the dried paper, the state at
     the end of the SPH phase is kept under ``"before_drying"`` (``density``, ``linear``,
     ``srgb``) and the solver's diagnostics under ``"drying"`` (:func:`drying_summary`).
+
+    With ``paper`` (a :class:`~jaxpaint.colour.Paper`, e.g. a scene's ``scene.view.paper``) the
+    ground is that paper's textured colour (:func:`paper_layers`, docs/model.md §9.3) instead of
+    the uniform ``paper_reflectance``, its height is returned as ``"paper_height"`` [H, W], and
+    granulation runs down that same height (:func:`dried_layers`' ``texture``). The texture is a
+    constant: gradients through the picture are those of the paint over a fixed ground.
     """
     dim = state.fluid.x.shape[-1]
     r = _radius(state, radius)
@@ -438,6 +483,10 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
     dep, wet = density_layers(state, extent, shape, r)
     dens = dep + wet
     npig = dens.shape[-1]
+    texture = None
+    if paper is not None:
+        texture, ground = paper_layers(paper, extent, shape, dim)
+        paper_reflectance = jnp.asarray(ground, dens.dtype)
     height = height_map(state, extent, shape, r, rest_density)
     if npig and not isinstance(pigments, km.Pigments):
         sref = km.suggest_reference_density(dens)
@@ -451,7 +500,8 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
 
     def colour(dep, wet):
         if npig == 0:
-            return jnp.broadcast_to(jnp.broadcast_to(jnp.asarray(paper_reflectance, dep.dtype), (3,)),
+            ground = jnp.asarray(paper_reflectance, dep.dtype)
+            return jnp.broadcast_to(ground if ground.ndim >= 2 else jnp.broadcast_to(ground, (3,)),
                                     dep.shape[:2] + (3,))
         return km.render_layers(dep, wet, pigments, paper_reflectance)
 
@@ -459,7 +509,8 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
     extra = {}
     if drying is not None and npig:
         before = {"density": dens, "linear": lin, "srgb": km.to_srgb(lin)}
-        dried = dried_layers(state, extent, shape, drying, volatile, r, rest_density, paper_deposit=dep)
+        dried = dried_layers(state, extent, shape, drying, volatile, r, rest_density, paper_deposit=dep,
+                             texture=texture)
         dep, wet, height = dried["deposited"], dried["wet"], dried["height"]
         dens = dep + wet
         lin = colour(dep, wet)
@@ -472,7 +523,8 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
         lin = shade(lin, smooth, extent, relief=relief, coverage=coverage)
     return {"density": dens, "deposited": dep, "wet": wet, "height": height, "linear": lin,
             "srgb": km.to_srgb(lin), "extent": list(extent), "shape": list(shape), "radius": r,
-            "pigments": None if npig == 0 else list(pigments.names), **extra}
+            "pigments": None if npig == 0 else list(pigments.names), **extra,
+            **({} if texture is None else {"paper_height": texture})}
 
 
 def batch_density_images(states: State, extent: Extent, shape: tuple[int, int], radius: float) -> Float[Array, "b h w p"]:
@@ -483,4 +535,4 @@ def batch_density_images(states: State, extent: Extent, shape: tuple[int, int], 
 __all__: Sequence[str] = ("density_image", "density_layers", "height_map", "image_extent", "image_shape", "pixel_area",
                           "pixel_centres", "splat", "shade", "render_state", "total_pigment", "fluid_pigment_mass",
                           "liquid_volume", "default_radius", "estimate_spacing", "batch_density_images", "dried_layers",
-                          "drying_for", "drying_summary", "plane_coordinates")
+                          "drying_for", "drying_summary", "plane_coordinates", "paper_layers")

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .colour import Paper
 from .config import SimConfig
 from .params import Materials
 from .physics.absorption import pore_layout
@@ -76,11 +77,14 @@ class View:
     it covers (None: the fluid's own extent), ``relief`` the impasto shading of its top view
     (times exaggerated; 0 = flat colour; :func:`jaxpaint.render.render_state`), ``pigments``
     the library names (:mod:`jaxpaint.colour`) of the pigment columns, in column order (empty:
-    the library's default palette)."""
+    the library's default palette), ``paper`` the :class:`~jaxpaint.colour.Paper` the picture
+    shows under the paint (kind, colour, grain, seed; docs/model.md §9.3), whose height the
+    pigment granulates into."""
 
     extent: tuple[float, ...] | None = None
     relief: float = 0.0
     pigments: tuple[str, ...] = ()
+    paper: Paper = field(default_factory=Paper)
 
 
 @dataclass

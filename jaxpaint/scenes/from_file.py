@@ -28,11 +28,11 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from ..colour import pigment_key
+from ..colour import PAPER_KEYS, PAPER_KINDS, Paper, pigment_key
 from ..params import PARAMS, Materials
 from ..physics.boundary import box_walls
 from ..film.drying import Drying
-from ..scene import DRYING_WHOLE_NUMBERS, DryingSpec, Scene
+from ..scene import DRYING_WHOLE_NUMBERS, DryingSpec, Scene, View
 from . import geometry as geo
 from .paint import paint_scene
 
@@ -230,7 +230,9 @@ class Surface:
     """The sheet the fluid lies on, top at z = 0: ``absorbent`` (paper) or not (plate), its
     ``size`` and ``centre`` (horizontal, m; None: the fluid's footprint plus 8 spacings on every
     side), with a low rim around it (``rim``); a paper's ``thickness`` (m) and ``porosity`` are
-    its porous layer (docs/model.md §5.1)."""
+    its porous layer (docs/model.md §5.1); ``look`` what the picture shows of it (the table's
+    ``kind``, ``colour``, ``grain``, ``seed``, ``contrast``: a :class:`~jaxpaint.colour.Paper`,
+    docs/model.md §9.3)."""
 
     kind: str
     absorbent: bool
@@ -239,6 +241,7 @@ class Surface:
     rim: bool
     thickness: float = 2e-4
     porosity: float = 0.5
+    look: Paper = field(default_factory=Paper)
 
 
 @dataclass(frozen=True)
@@ -306,9 +309,11 @@ class SceneFile:
             porous = {"paper_thickness": self.surface.thickness, "paper_porosity": self.surface.porosity}
         if self.tank is not None:
             walls = box_walls(self.tank.lower, self.tank.upper, dp, layers=2, open_top=self.tank.open_top)
+        look = self.surface.look if self.surface is not None else Paper()
         return paint_scene(self.name, self.dim, dp, dt, self.materials, blocks, paper_x, steps=steps,
                            viscosity=self.solver, fitted=fitted, drying=self.drying, absorbent=absorbent, rim=rim,
-                           walls=walls, pigments={**self.pigments, **(pigments or {})}, **porous)
+                           walls=walls, pigments={**self.pigments, **(pigments or {})}, view=View(paper=look),
+                           **porous)
 
     def _sheet(self, x: np.ndarray, dp: float) -> np.ndarray:
         """The paper or plate particles: two layers, top half a spacing below z = 0."""
@@ -441,7 +446,7 @@ def _support(top: _Table, dim: int) -> tuple[Surface | None, Tank | None]:
         t.only(("lower", "upper", "open_top"))
         return None, Tank(*_box(t, dim), t.boolean("open_top", True))
     keys = ("size", "centre", "rim") + (("absorbent", "thickness", "porosity") if given[0] == "paper" else ())
-    t.only(keys)
+    t.only(keys + PAPER_KEYS)
     size = t.vector("size", dim - 1, None, what="horizontal size, m")
     if size is not None and min(size) <= 0:
         raise t.error("size", f"must be > 0, got {size}")
@@ -451,7 +456,34 @@ def _support(top: _Table, dim: int) -> tuple[Surface | None, Tank | None]:
     if given[0] == "paper":
         porous = {"thickness": t.number("thickness", 2e-4, "paper thickness H, m", lower=0.0),
                   "porosity": t.number("porosity", 0.5, "pore volume per paper volume", lower=0.0, upper=1.0)}
-    return Surface(given[0], absorbent, size, centre, t.boolean("rim", True), **porous), None
+    return Surface(given[0], absorbent, size, centre, t.boolean("rim", True), **porous, look=_look(t)), None
+
+
+def _look(t: _Table) -> Paper:
+    """The [paper] / [plate] table's picture of itself: kind, colour, grain, seed, contrast."""
+    given = {}
+    if "kind" in t.data:
+        given["kind"] = t.string("kind", choices=PAPER_KINDS + ("watercolor",))
+    if "colour" in t.data:
+        v = t.raw("colour")
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) or \
+            isinstance(v, list) and len(v) == 3 and all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)
+        if not ok:
+            raise t.error("colour", f"must be one number or a list of three (linear reflectance R, G, B in (0, 1]), "
+                                    f"got {v!r}")
+        given["colour"] = v
+    if "grain" in t.data:
+        given["grain"] = t.number("grain", what="the paper's grain, m", lower=0.0)
+    if "seed" in t.data:
+        given["seed"] = t.integer("seed", lower=0)
+    if "contrast" in t.data:
+        given["contrast"] = t.number("contrast", what="relative reflectance std, in [0, 0.5)", lower=0.0,
+                                     strict=False)  # the upper bound: Paper's own check
+    try:
+        return Paper(**given)
+    except ValueError as e:  # "paper.KEY: message"
+        key, _, message = str(e).partition(": ")
+        raise t.error(key.rsplit(".", 1)[-1], message) from None
 
 
 _GEOMETRY = {"blocks": ("lower", "upper"), "balls": ("centre", "radius"), "drops": ("at", "radius", "height"),

@@ -18,7 +18,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ..colour import pigment_key
+from ..colour import Paper, pigment_key
 from ..config import Features, SimConfig, free_fall_speed_limit
 from ..params import PARAMS, Materials
 from ..physics.diffusion import substep_bound, substeps_for
@@ -45,6 +45,11 @@ PAINT_C0 = 0.3  # pigment mass fraction of paint (docs/model.md §8 proposed def
 # both evaporate; Stokes settling of ~0.3 µm pigment grains, which granulate in the paper's
 # valleys (jaxpaint.render.drying_for)
 WATERCOLOUR_DRYING = DryingSpec.of(volatile=("binder", "solvent"), settling_velocity=2e-7, granulation=0.7)
+# what the pictures show under the paint (docs/model.md §9.3): the watercolour presets lie on
+# cold-pressed paper (View's default Paper()); the acrylic scenes on primed canvas, its weave
+# 3 mm apart (a coarse canvas, three times a cotton duck's 1 mm) so that the weave shows at
+# these scenes' 5–10 mm particle scale and default image size
+ACRYLIC_CANVAS = Paper("canvas", grain=3e-3)
 
 
 # the pigment of paint whose block and material name none (the library's first default colour)
@@ -359,7 +364,7 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
                        [(stream[~red], "binder", PAINT_C0, vel, rope), (stream[red], "binder", PAINT_C0, vel, drips)],
                        paper,
                        steps=int(round(0.6 / dt)), viscosity="implicit", fitted=fitted,
-                       view=View(relief=3.0), **kw)
+                       view=View(relief=3.0, paper=ACRYLIC_CANVAS), **kw)
 
 
 def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
@@ -420,4 +425,5 @@ def viscoelastic_compare(dim: int = 2, spacing: float | None = None, dt: float |
     side = 8 * r
     paper = geo.paper(dim, -side, side, dp, -2 * r, 2 * r)
     return paint_scene("viscoelastic_compare", dim, dp, dt, VISCOELASTIC_MATERIALS, blobs, paper,
-                       steps=int(round(0.5 / dt)), viscosity="implicit", fitted=fitted, view=View(relief=3.0), **kw)
+                       steps=int(round(0.5 / dt)), viscosity="implicit", fitted=fitted,
+                       view=View(relief=3.0, paper=ACRYLIC_CANVAS), **kw)
