@@ -456,12 +456,12 @@ class Paper:
 
 def paper_waves(paper: Paper) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The paper's height as a sum of plane waves ``Σ a cos(2π(k_x x + k_y y) + φ)``: returns
-    ``(k_x, k_y, a, φ)`` (1/m, 1/m, -, rad), with ``Σ a²/2 = 1`` (unit variance). Eq. (19a)/(19b)
+    ``(k_x, k_y, a, φ)`` (1/m, 1/m, -, rad), with ``Σ a²/2 = 1`` (unit variance). Eqs. (9.3a)/(9.3b)
     of docs/model.md §9.3; deterministic in ``paper`` (host side)."""
     g = paper.grain
     if paper.kind == "watercolour":
         return _bumps(g, paper.seed, 1.0)
-    # canvas, Eq. (19b): a plain weave of pitch p, threads along x centred on y = n p and along y
+    # canvas, Eq. (9.3b): a plain weave of pitch p, threads along x centred on y = n p and along y
     # on x = m p, the x-thread on top where m + n is even, shifted by the seed
     rng = np.random.default_rng([paper.seed, 1])
     ox, oy = rng.uniform(0.0, 2 * g, 2)
@@ -477,7 +477,7 @@ def paper_waves(paper: Paper) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
 
 
 def _bumps(grain: float, seed: int, scale: float, stream: int = 0):
-    """Eq. (19a): J random plane waves, directions uniform, ln|k| normal with standard deviation
+    """Eq. (9.3a): J random plane waves, directions uniform, ln|k| normal with standard deviation
     w = 0.35 about ln(1/grain) + 2w², so that the radially averaged power spectrum (the mean
     over an annulus, ∝ p(|k|)/|k|) peaks at |k| = 1/grain; amplitudes √(2/J) (unit variance)."""
     rng = np.random.default_rng([seed, stream])
@@ -495,7 +495,7 @@ def paper_height(paper: Paper, xs, ys, dx: float, dy: float) -> np.ndarray:
     (m; ``dy`` = 0 for a line, the one row of a 2D scene): each wave of :func:`paper_waves`
     averaged over the pixel (times sinc(k_x Δx) sinc(k_y Δy)) and dropped where the grid cannot
     hold it (|k_x| Δx > ½ or |k_y| Δy > ½), so a grain finer than two pixels fades instead of
-    aliasing. The field lives in paper coordinates: another extent shows the same sheet. Eq. (19)."""
+    aliasing. The field lives in paper coordinates: another extent shows the same sheet. Eqs. 9.3a–b."""
     kx, ky, a, ph = paper_waves(paper)
     keep = (np.abs(kx) * dx <= 0.5) & (np.abs(ky) * dy <= 0.5)
     kx, ky, ph = kx[keep], ky[keep], ph[keep]
@@ -508,7 +508,7 @@ def paper_height(paper: Paper, xs, ys, dx: float, dy: float) -> np.ndarray:
 def paper_reflectance(paper: Paper, height) -> np.ndarray:
     """The paper's linear colour ``[H, W, 3]`` over its height texture τ (:func:`paper_height`):
     ``R = clip(R̄ (1 + c τ), 0, 1)`` with R̄ = ``paper.colour`` and c = ``paper.contrast``, so the
-    valleys (τ < 0), where granulating pigment settles, are the darker paper. Eq. (20)."""
+    valleys (τ < 0), where granulating pigment settles, are the darker paper. Eq. (9.3c)."""
     tau = np.asarray(height, np.float64)[..., None]
     return np.clip(np.asarray(paper.colour) * (1.0 + paper.contrast * tau), 0.0, 1.0)
 

@@ -27,6 +27,8 @@ What is drawn
 - wet pigment: ``mass·(1 − absorbed)·pigment [N, P]`` (kg) of every fluid particle, projected
   along z onto the paper plane (the column density σ_wet of docs/model.md §9.1);
 - pigment booked to no paper column (``state.pigment_internal``) is not drawn.
+- under it all, the paper: uniform (``paper_reflectance``) or, with ``paper=``, a textured sheet
+  whose height the pigment granulates into (:func:`paper_layers`, docs/model.md §9.3).
 
 Every fluid particle is projected, whatever its height: the column integral of docs/model.md §9.1
 over φ < 0 is, for particle amounts, the sum over the non-absorbed particles, and their
@@ -382,8 +384,8 @@ def drying_summary(result) -> dict:
 def paper_layers(paper: km.Paper, extent: Extent, shape: tuple[int, int], dim: int = 3
                  ) -> tuple[np.ndarray, np.ndarray]:
     """The paper on an image grid: its height texture τ ``[H, W]`` (dimensionless, zero mean,
-    unit variance before pixel averaging; :func:`jaxpaint.colour.paper_height`, Eq. 19) and its
-    linear colour ``[H, W, 3]`` (:func:`jaxpaint.colour.paper_reflectance`, Eq. 20). The one
+    unit variance before pixel averaging; :func:`jaxpaint.colour.paper_height`, Eqs. 9.3a–b) and its
+    linear colour ``[H, W, 3]`` (:func:`jaxpaint.colour.paper_reflectance`, Eq. 9.3c). The one
     row of a 2D scene (an x–z slice) is the paper along the line y = 0. Host side: a constant
     of the image (no gradient flows into it), the same for the same paper and grid."""
     extent, shape = _check(extent, shape, dim)

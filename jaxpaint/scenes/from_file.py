@@ -7,8 +7,10 @@ its fluid as ``[[blocks]]``, ``[[balls]]``, ``[[drops]]`` and ``[[strokes]]`` (e
 material, pigment mass fraction and initial velocity), what the fluid stands on (a ``[paper]``,
 absorbent or not, a non-absorbing ``[plate]``, or a ``[tank]``), the particle ``spacing`` (m),
 ``dt`` (s), ``steps`` or ``time`` (s), ``dim`` and, optionally, how the scene dries
-(``[drying]``). Lengths are metres, the last axis is vertical, and the paper's or plate's
-surface is the plane z = 0.
+(``[drying]``). The ``[paper]`` or ``[plate]`` table also says how the pictures show it
+(``kind`` = "watercolour" | "canvas", ``colour``, ``grain``, ``seed``, ``contrast``:
+:class:`jaxpaint.colour.Paper`, docs/model.md §9.3). Lengths are metres, the last axis is
+vertical, and the paper's or plate's surface is the plane z = 0.
 
 :func:`read_scene_file` reads and checks the whole file before any particle is built: every
 unknown key and every bad value is a :class:`SceneFileError` naming the file and the key's path
