@@ -129,7 +129,7 @@ upper = [0.03, 0.03]
 """
 
 MALFORMED = [
-    ("unknown top-level key", VALID + 'colour = "blue"\n', "colour: unknown key"),
+    ("unknown top-level key", VALID + 'shade = "blue"\n', "shade: unknown key"),
     ("unknown material parameter", VALID.replace("viscosity = 0.05", "viscosty = 0.05"),
      "materials.paint.viscosty: unknown key; did you mean 'viscosity'"),
     ("negative radius", VALID.replace("radius = 0.003", "radius = -0.003"), "drops[0].radius: must be > 0"),
