@@ -362,7 +362,7 @@ def _write_images(out: Path, res, args, drying) -> dict:
     import numpy as np
 
     from .figures import animate, save_image
-    from .render import render_state
+    from .render import DEFAULT_IMAGE_SIZE, render_state
 
     st = res.state
     no_pigment = st.fluid.pigment.shape[-1] == 0 or float(np.asarray(st.fluid.pigment).max(initial=0.0)) == 0.0
@@ -370,7 +370,8 @@ def _write_images(out: Path, res, args, drying) -> dict:
     img = render_state(st, res.scene.view.pigments, resolution=args.resolution,
                        rest_density=res.scene.params.rest_density,
                        relief=relief, drying=None if drying is None else drying[0],
-                       volatile=None if drying is None else drying[1], paper=res.scene.view.paper)
+                       volatile=None if drying is None else drying[1], paper=res.scene.view.paper,
+                       min_size=DEFAULT_IMAGE_SIZE)
     save_image(img["srgb"], out / "final.png", min_height=32)
     extra = {}
     if "before_drying" in img:
@@ -481,7 +482,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--full", action="store_true", help="the preset's full size instead of the small default")
     s.add_argument("--animation", choices=("gif", "mp4"), default="gif",
                    help="with --frames: write DIR/rollout.gif (default) or DIR/rollout.mp4 (needs imageio-ffmpeg)")
-    s.add_argument("--resolution", type=float, help="image pixels per metre (default 4 per particle spacing)")
+    s.add_argument("--resolution", type=float,
+                   help="image pixels per metre (default 4 per particle spacing, at least 512 pixels on the long side)")
     s.add_argument("--relief", type=float,
                    help="impasto shading of final.png by the paint's height, this many times exaggerated "
                         "(default: the preset's, e.g. 3 for pollock_pour; 0 = flat colour)")

@@ -68,6 +68,7 @@ from .scene import DryingSpec
 from .state import State
 
 Extent = tuple[float, float, float, float]
+DEFAULT_IMAGE_SIZE = 512  # pixels on the long side of the pictures `simulate` writes (issue 17 item 4)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -450,13 +451,15 @@ def _shade(rgb, height, extent, light, relief, ambient, gloss, coverage):
 def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = None, extent: Extent | None = None,
                  shape: tuple[int, int] | None = None, radius: float | None = None, resolution: float | None = None,
                  paper_reflectance=km.DEFAULT_PAPER_REFLECTANCE, rest_density=None, relief: float = 0.0,
-                 drying: Drying | None = None, volatile=None, paper: km.Paper | None = None) -> dict:
+                 drying: Drying | None = None, volatile=None, paper: km.Paper | None = None,
+                 min_size: int = 0) -> dict:
     """Everything the CLI writes for one state (host side): ``density`` [H, W, P] (kg/m²),
     ``deposited``, ``wet``, ``height`` [H, W] (m), ``linear`` and ``srgb`` [H, W, 3], the
     ``extent`` (m) and ``shape``. Colour: paper, deposited layer, wet layer (docs/model.md §9.1).
 
     Defaults: ``extent`` from :func:`image_extent`; ``shape`` from ``resolution`` (pixels per
-    metre; default 4 pixels per particle spacing, at most 1024 a side); ``pigments`` a
+    metre; default 4 pixels per particle spacing, raised so that the long side has at least
+    ``min_size`` pixels (the CLI's :data:`DEFAULT_IMAGE_SIZE`), at most 1024 a side); ``pigments`` a
     :class:`~jaxpaint.colour.Pigments`, or library names, one per pigment column (a scene's
     ``scene.view.pigments``), at a reference density suggested by the image
     (:func:`~jaxpaint.colour.suggest_reference_density`); None or empty: the library's
@@ -479,7 +482,11 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
     if extent is None:
         extent = image_extent(state)
     if shape is None:
-        res = resolution if resolution is not None else 4.0 / estimate_spacing(state)
+        if resolution is not None:
+            res = resolution
+        else:
+            long_side = max(extent[1] - extent[0], extent[3] - extent[2] if dim == 3 else 0.0)
+            res = max(4.0 / estimate_spacing(state), min_size / long_side)
         shape = image_shape(extent, res, dim, max_pixels=1024)
     extent, shape = _check(extent, shape, dim)
     dep, wet = density_layers(state, extent, shape, r)

@@ -137,6 +137,14 @@ def test_a_grain_below_two_pixels_fades_instead_of_aliasing():
     assert bare(km.Paper())[0].std() > 0.8
 
 
+def test_a_2d_scenes_row_is_the_sheet_along_y_0():
+    paper = km.Paper(seed=1)
+    row, lin = render.paper_layers(paper, (0.0, 0.03, -0.5, 0.5), (1, 400), dim=2)
+    thin, _ = render.paper_layers(paper, (0.0, 0.03, -5e-9, 5e-9), (1, 400))  # a 3D strip 10 nm wide
+    np.testing.assert_allclose(row, thin, atol=1e-6)
+    assert row.shape == (1, 400) and lin.shape == (1, 400, 3) and row.std() > 0.5
+
+
 # --------------------------------------------------------------------------------------------
 # Granulation into the valleys the picture shows
 # --------------------------------------------------------------------------------------------
@@ -222,6 +230,19 @@ def test_gradients_through_the_picture_on_a_textured_paper_stay_finite():
     e = jnp.zeros_like(dens).at[5, 7, 1].set(1e-5)
     fd = (brightness(dens + e) - brightness(dens - e)) / 2e-5
     assert g[5, 7, 1] == pytest.approx(float(fd), rel=2e-2)
+
+
+def test_default_picture_size_has_a_long_side_of_at_least_min_size():
+    st = picture_state(lattice_block(np.array([0.004, 0.004, 0.0]), (16, 16, 2), DP),
+                       plane([0.0, 0.0], [0.024, 0.024], DP, height=-0.5 * DP), 0.3)
+    big = render.render_state(st, ["burnt sienna"], paper=PAPER, min_size=render.DEFAULT_IMAGE_SIZE)
+    assert max(big["shape"]) == 512 and big["srgb"].shape[:2] == tuple(big["shape"])
+    assert big["extent"] == list(render.image_extent(st))  # the same paper area, in finer pixels
+    assert max(render.image_shape(big["extent"], 4 / DP)) < 100  # what 4 pixels per spacing would give
+    # an explicit resolution is what it says, whatever min_size asks
+    fixed = render.render_state(st, ["burnt sienna"], resolution=2000.0, min_size=512)
+    x0, x1, y0, y1 = fixed["extent"]
+    assert fixed["shape"] == [round((y1 - y0) * 2000), round((x1 - x0) * 2000)]
 
 
 # --------------------------------------------------------------------------------------------
