@@ -35,7 +35,7 @@ def main(names=None) -> int:
             img = render.render_state(st, scene.view.pigments, resolution=8.0 / scene.cfg.spacing,
                                       rest_density=res.scene.params.rest_density,
                                       drying=drying and drying[0], volatile=drying and drying[1],
-                                      relief=scene.view.relief)
+                                      relief=scene.view.relief, paper=scene.view.paper)
             figures.colour_figure(img["srgb"], img["extent"], OUT / f"gallery_{name}.png",
                                   title=f"{name}, dried" if drying else name)
             if drying:
