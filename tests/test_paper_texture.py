@@ -311,3 +311,5 @@ def test_presets_put_acrylic_on_canvas_and_watercolour_on_paper(monkeypatch):
              ("pollock_pour", "viscoelastic_compare", "watercolor_drop", "watercolor_wash", "flower", "logo_drop")}
     assert {n for n, p in looks.items() if p.kind == "canvas"} == {"pollock_pour", "viscoelastic_compare"}
     assert looks["pollock_pour"] == km.Paper("canvas", grain=3e-3)
+    assert looks["watercolor_drop"] == km.Paper("watercolour")  # cold-pressed, 0.7 mm
+    assert looks["flower"] == looks["logo_drop"] == km.Paper("watercolour", grain=3e-3)  # coarse, for 5–10 mm particles

@@ -46,10 +46,13 @@ PAINT_C0 = 0.3  # pigment mass fraction of paint (docs/model.md §8 proposed def
 # valleys (jaxpaint.render.drying_for)
 WATERCOLOUR_DRYING = DryingSpec.of(volatile=("binder", "solvent"), settling_velocity=2e-7, granulation=0.7)
 # what the pictures show under the paint (docs/model.md §9.3): the watercolour presets lie on
-# cold-pressed paper (View's default Paper()); the acrylic scenes on primed canvas, its weave
-# 3 mm apart (a coarse canvas, three times a cotton duck's 1 mm) so that the weave shows at
-# these scenes' 5–10 mm particle scale and default image size
+# cold-pressed paper (View's default Paper(), 0.7 mm grain); the acrylic scenes on primed
+# canvas, its weave 3 mm apart (a coarse canvas, three times a cotton duck's 1 mm), and the
+# paper's large flower and CASA scenes on a coarse-grained paper (3 mm, four times a real
+# sheet's), so that the texture shows at these scenes' 5–10 mm particle scale and default image
+# size (a finer grain fades below two pixels)
 ACRYLIC_CANVAS = Paper("canvas", grain=3e-3)
+COARSE_PAPER = Paper("watercolour", grain=3e-3)
 
 
 # the pigment of paint whose block and material name none (the library's first default colour)
@@ -388,7 +391,7 @@ def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, 
     rose, yellow = PRESET_PIGMENTS["flower"]
     return _binder_in_solvent("flower", dim, dp, dt, FLOWER_MATERIALS, half, 2 * dp, petals, int(round(1.0 / dt)),
                               pigment=[yellow if k % 2 else rose for k in range(n_petals)],
-                              viscosity="implicit", fitted=fitted, **kw)
+                              viscosity="implicit", fitted=fitted, view=View(paper=COARSE_PAPER), **kw)
 
 
 def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
@@ -405,7 +408,8 @@ def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = Non
         c = (xk, zk) if dim == 2 else (xk, 0.0, zk)
         drops.append(geo.ball(dim, c, 2.5 * dp, dp))
     return _binder_in_solvent("logo_drop", dim, dp, dt, CASA_MATERIALS, half, 4 * dp, drops, int(round(0.6 / dt)),
-                              pigment=PRESET_PIGMENTS["logo_drop"], viscosity="implicit", fitted=fitted, **kw)
+                              pigment=PRESET_PIGMENTS["logo_drop"], viscosity="implicit", fitted=fitted,
+                              view=View(paper=COARSE_PAPER), **kw)
 
 
 def viscoelastic_compare(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
