@@ -9,8 +9,13 @@ line is printed as it finishes, with its wall time.
 
 The files share one persistent XLA compilation cache, a fresh temporary folder per run (so a
 run never sees executables compiled by other code): a computation that several files (or
-several jit wrappers in one file) compile identically is compiled once. ``JAXPAINT_TEST_CACHE=0``
-turns it off.
+several jit wrappers in one file) compile identically is compiled once, however short its
+compilation (measured on 2 cores, watercolor_drop 2D built and its chunk compiled in a second
+process: 11.1 + 8.6 CPU s cold, 3.5 + 1.5 s from the cache with every entry kept, 5.4 + 1.6 s
+with JAX's default of keeping only compilations over 1 s). ``JAXPAINT_TEST_CACHE=0`` turns it off.
+
+XLA's CPU code generator is chosen by tests/conftest.py (the legacy fusion emitters: a third
+less compilation); each pytest process reads it from there.
 """
 
 from __future__ import annotations
@@ -38,13 +43,14 @@ env = dict(os.environ)
 cache_dir = None
 if os.environ.get("JAXPAINT_TEST_CACHE", "1") != "0":
     cache_dir = tempfile.mkdtemp(prefix="jaxpaint-xla-cache-")
-    env.update(JAX_COMPILATION_CACHE_DIR=cache_dir, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1")
+    env.update(JAX_COMPILATION_CACHE_DIR=cache_dir, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
 
 def run(f: Path):
     t = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(f), *sys.argv[1:]],
-                          capture_output=True, text=True, env=env)
+                          check=False, capture_output=True, text=True, env=env)
     return f, proc, time.perf_counter() - t
 
 

@@ -67,9 +67,10 @@ def sharded_run():
     # where float32 round-off of the (sharded or serial) layout is amplified ~100x (measured on
     # 50cf49c: first losses 4.1634e-07 vs 4.1640e-07, images equal to 1e-5); in float64 the
     # layouts must agree to the tolerances below with round-off far beneath them
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu",
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu",
                JAX_ENABLE_X64="1")
-    proc = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], capture_output=True, text=True, env=env,
+    proc = subprocess.run([sys.executable, "-c", SHARDED_SCRIPT], check=False, capture_output=True, text=True, env=env,
                           timeout=1500)
     assert proc.returncode == 0, proc.stderr[-4000:]
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")][-1]
