@@ -75,8 +75,9 @@ def test_scene_without_elasticity_has_no_strain_and_compiles_less_work():
     assert forced.state.fluid.strain is not None
 
     def flops(scene):
-        compiled = jax.jit(lambda p, s: step(scene.cfg, p, s)).lower(scene.params, scene.state).compile()
-        cost = compiled.cost_analysis()
+        # the step as handed to XLA (lowered, not compiled: XLA only optimises it further, and
+        # compiling both steps took ~25 s of this file)
+        cost = jax.jit(lambda p, s: step(scene.cfg, p, s)).lower(scene.params, scene.state).cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         return float(cost["flops"])
 
