@@ -131,20 +131,20 @@ def test_params_grid_is_the_cartesian_product_last_key_fastest(scene):
 
 def test_batch_element_equals_a_single_run_and_grows_an_overflowing_capacity(scene):
     from jaxpaint.render import density_image
-    from jaxpaint.scene import reallocate
 
-    # the preset's boundary capacity overflows within 10 steps of this drop: the batch must grow it
-    raw, _ = jp.rollout(scene.cfg, scene.params, scene.state, 10, throw=False)
-    assert bool(raw.boundary_nbrs.overflow)
     P, _ = params_grid(scene.params, {"binder.diffusivity_weight": [1e-7, 1e-5]})
     x = np.asarray(scene.state.fluid.x)
     extent = (float(x[:, 0].min()) - 4e-3, float(x[:, 0].max()) + 4e-3, -0.5, 0.5)
     images = np.asarray(batch_images(scene, P, 10, extent, (1, 16)))
 
-    roomy = reallocate(scene, scene.state, jp.simulate(scene, 10, chunk=10).state)
-    single = scene.params.set("binder.diffusivity_weight", 1e-5)
-    final, _ = jp.rollout(roomy.cfg, single, roomy.state, 10)
-    assert not bool(final.boundary_nbrs.overflow)
+    # the single run: the forward driver, which re-runs from the start with grown lists when
+    # one overflowed; the preset's boundary capacity overflows within 10 steps of this drop,
+    # so the batch had to grow it too
+    single = jp.simulate(scene.with_params(scene.params.set("binder.diffusivity_weight", 1e-5)), 10, chunk=10)
+    assert single.reallocations >= 1
+    assert single.scene.cfg.boundary_neighbors.capacity > scene.cfg.boundary_neighbors.capacity
+    final = single.state
+    assert not bool(final.boundary_nbrs.overflow) and int(final.step) == 10
     ref = np.asarray(density_image(final, extent, (1, 16), 2.0 * scene.cfg.spacing))
     np.testing.assert_allclose(images[1], ref, rtol=1e-5, atol=1e-6 * ref.max())
 
