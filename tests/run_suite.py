@@ -32,9 +32,10 @@ from pathlib import Path
 
 here = Path(__file__).resolve().parent
 files = sorted(here.glob("test_*.py"))
-# measured wall times on the 2-core CI machine (minutes): start the long ones first
-LONG_FIRST = ["test_presets.py", "test_shard.py", "test_engine.py", "test_fit.py", "test_notebooks.py",
-              "test_targets.py", "test_drying.py"]
+# start the long ones first, in the order of their wall times in the fresh-clone run of
+# 2026-12-17 on the 2-core machine (s: 1603, 864, 593, 535, 289, 282, 208; the rest shorter)
+LONG_FIRST = ["test_presets.py", "test_shard.py", "test_fit.py", "test_engine.py", "test_notebooks.py",
+              "test_targets.py", "test_film_phase.py", "test_drying.py"]
 files.sort(key=lambda f: (LONG_FIRST.index(f.name) if f.name in LONG_FIRST else len(LONG_FIRST), f.name))
 jobs = int(os.environ.get("JAXPAINT_TEST_JOBS", min(os.cpu_count() or 1, 4)))
 
