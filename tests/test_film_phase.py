@@ -42,7 +42,7 @@ def flat(grid, h, sigma=None, depth=0.0):
     shape = grid.shape
     h = jnp.broadcast_to(jnp.asarray(h, jnp.float64), shape) + grid.precursor
     sigma = jnp.zeros(shape + (1,)) if sigma is None else jnp.asarray(sigma, jnp.float64).reshape(shape + (1,))
-    return phase.FilmState(height=h, suspended=sigma, deposited=jnp.zeros_like(sigma),
+    return phase.FilmState(height=h, suspended=sigma, deposited=jnp.zeros_like(sigma), pore_pigment=jnp.zeros_like(sigma),
                            depth=jnp.full(shape, depth, jnp.float64), evaporated=jnp.zeros(shape), time=jnp.zeros(()))
 
 

@@ -53,15 +53,16 @@ def stroke_deposit(grid: phase.FilmGrid, length=30e-3, width=8e-3, thickness=1e-
     load = 1.0 + streaks * np.sin(2 * np.pi * (y - cy) / streak_period) if h > 1 else np.ones(1)
     sigma = jnp.asarray(concentration * film * load[:, None], dtype)[..., None]
     zeros = jnp.zeros((h, w), dtype)
-    return phase.FilmState(height=height, suspended=sigma, deposited=jnp.zeros_like(sigma), depth=zeros,
+    return phase.FilmState(height=height, suspended=sigma, deposited=jnp.zeros_like(sigma),
+                           pore_pigment=jnp.zeros_like(sigma), depth=zeros,
                            evaporated=zeros, time=jnp.zeros((), dtype))
 
 
-def stroke_grid(quick: bool = False, paper_thickness: float = PAPER_THICKNESS) -> phase.FilmGrid:
+def stroke_grid(quick: bool = False, paper_thickness: float = PAPER_THICKNESS, **options) -> phase.FilmGrid:
     shape = (60, 80) if quick else (120, 160)
     dx = 0.5e-3 if quick else 0.25e-3
     return phase.FilmGrid(extent=(0.0, shape[1] * dx, 0.0, shape[0] * dx), shape=shape,
-                          paper_thickness=paper_thickness, paper_porosity=0.5)
+                          paper_thickness=paper_thickness, paper_porosity=0.5, **options)
 
 
 def measure(quick: bool = False, t_end: float = 600.0, max_steps: int = 400, dtype=jnp.float32,

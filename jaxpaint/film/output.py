@@ -39,7 +39,7 @@ def write_film(run: phase.FilmRun, out, pigment_names=(), min_height: int = 64) 
     st, grid = run.state, run.grid
     dried = np.asarray(phase.dried(st, grid))
     write_npz(out / "film.npz", height=np.asarray(st.height), suspended=np.asarray(st.suspended),
-              deposited=np.asarray(st.deposited), depth=np.asarray(st.depth), evaporated=np.asarray(st.evaporated),
+              deposited=np.asarray(st.deposited), pore_pigment=np.asarray(st.pore_pigment), depth=np.asarray(st.depth), evaporated=np.asarray(st.evaporated),
               dried=dried, extent=np.asarray(grid.extent), time=np.asarray(st.time),
               paper_thickness=grid.paper_thickness, paper_porosity=grid.paper_porosity, precursor=grid.precursor)
     sref = km.suggest_reference_density(dried)

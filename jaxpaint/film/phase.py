@@ -80,7 +80,10 @@ class FilmGrid(eqx.Module):
     which terms are compiled (a scene pays only for the physics it uses); ``solver_iterations``:
     the cap of the conjugate gradients of Eqs. 37 and 39; ``max_enhancement``: the cap of the
     contact-line factor of Eq. 40; ``flow_tolerance``: the relative residual of the flow's
-    pressure solve (None: :class:`.thin_film.ThinFilm`'s default)."""
+    pressure solve (None: :class:`.thin_film.ThinFilm`'s default); ``deposit_fraction`` f_dep:
+    the share of the pigment carried into the paper that its surface filters out (the rest
+    enters the pores and moves with the wicking liquid, Eqs. 38–39; the SPH phase's
+    ``cfg.deposit_fraction``)."""
 
     extent: tuple[float, float, float, float] = eqx.field(static=True)
     shape: tuple[int, int] = eqx.field(static=True)
@@ -94,6 +97,7 @@ class FilmGrid(eqx.Module):
     solver_iterations: int = eqx.field(static=True, default=200)
     max_enhancement: float = eqx.field(static=True, default=10.0)
     flow_tolerance: float | None = eqx.field(static=True, default=None)
+    deposit_fraction: float = eqx.field(static=True, default=1.0)
 
     def __check_init__(self):
         h, w = self.shape
@@ -101,6 +105,8 @@ class FilmGrid(eqx.Module):
         if not (h >= 1 and w >= 2 and x1 > x0 and (h == 1 or y1 > y0)):
             raise ValueError(f"FilmGrid: shape (H ≥ 1, W ≥ 2) and an extent with x1 > x0 (y1 > y0 for H > 1) "
                              f"are required, got shape {self.shape!r}, extent {self.extent!r}")
+        if not 0.0 <= self.deposit_fraction <= 1.0:
+            raise ValueError(f"FilmGrid: deposit_fraction is a share in [0, 1], got {self.deposit_fraction!r}")
         if not (self.paper_thickness > 0 and 0 < self.paper_porosity <= 1 and self.precursor > 0):
             raise ValueError(f"FilmGrid: paper_thickness > 0, 0 < paper_porosity ≤ 1 and precursor > 0 are "
                              f"required, got {self.paper_thickness!r}, {self.paper_porosity!r}, {self.precursor!r}")
@@ -121,12 +127,14 @@ class FilmGrid(eqx.Module):
 
 class FilmState(eqx.Module):
     """Fields of the film phase on the grid (module docstring): ``height`` h (m, with the
-    precursor), ``suspended`` σ and ``deposited`` (kg/m², per pigment), ``depth`` l (m, the wet
+    precursor), ``suspended`` σ, ``deposited`` (held by the paper's surface and fibres) and
+    ``pore_pigment`` (carried in the pore liquid) (kg/m², per pigment), ``depth`` l (m, the wet
     depth in the paper), ``evaporated`` (m of liquid), ``time`` (s)."""
 
     height: Float[Array, "h w"]
     suspended: Float[Array, "h w p"]
     deposited: Float[Array, "h w p"]
+    pore_pigment: Float[Array, "h w p"]
     depth: Float[Array, "h w"]
     evaporated: Float[Array, "h w"]
     time: Float[Array, ""]
@@ -134,16 +142,18 @@ class FilmState(eqx.Module):
 
 def budgets(state: FilmState, grid: FilmGrid) -> dict[str, np.ndarray]:
     """Liquid (m³; m² in 2D) on the paper, in the pores and evaporated, and pigment (kg; kg/m)
-    suspended and held by the paper, summed in float64: the conserved totals of the phase."""
+    suspended and held by the paper (its surface and its pores), summed in float64: the conserved
+    totals of the phase."""
     a = grid.cell_area
     h = np.asarray(state.height, np.float64) - grid.precursor
     pores = grid.paper_porosity * np.asarray(state.depth, np.float64)
     evap = np.asarray(state.evaporated, np.float64)
     sus = np.asarray(state.suspended, np.float64).sum((0, 1)) * a
     dep = np.asarray(state.deposited, np.float64).sum((0, 1)) * a
+    pore = np.asarray(state.pore_pigment, np.float64).sum((0, 1)) * a
     return {"film_liquid": h.sum() * a, "pore_liquid": pores.sum() * a, "evaporated": evap.sum() * a,
-            "liquid_total": (h + pores + evap).sum() * a, "pigment_suspended": sus, "pigment_paper": dep,
-            "pigment_total": sus + dep}
+            "liquid_total": (h + pores + evap).sum() * a, "pigment_suspended": sus, "pigment_paper": dep + pore,
+            "pigment_surface": dep, "pigment_pores": pore, "pigment_total": sus + dep + pore}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -167,9 +177,10 @@ def hand_off(sph_state, params, grid: FilmGrid, radius: float | None = None, dry
     Each fluid particle's remaining liquid volume V_i (1 − a_i) (V_i = m_i/ρ0_i) and pigment
     m_i (1 − a_i) C_i are spread on the grid below it with the discretely normalised splat of
     :func:`jaxpaint.render.splat` (weights summing to 1 per particle), so Σ h ΔA is the liquid
-    volume to round-off where ``grid.extent`` covers every splat; the paper's pigment (surface and
-    pores) becomes the deposited field, its pore liquid the wet depth l = (pore volume per area)/φ
-    (liquid above a full column, l > H_p, returns to the film). The film's paint is each
+    volume to round-off where ``grid.extent`` covers every splat; the paper's surface pigment
+    becomes the deposited field and its pore pigment the pore field, its pore liquid the wet depth
+    l = (pore volume per area)/φ (liquid above a full column, l > H_p, returns to the film with
+    its share of the pore pigment). The film's paint is each
     parameter of ``params`` (:class:`jaxpaint.params.Materials`) weighted by the liquid volume of
     each material; ``drying`` (:class:`jaxpaint.film.drying.Drying`) gives J₀, λ and v_s.
     Every particle is handed over below where it is (one still falling lands there); the share
@@ -188,12 +199,17 @@ def hand_off(sph_state, params, grid: FilmGrid, radius: float | None = None, dry
                         shape, r)
     height, suspended = film[..., 0], film[..., 1:]
     pore_volume = jnp.sum(b.pore_liquid, axis=1)
-    paper = render.splat(render.plane_coordinates(b.x), jnp.concatenate([pore_volume[:, None], b.pigment + b.pore_pigment], axis=1),
-                         extent, shape, r)
+    n_pig = b.pigment.shape[1]
+    paper = render.splat(render.plane_coordinates(b.x), jnp.concatenate([pore_volume[:, None], b.pigment, b.pore_pigment],
+                                                                        axis=1), extent, shape, r)
     pore_depth = paper[..., 0] / grid.paper_porosity
     depth = jnp.minimum(pore_depth, grid.paper_thickness)
     height = height + grid.paper_porosity * (pore_depth - depth) + grid.precursor
-    deposited = paper[..., 1:]
+    deposited, pore_pigment = paper[..., 1:1 + n_pig], paper[..., 1 + n_pig:]
+    # pore liquid above a full column returns to the film: so does its share of the pore pigment
+    back = jnp.where(pore_depth > depth, (pore_depth - depth) / jnp.where(pore_depth > depth, pore_depth, 1.0), 0.0)
+    suspended = suspended + pore_pigment * back[..., None]
+    pore_pigment = pore_pigment * (1.0 - back)[..., None]
     # the film's paint: every material parameter weighted by that material's liquid on the paper
     n_mat = jnp.asarray(params.rest_density).shape[0]
     share = jax.ops.segment_sum(volume, f.material, num_segments=n_mat)
@@ -212,7 +228,8 @@ def hand_off(sph_state, params, grid: FilmGrid, radius: float | None = None, dry
     moving = jnp.sum(jnp.where(speed > flight_speed, volume, 0.0)) / jnp.maximum(jnp.sum(volume), jnp.finfo(dtype).tiny)
     zeros = jnp.zeros(shape, dtype)
     state = FilmState(height=height.astype(dtype), suspended=suspended.astype(dtype),
-                      deposited=deposited.astype(dtype), depth=depth.astype(dtype), evaporated=zeros,
+                      deposited=deposited.astype(dtype), pore_pigment=pore_pigment.astype(dtype),
+                      depth=depth.astype(dtype), evaporated=zeros,
                       time=jnp.zeros((), dtype))
     return HandOff(state, paint, moving)
 
@@ -227,14 +244,16 @@ def _face_mean(a):
     return ax, ay
 
 
-def implicit_exchange(amount: Float[Array, "h w"], weight: Float[Array, "h w"], kx, ky, dt, grid: FilmGrid
-                      ) -> Float[Array, "h w"]:
+def implicit_exchange(amount: Float[Array, "h w"], weight: Float[Array, "h w"], kx, ky, dt, grid: FilmGrid,
+                      fluxes: bool = False):
     """One backward-Euler step of ``∂(w u)/∂t = ∇·(k ∇u)`` for the field ``amount`` = w u, in flux
     form (Eqs. 37, 39): solve ``w u' − Δt ∇·(k ∇u') = amount`` by conjugate gradients (Jacobi
     preconditioned, at most ``grid.solver_iterations``), then return
     ``amount + Δt ∇·(k ∇u')`` — so Σ amount is conserved to round-off whatever the residual.
     ``kx``, ``ky`` are the face coefficients (units of w × m²/s), ``weight`` w > 0; ``amount``
-    may carry a trailing axis of fields that share the operator ([H, W, P])."""
+    may carry a trailing axis of fields that share the operator ([H, W, P]). With ``fluxes``,
+    returns ``(new amount, (q_x, q_y))``: the face fluxes −k ∂u'/∂n (units of ``amount`` × m/s)
+    the step moved, for what they carry (Eq. 39)."""
     dx, dy = grid.dx, grid.dy
     shape = amount.shape
     if amount.ndim == 3:  # several fields (e.g. one per pigment) on one operator: [H, W, P]
@@ -252,7 +271,19 @@ def implicit_exchange(amount: Float[Array, "h w"], weight: Float[Array, "h w"], 
     u0 = amount / weight
     u, _ = cg(lambda u: weight * u + dt * flux_div(u), amount, x0=u0, M=lambda r: r / diag,
               maxiter=grid.solver_iterations, tol=1e-9 if amount.dtype == jnp.float64 else 1e-6)
-    return amount - dt * flux_div(u)
+    new = amount - dt * flux_div(u)
+    return (new, tf.face_fluxes(u, kx, ky, dx, dy)) if fluxes else new
+
+
+def carry_in_pores(pigment: Float[Array, "h w p"], content: Float[Array, "h w"], qx, qy, dt, grid: FilmGrid
+                   ) -> Float[Array, "h w p"]:
+    """Pore pigment (kg/m²) carried by the wicking liquid's face fluxes (m²/s) over ``dt``
+    (Eq. 39b): upwind, at the donor column's concentration in its pore liquid ``content`` = φ l
+    (m, before the step), each column's outflow capped at what it holds; flux form (conserved to
+    round-off). Pigment stops where the liquid stops: at the wetting front."""
+    wet = content > 1e-12 * grid.paper_thickness
+    safe = jnp.where(wet, content, 1.0)  # a dry column holds no pore pigment and sends nothing
+    return tf.advect_pigment(pigment * wet[..., None], safe, qx, qy, dt, grid.dx, grid.dy) + pigment * (~wet)[..., None]
 
 
 class StepDiagnostics(NamedTuple):
@@ -267,6 +298,7 @@ def step(state: FilmState, dt, paint: FilmPaint, grid: FilmGrid) -> tuple[FilmSt
     (37), uptake with filtration (38), wicking (39), evaporation (40), settling (41)."""
     dx, dy, hp = grid.dx, grid.dy, grid.precursor
     h, sig, dep, depth, evap = state.height, state.suspended, state.deposited, state.depth, state.evaporated
+    pore = state.pore_pigment
     film = tf.ThinFilm(viscosity=paint.viscosity, surface_tension=paint.surface_tension, density=paint.density,
                        gravity=paint.gravity, precursor=hp, solver_tolerance=grid.flow_tolerance)
     flow = tf.step(h, dt, film, dx, dy)
@@ -279,12 +311,14 @@ def step(state: FilmState, dt, paint: FilmPaint, grid: FilmGrid) -> tuple[FilmSt
         ky = None if hy is None else paint.diffusivity * hy
         sig = implicit_exchange(sig, h, kx, ky, dt, grid)
     if grid.absorption:
-        # Eq. 38: Washburn with p_h = ρ g h of the film above; the liquid taken carries its pigment
+        # Eq. 38: Washburn with p_h = ρ g h of the film above; the liquid taken carries its pigment,
+        # the paper's surface filters the share f_dep of it, the rest enters the pores
         K = washburn_coefficient(paint.capillary_radius, paint.surface_tension, paint.contact_angle, paint.viscosity,
                                  paint.density * paint.gravity * jnp.maximum(h - hp, 0.0))
         h_new, depth = tf.washburn_uptake(h, depth, K, grid.paper_thickness, grid.paper_porosity, dt, precursor=hp)
         carried = sig * ((h - h_new) / h)[..., None]
-        sig, dep, h = sig - carried, dep + carried, h_new
+        filtered = grid.deposit_fraction * carried
+        sig, dep, pore, h = sig - carried, dep + filtered, pore + (carried - filtered), h_new
     if grid.wicking:
         # Eq. 39: φ H ∂s/∂t = ∇·(φ H D_w s³ ∇s), s = l/H, coefficient of the old step
         H, phi = grid.paper_thickness, grid.paper_porosity
@@ -293,20 +327,25 @@ def step(state: FilmState, dt, paint: FilmPaint, grid: FilmGrid) -> tuple[FilmSt
         sx, sy = _face_mean(s)
         kx = phi * H * d_w * sx ** 3
         ky = None if sy is None else phi * H * d_w * sy ** 3
-        depth = implicit_exchange(phi * H * s, jnp.full_like(s, phi * H), kx, ky, dt, grid) / phi
+        pores, (qx, qy) = implicit_exchange(phi * H * s, jnp.full_like(s, phi * H), kx, ky, dt, grid, fluxes=True)
+        if grid.deposit_fraction < 1.0:  # Eq. 39b: the pore pigment moves with the liquid
+            pore = carry_in_pores(pore, phi * depth, qx, qy, dt, grid)
+        depth = pores / phi
     if grid.evaporation:
         # Eq. 40: J = J₀ w g / ⟨w g⟩_w, wet weight w the smoothstep of the liquid ℓ = h − h_p
         # from 0 at ℓ = h_p/2 to 1 at 3 h_p/2,
-        # enhancement g = min((ℓ/ℓ̄)^(−λ), cap) with ℓ̄ the wet film's mean thickness: near a
+        # enhancement g = min((ℓ/ℓ̄)^(−λ), cap) with ℓ̄ the wet film's mean thickness (≥ h_p): near a
         # contact line a thin film is a wedge, ℓ ∝ d, so g ∝ d^(−λ) (Deegan 2000) — smooth in the
         # fields, so the dried image is differentiable (no wet/dry switch, no distance map)
         liquid = jnp.maximum(h - hp, 0.0)
         ramp = jnp.clip(liquid / hp - 0.5, 0.0, 1.0)
         wet = ramp * ramp * (3.0 - 2.0 * ramp)
-        mean = jnp.sum(wet * liquid) / jnp.maximum(jnp.sum(wet), 1e-30)
-        enhance = jnp.minimum((jnp.maximum(liquid, 1e-3 * hp) / jnp.maximum(mean, 1e-30)) ** (-paint.edge_exponent),
+        # (floors at the scale of the quantities, not at 1e-30: a ratio's tangent divides by the
+        # floor squared, which overflows float32 once the film is gone — a NaN gradient)
+        mean = jnp.sum(wet * liquid) / jnp.maximum(jnp.sum(wet), 1e-6)
+        enhance = jnp.minimum((jnp.maximum(liquid, 1e-3 * hp) / jnp.maximum(mean, hp)) ** (-paint.edge_exponent),
                               grid.max_enhancement)
-        profile = wet * enhance * jnp.sum(wet) / jnp.maximum(jnp.sum(wet * enhance), 1e-30)
+        profile = wet * enhance * jnp.sum(wet) / jnp.maximum(jnp.sum(wet * enhance), 1e-6)
         lost = jnp.minimum(paint.evaporation_rate * profile * dt, liquid)
         h, evap = h - lost, evap + lost
     # Eq. 41: settling, a share 1 − exp(−v_s Δt / h_liquid), everything once the film has dried
@@ -314,7 +353,8 @@ def step(state: FilmState, dt, paint: FilmPaint, grid: FilmGrid) -> tuple[FilmSt
     settle = -jnp.expm1(-paint.settling_velocity * dt / (liquid + 1e-3 * hp))
     fallen = sig * settle[..., None]
     sig, dep = sig - fallen, dep + fallen
-    new = FilmState(height=h, suspended=sig, deposited=dep, depth=depth, evaporated=evap, time=state.time + dt)
+    new = FilmState(height=h, suspended=sig, deposited=dep, pore_pigment=pore, depth=depth, evaporated=evap,
+                    time=state.time + dt)
     return new, StepDiagnostics(flow.h, flow.residual)
 
 
@@ -375,6 +415,7 @@ def grid_for(scene, sph_state, resolution: float | None = None, **options) -> Fi
     extent = tuple(map(float, render.image_extent(sph_state, include_paper=True)))
     res = 0.5 * float(scene.cfg.spacing) if resolution is None else float(resolution)
     shape = render.image_shape(extent, 1.0 / res, dim=scene.cfg.dim)  # (pixels per metre)
+    options = {"deposit_fraction": float(scene.cfg.deposit_fraction), **options}
     return FilmGrid(extent=extent, shape=tuple(map(int, shape)), paper_thickness=float(scene.cfg.paper_thickness),
                     paper_porosity=float(scene.cfg.paper_porosity), **options)
 
@@ -437,10 +478,10 @@ def after_sph(scene, sph_state, seconds: float, resolution: float | None = None,
 
 
 def dried(state: FilmState, grid: FilmGrid) -> Float[Array, "h w p"]:
-    """The pigment on the paper once the film has dried (kg/m²): what the paper holds plus what
-    is still suspended (it settles where it is when the last liquid goes)."""
-    return state.deposited + state.suspended
+    """The pigment on the paper once the film has dried (kg/m²): what the paper holds (surface and
+    pores) plus what is still suspended (it settles where it is when the last liquid goes)."""
+    return state.deposited + state.pore_pigment + state.suspended
 
 
-__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmState", "HandOff", "after_sph", "RunStats", "StepDiagnostics", "budgets", "dried",
+__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmState", "HandOff", "after_sph", "RunStats", "StepDiagnostics", "budgets", "carry_in_pores", "dried",
            "grid_for", "hand_off", "implicit_exchange", "run", "step"]

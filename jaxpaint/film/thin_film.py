@@ -177,28 +177,36 @@ def _spectral(x, symbol):
 
 
 def _pcg(matvec, b, precond, tol, maxiter):
-    """Preconditioned conjugate gradients from 0; stops at ``|r| ≤ tol |b|``. Returns (x, iterations)."""
+    """Preconditioned conjugate gradients from 0; stops at ``|r| ≤ tol |b|``. Returns (x, iterations).
+
+    Solved for ``b / max|b|`` and scaled back (the operator is linear): the right sides of a
+    film near its precursor (and their tangents) are so small that the inner products of
+    float32 CG underflow to 0 and α = 0/0; a zero right side gives x = 0 in no iteration."""
+    scale = jnp.max(jnp.abs(b))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    b = b / scale
     bnorm = jnp.sqrt(jnp.sum(b * b))
     z = precond(b)
     init = (jnp.zeros_like(b), b, z, z, jnp.sum(b * z), 0)
 
     def cond(c):
-        _, r, _, _, _, k = c
-        return (jnp.sqrt(jnp.sum(r * r)) > tol * bnorm) & (k < maxiter)
+        _, r, _, _, rz, k = c
+        return (jnp.sqrt(jnp.sum(r * r)) > tol * bnorm) & (k < maxiter) & (rz > 0)
 
     def body(c):
         x, r, z, d, rz, k = c
         ad = matvec(d)
-        alpha = rz / jnp.sum(d * ad)
+        dad = jnp.sum(d * ad)
+        alpha = jnp.where(dad > 0, rz / jnp.where(dad > 0, dad, 1.0), 0.0)
         x = x + alpha * d
         r = r - alpha * ad
         z = precond(r)
         rz_new = jnp.sum(r * z)
         d = z + (rz_new / rz) * d
-        return x, r, z, d, rz_new, k + 1
+        return x, r, z, d, jnp.where(dad > 0, rz_new, 0.0), k + 1
 
     x, _, _, _, _, k = jax.lax.while_loop(cond, body, init)
-    return x, k
+    return x * scale, k
 
 
 class StepResult(NamedTuple):

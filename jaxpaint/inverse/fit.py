@@ -383,8 +383,13 @@ class FitProblem:
     # "total" (deposited + wet, what a photo sees), "deposited" (paper only), "layers" (deposited
     # and wet stacked as two channels, [2H, W]: sees how much liquid the paper drank) or "dried"
     # (the paper once the liquid has evaporated, jaxpaint.film.drying: what a scan of a dry
-    # painting sees)
+    # painting sees) or "film" (the full pipeline: the SPH end state handed over to the film
+    # phase on the target's grid, carried ``film_seconds`` on to dry, jaxpaint.film.phase)
     layer: str = "total"
+    # for layer "film": simulated seconds of the film phase and its tries (a fixed-length scan;
+    # a film that has not reached film_seconds in them gives a NaN loss, which a fit rejects)
+    film_seconds: float = 600.0
+    film_tries: int = 400
     # for layer "dried": (Drying, volatile per material); default the scene's drying settings
     # (jaxpaint.render.drying_for), or every material evaporating with the default Drying()
     drying: tuple | None = None
@@ -411,7 +416,10 @@ class FitProblem:
         self.space, self.stability = guarded_space(self.scene, self.space)
         if self.layer not in LAYERS:
             raise ValueError(f"layer must be one of {LAYERS}, got {self.layer!r}")
-        if self.layer == "dried" and self.drying is None:
+        if self.layer == "film" and not (self.film_seconds > 0 and self.film_tries >= 1):
+            raise ValueError(f"layer 'film' needs film_seconds > 0 and film_tries >= 1, got {self.film_seconds!r}, "
+                             f"{self.film_tries!r}")
+        if self.layer in ("dried", "film") and self.drying is None:
             from ..film.drying import Drying
             from ..render import drying_for
 
@@ -447,9 +455,34 @@ class FitProblem:
     def observe_final(self, u):
         """(simulated density image [H, W] (kg/m², summed over pigments), final state) of the
         ``steps``-step rollout at coordinates ``u``."""
-        state, _ = rollout(self.scene.cfg, self.params_at(u), self.scene.state, self.steps, checkpoint="step",
-                           throw=False)
+        params = self.params_at(u)
+        state, _ = rollout(self.scene.cfg, params, self.scene.state, self.steps, checkpoint="step", throw=False)
+        if self.layer == "film":
+            return self.film_image(state, params), state
         return observe_state(state, self.extent, self.shape, self.radius, self.layer, self.drying), state
+
+    @property
+    def film_grid(self):
+        """The film phase's grid for layer "film": the target's extent and shape, the scene's paper."""
+        from ..film.phase import FilmGrid
+
+        cfg = self.scene.cfg
+        return FilmGrid(extent=tuple(map(float, self.extent)), shape=self.shape,
+                        paper_thickness=float(cfg.paper_thickness), paper_porosity=float(cfg.paper_porosity),
+                        deposit_fraction=float(cfg.deposit_fraction))
+
+    def film_image(self, sph_state, params):
+        """The dried paper [H, W] (kg/m², summed over pigments) after the film phase (layer
+        "film"): :func:`jaxpaint.film.phase.hand_off` of the SPH end state (Eq. 36) and
+        :func:`jaxpaint.film.phase.run` for ``film_seconds`` (Eqs. 31–41); NaN where the film did
+        not reach its end within ``film_tries`` tries."""
+        from ..film import phase
+
+        grid = self.film_grid
+        ho = phase.hand_off(sph_state, params, grid, radius=self.radius, drying=self.drying[0])
+        st, stats = phase.run(ho.state, self.film_seconds, ho.paint, grid, max_steps=self.film_tries)
+        image = jnp.sum(phase.dried(st, grid), axis=-1)
+        return jnp.where(stats.finished, image, jnp.nan)
 
     def observe(self, u):
         """Simulated density image [H, W] (summed over pigments) at coordinates ``u``."""
@@ -510,7 +543,7 @@ class FitProblem:
         return compiled_on(self, name, lambda: jax.jit(fns[name]()))
 
 
-LAYERS = ("total", "deposited", "layers", "dried")
+LAYERS = ("total", "deposited", "layers", "dried", "film")
 
 
 def overflowed(state):
@@ -837,7 +870,7 @@ def compiled_on(problem: FitProblem, name: str, make):
     cache = problem.__dict__.setdefault("_compiled", {})
     t = np.asarray(problem.target)
     key = (name, problem.steps, t.shape, hash(t.tobytes()), problem.space, problem.layer,
-           tuple(sorted(problem.loss_weights.items())), repr(problem.drying))
+           tuple(sorted(problem.loss_weights.items())), repr(problem.drying), problem.film_seconds, problem.film_tries)
     if key not in cache:
         cache[key] = make()
     return cache[key]
