@@ -114,9 +114,15 @@ def test_viscoelastic_blob_rebounds_and_viscous_blob_does_not(compare_3d):
     assert elastic[-1] > 2 * viscous[-1]  # the elastic blob keeps its shape, the viscous one spreads
 
 
+GRADIENT_KEYS = ["solvent.diffusivity_weight", "solvent.viscosity", "solvent.capillary_radius"]
+
+
 @pytest.fixture(scope="module")
 def drop_loss():
-    """Pigment on the paper after 24 steps of watercolor_drop (float64, fixed-count PCISPH)."""
+    """Pigment on the paper after 24 steps of watercolor_drop (float64, fixed-count PCISPH), and
+    its gradient with respect to each of GRADIENT_KEYS at the scene's values (one reverse pass
+    for the three partial derivatives: one compilation, where a gradient per key compiled one
+    per key)."""
     jax.config.update("jax_enable_x64", True)
     scene = jp.make_scene("watercolor_drop", dim=2)
     params = scene.params.set("solvent.capillary_radius", 2.5e-6)
@@ -129,15 +135,22 @@ def drop_loss():
         s, _ = jp.rollout(cfg, p, scene.state, 24, checkpoint="step")
         return jnp.sum(s.boundary.pigment)
 
-    yield lambda key, value: run(params.set(key, value)), params
+    def at(values):  # the loss with GRADIENT_KEYS set to ``values``
+        p = params
+        for k, v in zip(GRADIENT_KEYS, values):
+            p = p.set(k, v)
+        return run(p)
+
+    grads = np.asarray(jax.grad(at)(jnp.asarray([float(params.get(k)) for k in GRADIENT_KEYS])))
+    yield lambda key, value: run(params.set(key, value)), params, dict(zip(GRADIENT_KEYS, grads))
     jax.config.update("jax_enable_x64", False)
 
 
-@pytest.mark.parametrize("key", ["solvent.diffusivity_weight", "solvent.viscosity", "solvent.capillary_radius"])
+@pytest.mark.parametrize("key", GRADIENT_KEYS)
 def test_watercolor_drop_gradients_are_alive_and_match_finite_differences(drop_loss, key):
-    loss, params = drop_loss
+    loss, params, grads = drop_loss
     value = float(params.get(key))
-    g = float(jax.grad(lambda v: loss(key, v))(value))
+    g = float(grads[key])
     # central differences at 0.1 %: with lists that hold the run (no silent overflow) the loss is
     # curved enough in μ that a 1 % step is 1 % off, while AD matches a 0.01 % step to 1e-8
     eps = 1e-3 * value
