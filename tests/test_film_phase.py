@@ -273,3 +273,25 @@ def test_the_dried_film_is_differentiable_through_sph_hand_off_and_film(x64):
     fd = float((f(x + e) - f(x - e)) / (2 * e))
     assert abs(float(tangent)) > 1e-4 * abs(float(f(x)))  # the paper's capillary radius shows in the image
     assert float(tangent) == pytest.approx(fd, rel=1e-3)
+
+
+def test_a_fit_problem_on_the_film_layer_sees_the_dried_paper_with_all_the_pigment(x64):
+    """FitProblem(layer="film"): 10 SPH steps, the hand-off on the target's grid and 1 s of film;
+    the dried image holds every kilogram of pigment the scene started with."""
+    from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable
+
+    scene = jp.sized_for(differentiable(jp.make_scene("watercolor_drop", dim=2, paper_thickness=3e-4,
+                                                      fitted=["solvent.capillary_radius"])), 10)
+    grid = phase.grid_for(scene, scene.state)
+    space = ParamSpace.create(["solvent.capillary_radius"], around={"solvent.capillary_radius": 1e-6})
+    p = FitProblem(scene=scene, space=space, steps=10, target=np.zeros(grid.shape), extent=grid.extent,
+                   layer="film", film_seconds=1.0, film_tries=300)
+    assert p.film_grid.paper_thickness == pytest.approx(3e-4)  # the scene's paper
+    u = jnp.asarray(space.coords([1e-6]))
+    image = np.asarray(p.jitted("observe")(u))
+    assert image.shape == tuple(grid.shape) and np.all(np.isfinite(image))
+    total = conservation(scene.state)["pigment_total_kg"][0]
+    assert image.sum() * grid.cell_area == pytest.approx(total, rel=1e-9)
+    with pytest.raises(ValueError, match="film_seconds"):
+        FitProblem(scene=scene, space=space, steps=10, target=np.zeros(grid.shape), extent=grid.extent,
+                   layer="film", film_seconds=0.0)
