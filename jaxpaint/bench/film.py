@@ -8,7 +8,12 @@
 - the sensitivity of the dried image to each of ln ω_D, ln μ, ln r_c: ‖I(p e^{+0.3}) −
   I(p e^{−0.3})‖ / (0.6 ‖I(p)‖), the relative image change per unit log-parameter, by central
   differences at a scale that round-off and step-size switching do not dominate;
-- the liquid and pigment budgets over the run.
+- the liquid and pigment budgets over the run;
+- with ``--recover``: a fit of (ω_D, μ, r_c) from starts 2× off (ω_D ×2, μ ×½, r_c ×2) to the
+  dried image at the true paint with ``--noise`` (share of its maximum, Gaussian, seeded) and,
+  with ``--blur``, a [¼, ½, ¼] blur the fit does not model: Levenberg–Marquardt through the film
+  phase (:class:`jaxpaint.inverse.film_fit.FilmFitProblem`), the recovered values over the truth,
+  their Laplace stds and verdicts, its wall time.
 
 The stroke starts in the film phase from a brush deposit of physical thickness (a band with
 edges softened over 0.5 mm); its parameters are those of a watercolour on cold-pressed paper
@@ -122,14 +127,57 @@ def measure(quick: bool = False, t_end: float = 600.0, max_steps: int = 400, dty
     }
 
 
+def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed: int = 3, iterations: int = 15,
+             t_end: float = 600.0, max_steps: int = 400) -> dict:
+    """The fit from starts 2× off of the module docstring; returns its record."""
+    import warnings
+
+    from ..inverse.film_fit import FilmFitProblem, film_space
+    from ..inverse.fit import run_fit
+    from ..inverse.identifiability import verdicts
+    from ..inverse.synthetic import blur_and_noise
+
+    grid = stroke_grid(quick)
+    truth = {"paint.diffusivity_weight": STROKE["diffusivity"], "paint.viscosity": STROKE["viscosity"],
+             "paint.capillary_radius": STROKE["capillary_radius"]}
+    start = {k: v * (0.5 if k == "paint.viscosity" else 2.0) for k, v in truth.items()}
+    paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in STROKE.items()})
+    space = film_space(truth)
+    deposit = stroke_deposit(grid)
+    clean_problem = FilmFitProblem(deposit, grid, paint, space, np.zeros(grid.shape), film_seconds=t_end,
+                                   film_tries=max_steps)
+    u_true = jnp.asarray(space.coords([truth[k] for k in space.keys]), jnp.float32)
+    clean = np.asarray(clean_problem.jitted("observe")(u_true), np.float64)
+    target = blur_and_noise(clean, noise=noise, blur=blur, seed=seed)
+    problem = FilmFitProblem(deposit, grid, paint, space, target, film_seconds=t_end, film_tries=max_steps)
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_fit(problem, start, iterations, method="lm", tolerance={"loss": 1e-6, "step": 1e-3})
+        found = verdicts(problem, jnp.asarray(res.u, jnp.float32), res.std, res.bound)
+    wall = time.perf_counter() - t0
+    return {"noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
+            "stop_reason": res.stop_reason, "loss": res.loss, "wall_s": wall,
+            "recovered_over_truth": {k: res.values[k] / truth[k] for k in truth},
+            "std_over_truth": {k: res.std[k] / truth[k] for k in truth},
+            "verdicts": {k: v.as_dict() for k, v in found.items()}}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m jaxpaint.bench.film", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="80 × 60 cells at 0.5 mm")
     ap.add_argument("--t-end", type=float, default=600.0)
     ap.add_argument("--max-steps", type=int, default=400)
     ap.add_argument("--json", help="write the record to this file")
+    ap.add_argument("--recover", action="store_true", help="also fit (ω_D, μ, r_c) from starts 2× off")
+    ap.add_argument("--noise", type=float, default=0.05, help="--recover: noise, share of the image's maximum")
+    ap.add_argument("--blur", action="store_true", help="--recover: blur the target by [1/4, 1/2, 1/4]")
     args = ap.parse_args(argv)
+    if not 0.0 <= args.noise < 1.0:
+        ap.error(f"--noise is a share of the image's maximum in [0, 1), got {args.noise!r}")
     rec = measure(args.quick, args.t_end, args.max_steps)
+    if args.recover:
+        rec["recovery"] = recovery(args.quick, args.noise, args.blur, t_end=args.t_end, max_steps=args.max_steps)
     print(json.dumps(rec, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

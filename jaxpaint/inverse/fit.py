@@ -44,9 +44,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ..driver import sized_for
 from ..params import PARAMS, split_key
 from ..render import density_image, density_layers, dried_layers
-from ..driver import sized_for
 from ..scene import Scene
 from ..step import rollout
 from .losses import image_loss, residuals
