@@ -103,7 +103,7 @@ def _channel(solver: str, dt_factor: float, top_velocity: float, body_force: flo
                     features=Features(viscosity=solver), periodic_length=(L, 0.0))
     scene = build_scene("channel", cfg, jp.Materials.create({"w": {"viscosity": mu}}), x, np.zeros(len(x), np.int32),
                         boundary_x=walls, boundary_velocity=vb, periodic_origin=(0.0, 0.0))
-    steps = int(math.ceil(6 * H * H / (mu / rho) / cfg.dt))  # six viscous times: steady to e^-59
+    steps = math.ceil(6 * H * H / (mu / rho) / cfg.dt)  # six viscous times: steady to e^-59
     out = jp.simulate(scene, steps, chunk=max(1, steps // 3)).state
     # no-slip sits on the first boundary layer, half a spacing outside the fluid
     z = np.asarray(out.fluid.x)[:, 1]
@@ -149,7 +149,7 @@ def dam_break_run():
 
 
 def test_dam_break_2d_runs_to_t_star_3(dam_break_run):
-    scene, res = dam_break_run
+    _, res = dam_break_run
     t_star = float(res.state.time) * math.sqrt(2 * 9.81 / DAM_A)
     assert t_star >= 3.0
     x = np.asarray(res.state.fluid.x)
@@ -169,12 +169,18 @@ def test_dam_break_frames_are_evenly_spaced_from_zero(dam_break_run):
 
 
 # ---------------------------------------------------------------- neighbour overflow in the driver
-def test_driver_recovers_from_neighbour_overflow():
+@pytest.fixture(scope="module")
+def small_dam():
+    """The 2D dam break at a coarse d_p = a/10 (one scene build for the tests below)."""
+    return jp.make_scene("dam_break", dim=2, spacing=DAM_A / 10)
+
+
+def test_driver_recovers_from_neighbour_overflow(small_dam):
     """A list sized for a sparse start overflows as the fluid compacts; the driver grows it,
     re-runs the chunk, and ends where a generously sized run ends."""
     from dataclasses import replace
 
-    base = jp.make_scene("dam_break", dim=2, spacing=DAM_A / 10)
+    base = small_dam
     tight = replace(base.cfg.fluid_neighbors, capacity=6)
     cfg = replace(base.cfg, fluid_neighbors=tight)
     from jaxpaint.scene import fresh_state
@@ -210,8 +216,8 @@ def test_gradient_through_fixed_count_pcisph_rollout_is_finite_and_matches_fd():
         assert g == pytest.approx(float(fd), rel=1e-4)
 
 
-def test_rollout_is_deterministic_bitwise():
-    scene = jp.make_scene("dam_break", dim=2, spacing=DAM_A / 8)
+def test_rollout_is_deterministic_bitwise(small_dam):
+    scene = small_dam
     run = jax.jit(lambda p, s: jp.rollout(scene.cfg, p, s, 10)[0].fluid.x)
     a = np.asarray(run(scene.params, scene.state))
     b = np.asarray(run(scene.params, scene.state))
