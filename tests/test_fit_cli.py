@@ -67,6 +67,8 @@ def _fit_dir(tmp_path: Path, toml: str, image: str | None = "png") -> Path:
     (GOOD.replace("iterations = 2", "iterations = 2\ndrying = { settling_velocity = 1e-7 }"), "png", 'layer = "dried"'),
     (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dried"\ndrying = { setling = 1.0 }'), "png", "setling"),
     (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dry"'), "png", "'dry'"),
+    (GOOD.replace("iterations = 2", "iterations = 2\nfilm_seconds = 600"), "png", 'film_seconds needs layer = "film"'),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "film"\nfilm_seconds = -1'), "png", "film_seconds"),
 ])
 def test_bad_fit_directory_is_a_named_error(tmp_path, capsys, toml, image, fragment):
     d = _fit_dir(tmp_path, toml, image)

@@ -23,8 +23,9 @@
     tolerance = { loss = 1e-4, step = 1e-4, gradient = 0.0 }  # optional: when the fit has converged
     lr = 0.1                # optional
     starts = 1              # optional: multi-start
-    layer = "total"         # optional: "total" | "deposited" | "dried" (after evaporation)
-    # drying = { settling_velocity = 1e-7 }  # with layer = "dried": jaxpaint.film.drying.Drying fields
+    layer = "total"         # optional: "total" | "deposited" | "dried" (after evaporation) | "film"
+    # drying = { settling_velocity = 1e-7 }  # with layer = "dried" or "film": jaxpaint.film.drying.Drying fields
+    # film_seconds = 600    # with layer = "film": the film phase after the SPH run, wet to dry (s)
     loss = { l2 = 1.0 }     # optional: l2, sinkhorn, mass, spectrum, edge weights (see below)
     method = "adam"         # optional: "adam" | "lm" (Levenberg–Marquardt; sum-of-squares losses)
     [fit.init]              # optional start values (default: the preset's)
@@ -80,7 +81,7 @@ SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options
 VISCOSITY_SOLVERS = ("implicit", "explicit")  # [scene] viscosity; a fit's default is the first
 TARGET_EXTRA = {"pixels"}
 FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying",
-            "tolerance"}
+            "tolerance", "film_seconds"}
 STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
@@ -215,9 +216,13 @@ def _check_fit(fit: dict, materials: tuple[str, ...]):
         raise ValueError(f"fit.toml [fit]: method must be 'adam' or 'lm', got {fit.get('method')!r}")
     if fit.get("layer", "total") not in LAYERS:
         raise ValueError(f"fit.toml [fit]: layer must be one of {', '.join(LAYERS)}, got {fit.get('layer')!r}")
+    if "film_seconds" in fit:
+        if fit.get("layer") != "film":
+            raise ValueError('fit.toml [fit]: film_seconds needs layer = "film"')
+        _number(fit["film_seconds"], "[fit] film_seconds")
     if "drying" in fit:
-        if fit.get("layer") != "dried":
-            raise ValueError('fit.toml [fit]: drying settings need layer = "dried"')
+        if fit.get("layer") not in ("dried", "film"):
+            raise ValueError('fit.toml [fit]: drying settings need layer = "dried" or "film"')
         drying = _table(fit, "drying", "[fit]")
         fields = Drying.__dataclass_fields__
         _check_keys(drying, set(fields), "[fit] drying")
@@ -309,7 +314,7 @@ def build_problem(fit_dir: Path, cfg: dict):
     problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 60)), target=np.asarray(image),
                          extent=tuple(extent), loss_weights=dict(ft.get("loss", {"l2": 1.0})),
                          layer=ft.get("layer", "total"), normalise=target.kind != "density",
-                         drying=_drying(scene, ft))
+                         drying=_drying(scene, ft), **_film(ft))
     return problem, start, target
 
 
@@ -336,6 +341,11 @@ def _stroke_options(kw: dict, target, dim: int) -> dict:
         if geo.load is not None:
             kw.setdefault("load", float(geo.load))
     return kw
+
+
+def _film(ft: dict) -> dict:
+    """[fit] ``film_seconds`` for layer "film" (FitProblem's film_seconds)."""
+    return {"film_seconds": float(ft["film_seconds"])} if "film_seconds" in ft else {}
 
 
 def _drying(scene, ft: dict):
@@ -399,7 +409,7 @@ def _statistics_problem(sc: dict, ft: dict, target, pixels: int, kw: dict, dim: 
     start, space = _start_and_space(scene, ft)
     problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 40)), target=np.asarray(big),
                          extent=(x0, x0 + w * px, y0, y0 + h * px), loss_weights=weights,
-                         layer=ft.get("layer", "total"), image_shape=(h, w), drying=_drying(scene, ft))
+                         layer=ft.get("layer", "total"), image_shape=(h, w), drying=_drying(scene, ft), **_film(ft))
     return problem, start, target
 
 
