@@ -66,6 +66,38 @@ def test_uptake_from_a_film_follows_washburn_and_stops_at_saturation(line):
     np.testing.assert_allclose(np.asarray(st.height) - grid.precursor, 1e-3 - PHI * H_PAPER, rtol=1e-10)
 
 
+def test_pigment_in_the_pores_travels_with_the_wicking_liquid_and_stops_at_its_front(line):
+    """Eq. 39b: liquid in a 2 mm strip of paper, carrying pigment at one concentration, wicks
+    sideways; the pigment goes with it — the concentration stays that one everywhere the paper
+    is wet — and none passes the wetting front; both are conserved to round-off. On a paper that
+    filters everything at its surface (f_dep = 1) the pore pigment does not move."""
+    _, run = line
+    grid = phase.FilmGrid(extent=(0.0, W * DX, -0.5, 0.5), shape=(1, W), paper_thickness=H_PAPER,
+                          paper_porosity=PHI, deposit_fraction=0.3)
+    strip = 0.5 * (1 - np.tanh((np.abs(np.arange(W) - W / 2 + 0.5) - 10) / 2))
+    conc = 2.0  # kg/m³ of pore liquid
+    depth0 = 0.8 * H_PAPER * strip
+    st0 = flat(grid, 0.0, depth=0.0)
+    st0 = phase.FilmState(height=st0.height, suspended=st0.suspended, deposited=st0.deposited,
+                          pore_pigment=jnp.asarray(conc * PHI * depth0)[None, :, None], depth=jnp.asarray(depth0)[None],
+                          evaporated=st0.evaporated, time=st0.time)
+    p = paint(capillary_radius=1e-6, surface_tension=0.07, viscosity=0.01)
+    st, stats = run(st0, 5.0, p, grid=grid, max_steps=200)
+    assert bool(stats.finished)
+    b0, b1 = phase.budgets(st0, grid), phase.budgets(st, grid)
+    assert b1["pigment_pores"][0] == pytest.approx(b0["pigment_pores"][0], rel=1e-12)
+    assert b1["pore_liquid"] == pytest.approx(b0["pore_liquid"], rel=1e-12)
+    pores, depth = np.asarray(st.pore_pigment)[0, :, 0], np.asarray(st.depth)[0]
+    assert (depth > 0.1 * H_PAPER).sum() >= (depth0 > 0.1 * H_PAPER).sum() + 6  # spread ≥ 0.3 mm each way
+    wet = depth > 1e-3 * H_PAPER
+    np.testing.assert_allclose(pores[wet] / (PHI * depth[wet]), conc, rtol=1e-6)
+    assert np.all(pores[depth == 0.0] == 0.0) and (depth == 0.0).sum() > W // 4
+    st1, _ = run(phase.FilmState(height=st0.height, suspended=st0.suspended, deposited=st0.deposited,
+                                 pore_pigment=st0.pore_pigment, depth=st0.depth, evaporated=st0.evaporated,
+                                 time=st0.time), 5.0, p, grid=line[0], max_steps=200)
+    np.testing.assert_array_equal(np.asarray(st1.pore_pigment), np.asarray(st0.pore_pigment))
+
+
 def test_evaporation_thins_a_flat_film_at_j0_and_a_dried_film_leaves_its_pigment_on_the_paper(line):
     grid, run = line
     J = 1e-6
