@@ -164,7 +164,14 @@ def test_an_interrupted_and_resumed_fit_stops_where_a_straight_one_does(band, me
 
 def test_each_element_of_a_batch_fit_stops_on_its_own_as_its_lone_fit_does(band, monkeypatch):
     """Two targets, started 2× and 8× off: each element stops when its own tolerance is met, at
-    the iteration and loss of run_fit on that target alone, frozen while the other steps on."""
+    the iteration and loss of run_fit on that target alone, frozen while the other steps on.
+    (In float64: the batch and the lone fit compile the loss differently — vmapped or not — and
+    their float32 round-off differs by ~1e-5 at the end, which depends on XLA's code generator.)"""
+    with jax.enable_x64(True):
+        _batch_elements_stop_on_their_own(band, monkeypatch)
+
+
+def _batch_elements_stop_on_their_own(band, monkeypatch):
     from jaxpaint.inverse import batch
 
     problem = analytic(band)
