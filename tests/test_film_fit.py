@@ -70,8 +70,8 @@ def test_on_paper_that_drinks_nothing_the_capillary_radius_is_not_determined():
         warnings.simplefilter("ignore")
         std, _ = gauss_newton_std(p, u)
         found = verdicts(p, u, std)
-    # its std dwarfs its value (the image does not move with it): not determined
-    assert std["paint.capillary_radius"] > 100 * TRUTH["paint.capillary_radius"]
+    # the image does not depend on it at all (its Jacobian column is exactly zero): std infinite
+    assert std["paint.capillary_radius"] == math.inf
     assert found["paint.capillary_radius"].verdict == "not determined"
     # the paint's flow and its pigment's dispersion are still seen
     for k in ("paint.viscosity", "paint.diffusivity_weight"):

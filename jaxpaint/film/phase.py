@@ -268,9 +268,13 @@ def implicit_exchange(amount: Float[Array, "h w"], weight: Float[Array, "h w"], 
     if ky is not None:
         d = d.at[:-1, :].add(ky / dy ** 2).at[1:, :].add(ky / dy ** 2)
     diag = jax.lax.stop_gradient(weight + dt * d)
+    # solved for the correction to u0 = amount / w from zero, not from x0 = u0: jax's cg starts
+    # its tangent solves from the primal's x0 too, so a parameter that does not enter (a zero
+    # tangent) would get a spurious non-zero derivative and spend every iteration
     u0 = amount / weight
-    u, _ = cg(lambda u: weight * u + dt * flux_div(u), amount, x0=u0, M=lambda r: r / diag,
-              maxiter=grid.solver_iterations, tol=1e-9 if amount.dtype == jnp.float64 else 1e-6)
+    correction, _ = cg(lambda u: weight * u + dt * flux_div(u), -dt * flux_div(u0), M=lambda r: r / diag,
+                       maxiter=grid.solver_iterations, tol=1e-9 if amount.dtype == jnp.float64 else 1e-6)
+    u = u0 + correction
     new = amount - dt * flux_div(u)
     return (new, tf.face_fluxes(u, kx, ky, dx, dy)) if fluxes else new
 
