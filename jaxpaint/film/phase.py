@@ -487,5 +487,11 @@ def dried(state: FilmState, grid: FilmGrid) -> Float[Array, "h w p"]:
     return state.deposited + state.pore_pigment + state.suspended
 
 
-__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmState", "HandOff", "after_sph", "RunStats", "StepDiagnostics", "budgets", "carry_in_pores", "dried",
+def dried_density(state: FilmState, stats: RunStats, grid: FilmGrid) -> Float[Array, "h w"]:
+    """The dried paper of a run (kg/m², summed over pigments: :func:`dried`), NaN everywhere if
+    the run did not reach its end (what a fit compares: a NaN loss it rejects)."""
+    return jnp.where(stats.finished, jnp.sum(dried(state, grid), axis=-1), jnp.nan)
+
+
+__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmState", "HandOff", "after_sph", "RunStats", "StepDiagnostics", "budgets", "carry_in_pores", "dried", "dried_density",
            "grid_for", "hand_off", "implicit_exchange", "run", "step"]

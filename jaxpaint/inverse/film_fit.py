@@ -15,10 +15,10 @@ For the full pipeline (SPH phase, hand-off, film phase) use ``FitProblem(layer="
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
@@ -94,8 +94,7 @@ class FilmFitProblem:
         """The film's paint with the fitted parameters at coordinates ``u``."""
         values = self.space.values(u)
         changes = {FILM_KEYS[k.split(".")[1]]: values[i] for i, k in enumerate(self.space.keys)}
-        return phase.FilmPaint(**{**{f: getattr(self.paint, f) for f in phase.FilmPaint.__dataclass_fields__},
-                                  **changes})
+        return dataclasses.replace(self.paint, **changes)
 
     def dried_state(self, u) -> tuple[phase.FilmState, phase.RunStats]:
         """The film at ``film_seconds`` from the deposit, with the paint at ``u``."""
@@ -103,8 +102,7 @@ class FilmFitProblem:
 
     def observe(self, u) -> Float[Array, "h w"]:
         """The dried image [H, W] (kg/m², summed over pigments; NaN if the film did not finish)."""
-        st, stats = self.dried_state(u)
-        return jnp.where(stats.finished, jnp.sum(phase.dried(st, self.grid), axis=-1), jnp.nan)
+        return phase.dried_density(*self.dried_state(u), self.grid)
 
     def compare(self, u, target=None):
         return self.observe(u), None

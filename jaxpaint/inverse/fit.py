@@ -480,9 +480,8 @@ class FitProblem:
 
         grid = self.film_grid
         ho = phase.hand_off(sph_state, params, grid, radius=self.radius, drying=self.drying[0])
-        st, stats = phase.run(ho.state, self.film_seconds, ho.paint, grid, max_steps=self.film_tries)
-        image = jnp.sum(phase.dried(st, grid), axis=-1)
-        return jnp.where(stats.finished, image, jnp.nan)
+        return phase.dried_density(*phase.run(ho.state, self.film_seconds, ho.paint, grid,
+                                              max_steps=self.film_tries), grid)
 
     def observe(self, u):
         """Simulated density image [H, W] (summed over pigments) at coordinates ``u``."""
