@@ -15,6 +15,7 @@ from .sph.neighbors import NeighborSpec
 
 VISCOSITY_SOLVERS = ("explicit", "implicit", "none")
 PRESSURE_SOLVERS = ("pcisph", "dfsph")
+REORDER_MODES = ("none", "cells")  # SimConfig.reorder (jaxpaint.locality)
 SPEED_LIMIT_FACTOR = 10.0  # paint presets: speed_limit = this × the energy bound of :func:`free_fall_speed_limit`
 
 
@@ -105,6 +106,10 @@ class SimConfig:
     solver_limit: float = 0.1  # relative residual of an implicit solve past which a rollout fails loudly
     # stages beyond the built-in ones (instances of jaxpaint.physics.Stage; see jaxpaint.physics.base)
     extra_stages: tuple = ()
+    # memory locality (jaxpaint.locality, docs/model.md §6.1): "cells" makes the driver reorder the fluid
+    # particles by Z-order of their neighbour-grid cells at every chunk boundary (frames and the returned
+    # state stay in the scene's order); "none" keeps the scene's order
+    reorder: str = "none"
 
     def __post_init__(self):
         if self.dim not in (2, 3):
@@ -142,6 +147,8 @@ class SimConfig:
             raise ValueError(f"pci_tol is a relative density error in (0, 1), got {self.pci_tol}")
         if self.pressure_solver not in PRESSURE_SOLVERS:
             raise ValueError(f"pressure_solver must be one of {PRESSURE_SOLVERS}, got {self.pressure_solver!r}")
+        if self.reorder not in REORDER_MODES:
+            raise ValueError(f"reorder must be one of {REORDER_MODES}, got {self.reorder!r}")
         if not (0 < self.dfsph_divergence_tol < 1):
             raise ValueError(f"dfsph_divergence_tol is a relative density change per step in (0, 1), "
                              f"got {self.dfsph_divergence_tol}")

@@ -25,6 +25,7 @@ import numpy as np
 
 from .config import SimConfig
 from .failure import Failure, describe
+from .locality import reorder, restore
 from .params import Materials
 from .scene import Scene, reallocate
 from .state import State
@@ -83,7 +84,10 @@ def _signature(tree):
 def compiled_chunk(cfg: SimConfig, params: Materials, state: State):
     """The compiled chunk runner ``fn(params, state, n, dt)`` for these shapes (``n`` steps of
     ``dt`` seconds, both data: one compilation serves every chunk length and Δt), and the seconds
-    spent compiling it now (0 if cached)."""
+    spent compiling it now (0 if cached). ``cfg.reorder`` is the driver's, not the step's: it is
+    set aside, so switching it does not recompile."""
+    if cfg.reorder != "none":
+        cfg = replace(cfg, reorder="none")
     key = (cfg, _signature(params), _signature(state))
     if key in _COMPILED:
         return _COMPILED[key], 0.0
@@ -231,15 +235,26 @@ def run(scene: Scene, controller, stops, *, record=None, bar=None, max_reallocat
     Each chunk is planned by ``controller.plan``, run by :func:`run_chunk` (from a state whose
     speed and density maxima are reset, so the controller judges the chunk alone; the run's maxima
     are kept), judged by ``controller.judge`` (accept, re-plan a smaller step, or raise) and
-    reported to ``controller.accepted``. ``record(state)`` is called at every stop, ``bar`` (tqdm)
+    reported to ``controller.accepted``. With ``cfg.reorder == "cells"`` the particles are moved to
+    Z-order of their cells before every chunk (:func:`jaxpaint.locality.reorder`); ``record`` and
+    the returned scene get the states back in the scene's order. ``record(state)`` is called at every stop, ``bar`` (tqdm)
     advances by the progress made. Returns ``(scene, steps, compile_s, reallocations)``; the
     scene holds the final state and the (possibly grown) configuration.
     """
     state = scene.state
     steps, t, compile_s, realloc = 0, 0.0, 0.0, 0
     run_v, run_rho = state.health.max_speed, state.health.max_density_error
+    order = None  # with cfg.reorder == "cells": the original index of the particle in each slot
+
+    def original(s: State) -> State:
+        return s if order is None else restore(s, order)
+
     for stop in stops:
         while (remaining := stop - controller.progress(steps, t)) > 1e-12 * max(abs(stop), 1.0):
+            if scene.cfg.reorder == "cells":  # Z-order of cells at every chunk boundary (jaxpaint.locality)
+                state, order = reorder(scene.cfg.fluid_neighbors.grid, state,
+                                       jax.numpy.arange(state.fluid.n, dtype=jax.numpy.int32) if order is None
+                                       else order)
             chunk = controller.plan(scene, state, remaining)
             while True:
                 done = run_chunk(scene, _reset_maxima(state), chunk.steps, chunk.dt, reallocations=realloc,
@@ -264,8 +279,8 @@ def run(scene: Scene, controller, stops, *, record=None, bar=None, max_reallocat
         if controller.unit == "s":
             t = stop  # (land exactly: the last chunk's steps were fitted to the stop)
         if record is not None:
-            record(state)
-    jax.block_until_ready(state)
+            record(original(state))
+    state = jax.block_until_ready(original(state))
     return scene.with_state(state), steps, compile_s, realloc
 
 
