@@ -118,12 +118,13 @@ def restore(state: State, order: Int[Array, " n"]) -> State:
 
 
 def pair_index_distance(nl: NeighborList) -> float:
-    """Mean |i − j| over the pairs (i, j) of a fluid–fluid list: how far apart in memory the
-    neighbours of a particle are (a diagnostic of :func:`cell_permutation`'s effect)."""
+    """Median |i − j| over the pairs (i, j) of a fluid–fluid list: how far apart in memory the
+    neighbours of a particle are (a diagnostic of :func:`cell_permutation`'s effect; the median,
+    since a Z-order curve's rare long jumps between its quadrants dominate the mean)."""
     import numpy as np
 
     idx = np.asarray(nl.idx)
     n = idx.shape[0]
     i = np.broadcast_to(np.arange(n)[:, None], idx.shape)
     valid = idx < n
-    return float(np.abs(i[valid] - idx[valid]).mean()) if valid.any() else 0.0
+    return float(np.median(np.abs(i[valid] - idx[valid]))) if valid.any() else 0.0

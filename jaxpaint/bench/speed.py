@@ -4,7 +4,8 @@ Cases: the comparison block ``db3d`` (n = 17 → 9,826 particles; n = 29 → 48,
 with the DFSPH pressure stage at the same Δt, ``db3d_n17_dfsph``) and a 2D dam break. Each case
 is compiled once (timed separately), warmed up, then timed over ``--steps`` steps in one chunk;
 the neighbour rebuild is timed on its own. ``--profile`` times the parts of a step instead
-(:mod:`jaxpaint.bench.profile`).
+(:mod:`jaxpaint.bench.profile`); ``--reorder`` times db3d with its particles in the built,
+a shuffled and the cell (Z-order) order (:func:`time_orders`, :mod:`jaxpaint.locality`).
 """
 
 from __future__ import annotations
@@ -337,9 +338,72 @@ def _fmt_nb(v) -> str:
     return "-" if v is None else f"{v:.1f}"
 
 
+def time_orders(scene, steps: int, repeats: int = 3, seed: int = 0) -> list[dict]:
+    """``bench speed --reorder``: ms/step of ``scene`` with its particles in four orders, one
+    compiled chunk for all (the shapes are the same): as built, as built then reordered by
+    cells (:func:`jaxpaint.locality.reorder`), randomly shuffled (a stand-in for the order a
+    splashing run drifts into, or a scene sampled in no order), shuffled then reordered.
+    Each order is timed ``repeats`` times, interleaved, and the fastest kept (the machine is
+    shared); also the median |i − j| over the neighbour pairs and the cost of one reorder."""
+    import jax.numpy as jnp
+
+    from ..locality import pair_index_distance, permute_state, reorder
+
+    warm = simulate(scene, 10, chunk=10)  # lists sized, chunk compiled
+    done = run_chunk(warm.scene, warm.scene.state, steps)
+    scene, state = done.scene, done.scene.state
+    cfg, params = scene.cfg, scene.params
+    fn, _ = compiled_chunk(cfg, params, state)
+    dt = np.asarray(cfg.dt, state.fluid.x.dtype)
+    grid, n = cfg.fluid_neighbors.grid, state.fluid.n
+    ident = jnp.arange(n, dtype=jnp.int32)
+    shuffled = permute_state(state, jnp.asarray(np.random.default_rng(seed).permutation(n), jnp.int32))
+    orders = {"as built": state, "as built, cells": reorder(grid, state, ident)[0],
+              "shuffled": shuffled, "shuffled, cells": reorder(grid, shuffled, ident)[0]}
+    jax.block_until_ready(orders)
+    t = time.perf_counter()
+    for _ in range(3):
+        jax.block_until_ready(reorder(grid, shuffled, ident))
+    reorder_ms = (time.perf_counter() - t) / 3 * 1e3
+    best = {k: np.inf for k in orders}
+    for _ in range(repeats):
+        for k, s in orders.items():
+            t = time.perf_counter()
+            jax.block_until_ready(fn(params, s, steps, dt))
+            best[k] = min(best[k], (time.perf_counter() - t) / steps * 1e3)
+    base = best["as built"]
+    return [{"case": f"{scene.name}_n{scene.n_fluid}", "order": k, "n_particles": n, "steps": steps,
+             "repeats": repeats, "ms_per_step": best[k], "ratio_to_as_built": best[k] / base,
+             "median_pair_index_distance": pair_index_distance(s.fluid_nbrs), "reorder_ms": reorder_ms,
+             "load": _load(), "dtype": str(state.fluid.x.dtype), "device": jax.devices()[0].device_kind}
+            for k, s in orders.items()]
+
+
+def reorder_main(args) -> int:
+    """``bench speed --reorder``: :func:`time_orders` on db3d (n = 17 with --quick, else 29, or --n)."""
+    n = args.n or (17 if args.quick else 29)
+    before = _load()
+    rows = time_orders(make_scene("db3d", dim=3, n=n), args.steps)
+    print(f"db3d n = {n}: {rows[0]['n_particles']} fluid particles, {args.steps} steps per timing, best of "
+          f"{rows[0]['repeats']}; one reorder {rows[0]['reorder_ms']:.1f} ms; load {before} -> {_load()}")
+    print(f"{'order':<18}{'ms/step':>9}{'ratio':>7}{'median |i-j|':>14}")
+    for r in rows:
+        print(f"{r['order']:<18}{r['ms_per_step']:>9.1f}{r['ratio_to_as_built']:>7.2f}"
+              f"{r['median_pair_index_distance']:>14.0f}")
+    s, c = rows[2]["ms_per_step"], rows[3]["ms_per_step"]
+    print(f"reordering a shuffled block: {s / c:.2f}x faster per step; the built (lattice) order: "
+          f"{rows[0]['ms_per_step'] / rows[1]['ms_per_step']:.2f}x")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"load_before": before, "rows": rows}, fh, indent=2)
+    return 0
+
+
 def main(args) -> int:
     if getattr(args, "compare", False):
         return compare(args)
+    if getattr(args, "reorder", False):
+        return reorder_main(args)
     if getattr(args, "profile", False):
         from .profile import main as profile
 
