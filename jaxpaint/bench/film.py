@@ -31,36 +31,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..film import phase
+from ..film.deposit import WATERCOLOUR_FILM, brush_stroke
 
-# watercolour paint and paper: gum-water viscosity, sized paper (effective capillary radius of a
-# few nm: a 0.2 mm sheet takes seconds to soak), pigment dispersion ω_D ~ 1e-9 m²/s
-STROKE = dict(viscosity=0.05, surface_tension=0.07, density=1000.0, capillary_radius=3e-9, contact_angle=0.0,
-              diffusivity=2e-9, evaporation_rate=2e-7, edge_exponent=0.5, settling_velocity=5e-7)
+STROKE = WATERCOLOUR_FILM  # the synthetic stroke's paint
 FITTED = ("diffusivity", "viscosity", "capillary_radius")
 PAPER_THICKNESS = 1e-4  # its pores hold half the stroke's 0.1 mm: the rest dries on top
 
 
 def stroke_deposit(grid: phase.FilmGrid, length=30e-3, width=8e-3, thickness=1e-4, concentration=50.0,
                    edge=0.5e-3, streaks=0.5, streak_period=1.5e-3, dtype=jnp.float32) -> phase.FilmState:
-    """A brush deposit: a band ``length`` × ``width`` (m) of liquid ``thickness`` (m) carrying
-    pigment at ``concentration`` (kg/m³), centred on the grid, edges softened over ``edge`` (m),
-    with the brush's streaks along the stroke: the pigment load varies across it by
-    ``1 + streaks · sin(2π y / streak_period)`` (the bristles' spacing)."""
-    h, w = grid.shape
-    x0, x1, y0, y1 = grid.extent
-    x = x0 + (np.arange(w) + 0.5) * grid.dx
-    y = y0 + (np.arange(h) + 0.5) * grid.dy
-    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
-    fx = 0.5 * (1 - np.tanh((np.abs(x - cx) - 0.5 * length) / edge))
-    fy = 0.5 * (1 - np.tanh((np.abs(y - cy) - 0.5 * width) / edge)) if h > 1 else np.ones(1)
-    film = thickness * fy[:, None] * fx[None, :]
-    height = jnp.asarray(film + grid.precursor, dtype)
-    load = 1.0 + streaks * np.sin(2 * np.pi * (y - cy) / streak_period) if h > 1 else np.ones(1)
-    sigma = jnp.asarray(concentration * film * load[:, None], dtype)[..., None]
-    zeros = jnp.zeros((h, w), dtype)
-    return phase.FilmState(height=height, suspended=sigma, deposited=jnp.zeros_like(sigma),
-                           pore_pigment=jnp.zeros_like(sigma), depth=zeros,
-                           evaporated=zeros, time=jnp.zeros((), dtype))
+    """The synthetic stroke's brush deposit (:func:`jaxpaint.film.deposit.brush_stroke`): a band
+    ``length`` × ``width`` (m) of liquid ``thickness`` (m) carrying pigment at ``concentration``
+    (kg/m³), centred on the grid, edges softened over ``edge`` (m), with the brush's streaks
+    along the stroke: the pigment load varies across it by ``1 + streaks · sin(2π y /
+    streak_period)`` (the bristles' spacing)."""
+    return brush_stroke(grid, length=length, width=width, thickness=thickness, concentration=concentration,
+                        edge=edge, streaks=streaks, streak_period=streak_period, dtype=dtype)
 
 
 def stroke_grid(quick: bool = False, paper_thickness: float = PAPER_THICKNESS, **options) -> phase.FilmGrid:

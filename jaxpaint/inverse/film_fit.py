@@ -19,10 +19,12 @@ import dataclasses
 from dataclasses import dataclass, field
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 from ..film import phase
+from ..film.deposit import PAPER, WATERCOLOUR_FILM, brush_stroke, footprint, load_map, painted
 from .fit import ParamSpace, compiled_on
 from .losses import image_loss, residuals
 
@@ -50,10 +52,11 @@ class FilmFitProblem:
     film_tries: int = 400
     loss_weights: dict[str, float] = field(default_factory=lambda: {"l2": 1.0})
     levels: int = 3
+    about: dict = field(default_factory=dict)  # how the deposit was made (params.json's "film")
     # what FitProblem's callers read: a film fit compares densities on its own grid, no bounds
     # other than the search range, no stability limits
+    normalise: bool = False  # compare shapes only: the image scaled to the target's total (a photo)
     layer: str = "film"
-    normalise: bool = False
     drying: tuple | None = None
     stability: dict = field(default_factory=dict)
 
@@ -104,22 +107,31 @@ class FilmFitProblem:
         """The dried image [H, W] (kg/m², summed over pigments; NaN if the film did not finish)."""
         return phase.dried_density(*self.dried_state(u), self.grid)
 
-    def compare(self, u, target=None):
-        return self.observe(u), None
-
     def compared(self, u, target=None):
-        return self.observe(u)
+        """The dried image as compared with ``target``: with ``normalise`` scaled to its total
+        pigment (a photo's optical density is proportional to pigment, not equal), S·ΣT/ΣS."""
+        sim = self.observe(u)
+        if not self.normalise:
+            return sim
+        t = self._target(target)
+        total = float(np.sum(t)) if isinstance(t, np.ndarray) else jnp.sum(t)
+        return sim * (total / (jnp.sum(sim) + 1e-30))
+
+    def compare(self, u, target=None):
+        return self.compared(u, target), None
 
     def _target(self, target):
         return np.asarray(self.target) if target is None else target
 
     def loss(self, u, target=None):
         """The image loss of :func:`jaxpaint.inverse.losses.image_loss` against ``target``."""
-        return image_loss(self.observe(u), self._target(target), self.pixel_size, self.loss_weights, self.levels)
+        t = self._target(target)
+        return image_loss(self.compared(u, t), t, self.pixel_size, self.loss_weights, self.levels)
 
     def residuals(self, u, target=None):
         """Residual vector r(u) with |r|² = :meth:`loss`."""
-        return residuals(self.observe(u), self._target(target), self.pixel_size, self.loss_weights, self.levels)
+        t = self._target(target)
+        return residuals(self.compared(u, t), t, self.pixel_size, self.loss_weights, self.levels)
 
     def jitted(self, name: str):
         """The compiled ``"loss"``, ``"value_and_grad"``, ``"residuals"`` or ``"observe"``."""
@@ -130,10 +142,102 @@ class FilmFitProblem:
         return compiled_on(self, name, lambda: jax.jit(fns[name]()))
 
 
+FILM_SCENES = ("film_stroke",)  # fit.toml [scene] presets that start in the film phase (no SPH)
+DEPOSITS = ("footprint", "band")  # fit.toml [scene] deposit: the scan's footprint, or a band of its geometry
+DEPOSIT_OPTIONS = {"band": ("length", "width", "angle", "bend", "load", "thickness", "concentration", "edge",
+                            "streaks", "streak_period"),
+                   "footprint": ("thickness", "concentration", "footprint_smoothing", "load_smoothing")}
+PAINT_OPTIONS = tuple(k for k in WATERCOLOUR_FILM)
+FILM_OPTIONS = tuple(dict.fromkeys(DEPOSIT_OPTIONS["band"] + DEPOSIT_OPTIONS["footprint"] + tuple(PAPER)
+                                   + PAINT_OPTIONS))
+
+
+def stroke_problem(target, params, options: dict | None = None, pixels: int = 120, from_target: bool = True,
+                   deposit: str = "footprint", film_seconds: float = 600.0, init: dict | None = None,
+                   bounds: dict | None = None, loss_weights: dict | None = None, film_tries: int = 400
+                   ) -> tuple[FilmFitProblem, dict]:
+    """(the fit of a stroke that starts as a brush deposit, its start values): ``fit.toml``'s
+    ``[scene] preset = "film_stroke"``.
+
+    The grid is the ``target``'s extent (a :class:`~jaxpaint.inverse.targets.Target`) at
+    ``pixels`` columns (square cells, row 0 at the top as the target's). ``deposit``
+    "footprint": a film of uniform thickness over the target's painted region with the brush's
+    load on scales above ``load_smoothing`` (m, default 2 mm) from it
+    (:func:`jaxpaint.film.deposit.footprint`, :func:`~jaxpaint.film.deposit.load_map`, Eqs.
+    42d–e); "band": a band (:func:`jaxpaint.film.deposit.brush_stroke`, Eqs. 42a–c) of the
+    length, width, angle, bend, dry-brush load and centre of the target
+    (:func:`~jaxpaint.inverse.targets.stroke_geometry`) where ``from_target``, each overridden by
+    ``options``. The paper (:data:`~jaxpaint.film.deposit.PAPER`: thickness, porosity, filtered
+    share) and the paint's fixed values (:data:`~jaxpaint.film.deposit.WATERCOLOUR_FILM`) too.
+    ``params`` are ``paint.NAME`` keys of :data:`FILM_KEYS`, started at ``init`` (default the
+    paint's value) within ``bounds`` (default start/100 … start·100). A photo's density (kind
+    other than "density") is compared as a shape (``normalise``)."""
+    from .targets import stroke_geometry
+
+    opts = dict(options or {})
+    if deposit not in DEPOSITS:
+        raise ValueError(f"film_stroke: deposit must be one of {', '.join(DEPOSITS)}, got {deposit!r}")
+    known = DEPOSIT_OPTIONS[deposit] + tuple(PAPER) + PAINT_OPTIONS
+    unknown = sorted(set(opts) - set(known))
+    if unknown:
+        raise ValueError(f"film_stroke ({deposit} deposit): unknown option(s) {', '.join(map(repr, unknown))}; "
+                         f"known: {', '.join(known)}")
+    for k, v in opts.items():
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)):
+            raise ValueError(f"film_stroke option {k!r} must be a number, got {v!r}")
+    for k in params:
+        mat, _, name = k.partition(".")
+        if mat != "paint" or name not in FILM_KEYS:
+            raise ValueError(f"film_stroke fits paint.NAME with NAME one of {', '.join(FILM_KEYS)}; got {k!r}")
+    x0, x1, y0, y1 = map(float, target.extent)
+    w = min(int(pixels), target.density.shape[1])
+    h = max(2, int(round(w * (y1 - y0) / (x1 - x0))))
+    grid = phase.FilmGrid(extent=(x0, x1, y0, y1), shape=(h, w),
+                          **{k: float(opts.pop(k, v)) for k, v in PAPER.items()})
+    image = np.asarray(target.resampled(target.extent, (h, w)).density)
+    geometry = {"kind": deposit}
+    if deposit == "footprint":
+        fp = {k: float(opts.pop(k, v)) for k, v in dict(footprint_smoothing=0.5e-3, load_smoothing=2e-3).items()}
+        cover = footprint(image, grid.dx, fp["footprint_smoothing"])
+        load = load_map(image, cover, grid.dx, fp["load_smoothing"])
+        film = {k: float(opts.pop(k)) for k in ("thickness", "concentration") if k in opts}
+        geometry.update(fp, **film)
+        state = painted(grid, cover, load=load, **film)
+    else:
+        if from_target:
+            geo = stroke_geometry(target.density, extent=target.extent)
+            geometry.update(length=float(geo.length), width=float(geo.width), angle=float(geo.angle),
+                            bend=float(geo.bend or 0.0), load=float(geo.load or 1.0),
+                            centre=(float(geo.centroid[0]), float(geo.centroid[1])))
+        geometry.update({k: float(opts.pop(k)) for k in DEPOSIT_OPTIONS["band"] if k in opts})
+        if not {"length", "width"} <= set(geometry):
+            raise ValueError("film_stroke: give the stroke's length and width in options, or from_target = true")
+        state = brush_stroke(grid, **{k: v for k, v in geometry.items() if k != "kind"})
+    fixed = {**WATERCOLOUR_FILM, **{k: float(v) for k, v in opts.items()}}
+    paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in fixed.items()})
+    init = dict(init or {})
+    start = {k: float(init.get(k, fixed[FILM_KEYS[k.split(".")[1]]])) for k in params}
+    for k, v in start.items():
+        if not v > 0:
+            raise ValueError(f"{k}: the start value is {v}; give a positive start in [fit.init] "
+                             "(parameters are fitted in log space)")
+    space = ParamSpace.create(tuple(params), bounds={k: tuple(v) for k, v in (bounds or {}).items()}, around=start)
+    about = {"grid": [h, w], "cell_m": grid.dx, "film_seconds": film_seconds,
+             "deposit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in geometry.items()},
+             "paper": {k: getattr(grid, k) for k in PAPER}, "paint_fixed": {k: v for k, v in fixed.items()
+                                                                              if k not in {FILM_KEYS[p.split(".")[1]]
+                                                                                           for p in params}}}
+    problem = FilmFitProblem(state, grid, paint, space, image,
+                             film_seconds=film_seconds, film_tries=film_tries,
+                             loss_weights=dict(loss_weights or {"l2": 1.0}), normalise=target.kind != "density",
+                             about=about)
+    return problem, start
+
+
 def film_space(truth_or_start: dict[str, float], spread: float = 10.0) -> ParamSpace:
     """Log-space search bounds [v/spread, v·spread] around each ``paint.NAME`` value."""
     return ParamSpace.create(tuple(truth_or_start), bounds={k: (v / spread, v * spread)
                                                             for k, v in truth_or_start.items()})
 
 
-__all__ = ["FILM_KEYS", "FilmFitProblem", "film_space"]
+__all__ = ["DEPOSITS", "FILM_KEYS", "FILM_OPTIONS", "FILM_SCENES", "FilmFitProblem", "film_space", "stroke_problem"]

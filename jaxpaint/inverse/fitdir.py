@@ -26,6 +26,8 @@
     layer = "total"         # optional: "total" | "deposited" | "dried" (after evaporation) | "film"
     # drying = { settling_velocity = 1e-7 }  # with layer = "dried" or "film": jaxpaint.film.drying.Drying fields
     # film_seconds = 600    # with layer = "film": the film phase after the SPH run, wet to dry (s)
+    # film_tries = 400      # with layer = "film": the film's tries (accepted + rejected steps); a film
+    #                       # that has not reached film_seconds by then gives a NaN image (rejected)
     loss = { l2 = 1.0 }     # optional: l2, sinkhorn, mass, spectrum, edge weights (see below)
     method = "adam"         # optional: "adam" | "lm" (Levenberg–Marquardt; sum-of-squares losses)
     [fit.init]              # optional start values (default: the preset's)
@@ -78,10 +80,11 @@ from pathlib import Path
 import numpy as np
 
 SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options", "viscosity"}
+FILM_SCENE_KEYS = {"preset", "from_target", "options", "deposit"}  # a scene that starts in the film phase
 VISCOSITY_SOLVERS = ("implicit", "explicit")  # [scene] viscosity; a fit's default is the first
 TARGET_EXTRA = {"pixels"}
 FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying",
-            "tolerance", "film_seconds"}
+            "tolerance", "film_seconds", "film_tries"}
 STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
@@ -118,11 +121,15 @@ def _number(value, what: str, *, integer: bool = False, minimum: float | None = 
 
 def scene_materials(name) -> tuple[str, ...]:
     """The material names of ``[scene] preset`` (a scene of :mod:`jaxpaint.scenes`' registry, or
-    a TOML scene file), without building it; an unknown name is named with the closest preset."""
+    a TOML scene file; ``film_stroke``: its one film, "paint"), without building it; an unknown
+    name is named with the closest preset."""
     from ..scenes import preset_materials, preset_names
+    from .film_fit import FILM_SCENES
 
     if not isinstance(name, str):
         raise ValueError(f"fit.toml [scene] preset must be a scene name, got {name!r}")
+    if name in FILM_SCENES:
+        return ("paint",)
     try:
         return preset_materials(name)
     except ValueError as e:
@@ -132,9 +139,25 @@ def scene_materials(name) -> tuple[str, ...]:
 
 def _check_scene(sc: dict) -> tuple[str, ...]:
     """[scene]: every key and value; returns the preset's material names."""
+    from .film_fit import DEPOSITS, FILM_OPTIONS, FILM_SCENES
+
     if "preset" not in sc:
         raise ValueError("fit.toml [scene]: 'preset' is required")
     materials = scene_materials(sc["preset"])
+    if sc["preset"] in FILM_SCENES:  # a brush deposit dried by the film phase: no SPH settings
+        sph = sorted(set(sc) - FILM_SCENE_KEYS)
+        if sph:
+            raise ValueError(f"fit.toml [scene]: {sc['preset']} starts in the film phase (no SPH run): "
+                             f"{', '.join(map(repr, sph))} not used; it takes {', '.join(sorted(FILM_SCENE_KEYS))}")
+        if sc.get("deposit", DEPOSITS[0]) not in DEPOSITS:
+            raise ValueError(f"fit.toml [scene] deposit must be one of {', '.join(DEPOSITS)}, got {sc['deposit']!r}")
+        _check_keys(_table(sc, "options", "[scene]"), set(FILM_OPTIONS), f"[scene] options ({sc['preset']})")
+        for k, v in sc.get("options", {}).items():
+            _number(v, f"[scene] options {k}", minimum=None)
+        return materials
+    if "deposit" in sc:
+        raise ValueError(f"fit.toml [scene] deposit: only a scene that starts in the film phase "
+                         f"({', '.join(FILM_SCENES)}) takes a deposit; {sc['preset']} starts with particles")
     if sc.get("dim", 3) not in (2, 3) or isinstance(sc.get("dim"), bool):
         raise ValueError(f"fit.toml [scene] dim must be 2 or 3, got {sc['dim']!r}")
     _number(sc.get("steps", 60), "[scene] steps", integer=True)
@@ -216,10 +239,11 @@ def _check_fit(fit: dict, materials: tuple[str, ...]):
         raise ValueError(f"fit.toml [fit]: method must be 'adam' or 'lm', got {fit.get('method')!r}")
     if fit.get("layer", "total") not in LAYERS:
         raise ValueError(f"fit.toml [fit]: layer must be one of {', '.join(LAYERS)}, got {fit.get('layer')!r}")
-    if "film_seconds" in fit:
-        if fit.get("layer") != "film":
-            raise ValueError('fit.toml [fit]: film_seconds needs layer = "film"')
-        _number(fit["film_seconds"], "[fit] film_seconds")
+    for key in ("film_seconds", "film_tries"):
+        if key in fit:
+            if fit.get("layer") != "film":
+                raise ValueError(f'fit.toml [fit]: {key} needs layer = "film"')
+            _number(fit[key], f"[fit] {key}", integer=key == "film_tries")
     if "drying" in fit:
         if fit.get("layer") not in ("dried", "film"):
             raise ValueError('fit.toml [fit]: drying settings need layer = "dried" or "film"')
@@ -268,14 +292,47 @@ def read_fit_toml(fit_dir: Path) -> dict:
     for t in sorted(TOP_KEYS):
         if not isinstance(cfg.get(t), dict):
             raise ValueError(f"fit.toml: missing [{t}] table")
-    _check_keys(cfg["scene"], SCENE_KEYS, "[scene]")
+    _check_keys(cfg["scene"], SCENE_KEYS | FILM_SCENE_KEYS, "[scene]")
     _check_keys(cfg["fit"], FIT_KEYS, "[fit]")
     materials = _check_scene(cfg["scene"])
     _check_target(cfg["target"], Path(fit_dir))
+    if _film_start(cfg["scene"]):
+        cfg["fit"].setdefault("layer", "film")
     _check_fit(cfg["fit"], materials)
+    _check_film_start(cfg)
     if _statistics_only(cfg["fit"]) and cfg["scene"].get("dim", 3) != 3:
         raise ValueError("fit.toml: a fit on statistics (spectrum/edge) needs a 3D scene (an image)")
     return cfg
+
+
+def _film_start(sc: dict) -> bool:
+    """Whether [scene] starts in the film phase (a brush deposit, no SPH run)."""
+    from .film_fit import FILM_SCENES
+
+    return sc.get("preset") in FILM_SCENES
+
+
+def _check_film_start(cfg: dict):
+    """A scene that starts in the film phase compares the dried film (layer "film", the default)
+    and fits its paint's film parameters (:data:`~jaxpaint.inverse.film_fit.FILM_KEYS`)."""
+    from .film_fit import FILM_KEYS
+
+    sc, ft = cfg["scene"], cfg["fit"]
+    if not _film_start(sc):
+        return
+    name = sc["preset"]
+    if ft.get("layer", "film") != "film":
+        raise ValueError(f'fit.toml [fit]: {name} compares the dried film: layer = "film" (the default), '
+                         f"got {ft['layer']!r}")
+    if "drying" in ft:
+        raise ValueError(f"fit.toml [fit]: {name} has no separate drying stage: give the film's evaporation_rate, "
+                         "settling_velocity, ... in [scene] options")
+    if _statistics_only(ft):
+        raise ValueError(f"fit.toml [fit]: {name} compares images pixel by pixel: give a loss with l2")
+    for k in ft["params"]:
+        if k.split(".")[1] not in FILM_KEYS:
+            raise ValueError(f"fit.toml [fit] params: {k!r} is not a film parameter; {name} fits paint.NAME with "
+                             f"NAME one of {', '.join(FILM_KEYS)}")
 
 
 def _statistics_only(ft: dict) -> bool:
@@ -285,6 +342,7 @@ def _statistics_only(ft: dict) -> bool:
 
 def build_problem(fit_dir: Path, cfg: dict):
     """The :class:`FitProblem` and start values that ``fit.toml`` describes."""
+    from .film_fit import stroke_problem
     from .fit import FitProblem
     from .targets import load_target
 
@@ -294,6 +352,12 @@ def build_problem(fit_dir: Path, cfg: dict):
     kw = dict(sc.get("options", {}))
     dim = int(sc.get("dim", 3))
     weights = {k: float(v) for k, v in ft.get("loss", {"l2": 1.0}).items()}
+    if _film_start(sc):
+        problem, start = stroke_problem(target, ft["params"], kw, pixels=pixels, from_target=sc.get("from_target", True),
+                                        deposit=sc.get("deposit", "footprint"),
+                                        init=ft.get("init"), bounds=ft.get("bounds"), loss_weights=weights,
+                                        **_film(ft))
+        return problem, start, target
     if _statistics_only(ft):
         return _statistics_problem(sc, ft, target, pixels, kw, dim, weights)
     if sc.get("from_target"):
@@ -344,8 +408,11 @@ def _stroke_options(kw: dict, target, dim: int) -> dict:
 
 
 def _film(ft: dict) -> dict:
-    """[fit] ``film_seconds`` for layer "film" (FitProblem's film_seconds)."""
-    return {"film_seconds": float(ft["film_seconds"])} if "film_seconds" in ft else {}
+    """[fit] ``film_seconds`` and ``film_tries`` for layer "film" (FitProblem's fields)."""
+    out = {"film_seconds": float(ft["film_seconds"])} if "film_seconds" in ft else {}
+    if "film_tries" in ft:
+        out["film_tries"] = int(ft["film_tries"])
+    return out
 
 
 def _drying(scene, ft: dict):
@@ -453,7 +520,10 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float)
               for k, lims in problem.stability.items()}
     if limits:
         out["stability_limits"] = limits
-    out["viscosity_solver"] = problem.scene.cfg.features.viscosity
+    if hasattr(problem, "scene"):
+        out["viscosity_solver"] = problem.scene.cfg.features.viscosity
+    else:  # a film fit (no SPH phase): how its deposit, paper and fixed paint were set
+        out["film"] = problem.about
     out["loss"] = res.loss
     out["iterations"] = res.iterations
     # whether a [fit] tolerance criterion was met before the budget ran out (and which), or why not

@@ -1,0 +1,155 @@
+"""Brush deposits: a scene that starts in the film phase (docs/model.md §12.3, issue 14 item 2).
+
+A brush stroke leaves a film of physical thickness on the paper; :func:`brush_stroke` lays it
+on a :class:`~jaxpaint.film.phase.FilmGrid` as the initial :class:`~jaxpaint.film.phase.FilmState`
+(height, suspended pigment; nothing absorbed, deposited or evaporated yet) in the geometry of
+the ``watercolor_stroke`` preset and of :func:`jaxpaint.inverse.targets.stroke_geometry`:
+
+- the centre line, in the stroke's frame (x' along from its start at −L/2, y' across), is the
+  arc y' = β w (cos(π x'/L) − 2/π) of bend β (Eq. 42a), turned by ``angle`` about ``centre``;
+- the film is ``thickness`` h₀ inside |x'| ≤ L/2, |y' − arc| ≤ w/2, with edges softened over
+  ``edge`` e by ½(1 − tanh(d/e)) of the signed distance d past each edge (Eq. 42b);
+- a dry brush (``load`` < 1) runs out of paint at x' = −L/2 + load · L (softened the same way);
+- the bristles leave streaks along the stroke: the pigment load across it varies as
+  1 + a sin(2π y'/p) (amplitude a = ``streaks``, bristle spacing p = ``streak_period``) while
+  the film's height does not (Eq. 42c);
+- pigment at ``concentration`` c₀ (kg/m³): σ = c₀ h (1 + a sin …).
+
+A stroke read off a scan can instead keep the scan's own footprint (:func:`footprint`, Eq. 42d:
+its painted region, the contour at half its strong density) and the brush's load on scales
+above a few millimetres (:func:`load_map`, Eq. 42e), with a film of uniform thickness
+(:func:`painted`): what is finer — soft or dark edges, a halo, the streaks' contrast — is left
+to the physics the fit measures.
+
+:data:`WATERCOLOUR_FILM` holds the film paint of a watercolour on cold-pressed paper that the
+benchmark's synthetic stroke and the film-start fits use by default.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import phase
+
+# watercolour paint and paper: gum-water viscosity, sized paper (effective capillary radius of a
+# few nm: a 0.2 mm sheet takes seconds to soak), pigment dispersion ω_D ~ 1e-9 m²/s
+WATERCOLOUR_FILM = dict(viscosity=0.05, surface_tension=0.07, density=1000.0, capillary_radius=3e-9,
+                        contact_angle=0.0, diffusivity=2e-9, evaporation_rate=2e-7, edge_exponent=0.5,
+                        settling_velocity=5e-7)
+
+# cold-pressed watercolour paper (FilmGrid fields): its pores hold half of a 0.1 mm film; the
+# fibres filter a share of the pigment the liquid carries in, the rest wicks with it (Eq. 38–39b)
+PAPER = dict(paper_thickness=1e-4, paper_porosity=0.5, deposit_fraction=0.3)
+
+
+def _soft(distance_past_edge, edge):
+    """½(1 − tanh(d/e)): 1 inside, ½ on the edge, 0 outside (Eq. 42b)."""
+    return 0.5 * (1.0 - np.tanh(distance_past_edge / edge))
+
+
+def stroke_profile(grid: phase.FilmGrid, length: float, width: float, angle: float = 0.0, bend: float = 0.0,
+                   load: float = 1.0, centre: tuple[float, float] | None = None, edge: float = 0.5e-3
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """(coverage in [0, 1] [H, W], across coordinate y' − arc (m) [H, W]) of a stroke on ``grid``
+    (Eqs. 42a–b; ``centre`` default the grid's centre, ``angle`` in rad counter-clockwise from +x,
+    ``bend`` the sagitta over the width, ``load`` the painted share of the length from its start)."""
+    if not (length > 0 and width > 0 and edge > 0):
+        raise ValueError(f"a brush stroke needs length, width and edge > 0 (m), got {length!r}, {width!r}, {edge!r}")
+    if not 0.0 < load <= 1.0:
+        raise ValueError(f"load is the painted share of the stroke's length in (0, 1], got {load!r}")
+    h, w = grid.shape
+    x0, x1, y0, y1 = grid.extent
+    cx, cy = centre if centre is not None else (0.5 * (x0 + x1), 0.5 * (y0 + y1))
+    x = x0 + (np.arange(w) + 0.5) * grid.dx - cx
+    y = (y1 - (np.arange(h) + 0.5) * grid.dy - cy) if h > 1 else np.zeros(1)  # row 0 at the top (y1)
+    X, Y = np.meshgrid(x, y)
+    c, s = math.cos(angle), math.sin(angle)
+    along, across = X * c + Y * s, -X * s + Y * c
+    across = across - bend * width * (np.cos(np.pi * np.clip(along / length, -0.5, 0.5)) - 2.0 / np.pi)
+    cover = _soft(np.abs(along) - 0.5 * length, edge)
+    if h > 1:
+        cover = cover * _soft(np.abs(across) - 0.5 * width, edge)
+    if load < 1.0:
+        cover = cover * _soft(along - (load - 0.5) * length, edge)
+    return cover, across
+
+
+def brush_stroke(grid: phase.FilmGrid, length: float = 30e-3, width: float = 8e-3, thickness: float = 1e-4,
+                 concentration: float = 50.0, angle: float = 0.0, bend: float = 0.0, load: float = 1.0,
+                 centre: tuple[float, float] | None = None, edge: float = 0.5e-3, streaks: float = 0.0,
+                 streak_period: float = 1.5e-3, pigments: int = 1, dtype=jnp.float32) -> phase.FilmState:
+    """The film a brush stroke leaves (module docstring, Eqs. 42a–c): ``length`` × ``width`` (m)
+    of liquid ``thickness`` (m) over the grid's precursor, carrying pigment at ``concentration``
+    (kg/m³, each of ``pigments``) with bristle ``streaks`` (amplitude in [0, 1)) of
+    ``streak_period`` (m) across it; nothing absorbed, deposited or evaporated; time 0."""
+    if not (thickness > 0 and concentration >= 0 and 0.0 <= streaks < 1.0 and streak_period > 0):
+        raise ValueError(f"a brush stroke needs thickness > 0 (m), concentration ≥ 0 (kg/m³), streaks in [0, 1) and "
+                         f"streak_period > 0 (m); got {thickness!r}, {concentration!r}, {streaks!r}, {streak_period!r}")
+    cover, across = stroke_profile(grid, length, width, angle, bend, load, centre, edge)
+    film = thickness * cover
+    bristles = 1.0 + streaks * np.sin(2 * np.pi * across / streak_period) if grid.shape[0] > 1 else 1.0
+    return _state(grid, film, concentration * film * bristles, pigments, dtype)
+
+
+def footprint(density: np.ndarray, cell: float, smoothing: float = 0.5e-3, level: float = 0.5,
+              softness: float = 0.1) -> np.ndarray:
+    """The painted region of a stroke's density image [H, W] as a coverage in [0, 1] (Eq. 42d):
+    the density d smoothed by a Gaussian of σ = ``smoothing`` (m; ``cell`` the pixel size, m),
+    d_s, over its 95th percentile d_ref, covered by ½(1 + tanh((d_s/d_ref − ``level``)/``softness``)):
+    the contour at half the stroke's strong density is its edge."""
+    from scipy.ndimage import gaussian_filter
+
+    d = np.where(np.isfinite(density), np.maximum(np.asarray(density, np.float64), 0.0), 0.0)
+    d_s = gaussian_filter(d, smoothing / cell, mode="constant") if smoothing > 0 else d
+    d_ref = float(np.percentile(d_s, 95))
+    if not d_ref > 0:
+        raise ValueError("the target shows no paint to take a stroke's footprint from (its density is 0)")
+    return 0.5 * (1.0 + np.tanh((d_s / d_ref - level) / softness))
+
+
+def load_map(density: np.ndarray, cover: np.ndarray, cell: float, smoothing: float = 2e-3) -> np.ndarray:
+    """The brush's pigment load over a footprint ``cover`` [H, W] (Eq. 42e): the density
+    smoothed by a Gaussian of σ = ``smoothing`` (m), divided by the same smoothing of the
+    coverage (a normalised convolution: no darkening at the edge), over its coverage-weighted mean
+    (so the mean load is 1); uniform (1) for ``smoothing`` 0. Only variations on scales above
+    ``smoothing`` are taken from the target: what is finer is left to the physics."""
+    from scipy.ndimage import gaussian_filter
+
+    if smoothing <= 0:
+        return np.ones_like(cover)
+    d = np.where(np.isfinite(density), np.maximum(np.asarray(density, np.float64), 0.0), 0.0)
+    sig = smoothing / cell
+    num = gaussian_filter(d * cover, sig, mode="constant")
+    den = gaussian_filter(cover, sig, mode="constant")
+    load = num / np.maximum(den, 1e-6 * den.max())
+    return load / (np.sum(load * cover) / np.sum(cover))
+
+
+def painted(grid: phase.FilmGrid, cover: np.ndarray, thickness: float = 1e-4, concentration: float = 50.0,
+            load: np.ndarray | None = None, pigments: int = 1, dtype=jnp.float32) -> phase.FilmState:
+    """A deposit of liquid ``thickness`` (m) over the coverage ``cover`` [H, W] (in [0, 1], on
+    the grid's cells, row 0 at the top) with pigment at ``concentration`` (kg/m³) times ``load``
+    [H, W] (default 1): h = h_p + h₀ cover, σ = c₀ h₀ cover load; nothing absorbed yet."""
+    cover = np.asarray(cover, np.float64)
+    if cover.shape != tuple(grid.shape):
+        raise ValueError(f"the coverage is {cover.shape}, the grid {tuple(grid.shape)}")
+    if not (thickness > 0 and concentration >= 0):
+        raise ValueError(f"a deposit needs thickness > 0 (m) and concentration ≥ 0 (kg/m³), got {thickness!r}, "
+                         f"{concentration!r}")
+    film = thickness * cover
+    sigma = concentration * film * (1.0 if load is None else np.asarray(load, np.float64))
+    return _state(grid, film, sigma, pigments, dtype)
+
+
+def _state(grid, film, sigma, pigments, dtype) -> phase.FilmState:
+    sigma = np.repeat(np.asarray(sigma)[..., None], pigments, axis=-1)
+    zeros = jnp.zeros(grid.shape, dtype)
+    return phase.FilmState(height=jnp.asarray(film + grid.precursor, dtype), suspended=jnp.asarray(sigma, dtype),
+                           deposited=jnp.zeros(sigma.shape, dtype), pore_pigment=jnp.zeros(sigma.shape, dtype),
+                           depth=zeros, evaporated=zeros, time=jnp.zeros((), dtype))
+
+
+__all__ = ["PAPER", "WATERCOLOUR_FILM", "brush_stroke", "footprint", "load_map", "painted", "stroke_profile"]

@@ -1,0 +1,155 @@
+"""Brush deposits: a stroke that starts in the film phase (docs/model.md §12.3, Eqs. 42a–e) has
+the geometry it was given, the liquid and pigment it was given, and a fit.toml that starts a
+stroke in the film phase is checked before anything runs and fits the film's paint."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from jaxpaint.cli import main
+from jaxpaint.film import deposit, phase
+from jaxpaint.inverse.fitdir import build_problem, read_fit_toml
+from jaxpaint.inverse.targets import stroke_geometry
+
+GRID = phase.FilmGrid(extent=(-20e-3, 20e-3, -15e-3, 15e-3), shape=(120, 160), paper_thickness=1e-4)
+
+
+def test_a_band_has_the_length_width_angle_and_bend_it_was_laid_with():
+    # read back by the target package's stroke geometry (image moments, an arc fit): independent code
+    state = deposit.brush_stroke(GRID, length=24e-3, width=5e-3, angle=0.5, bend=0.3, edge=0.25e-3)
+    geo = stroke_geometry(np.asarray(state.suspended[..., 0]), extent=GRID.extent)
+    assert geo.length == pytest.approx(24e-3, rel=0.04)
+    assert geo.width == pytest.approx(5e-3, rel=0.08)
+    assert abs(math.remainder(geo.angle - 0.5, math.pi)) < 0.02  # y up: counter-clockwise as laid
+    assert geo.bend == pytest.approx(0.3, abs=0.06)
+    assert np.allclose(geo.centroid, 0.0, atol=GRID.dx)
+
+
+def test_a_band_holds_thickness_times_its_area_of_liquid_and_concentration_times_that_of_pigment():
+    state = deposit.brush_stroke(GRID, length=24e-3, width=6e-3, thickness=1e-4, concentration=40.0, angle=0.2)
+    liquid = float(np.sum(np.asarray(state.height, np.float64) - GRID.precursor)) * GRID.cell_area
+    pigment = float(np.sum(np.asarray(state.suspended, np.float64))) * GRID.cell_area
+    assert liquid == pytest.approx(1e-4 * 24e-3 * 6e-3, rel=0.01)
+    assert pigment == pytest.approx(40.0 * liquid, rel=1e-5)
+    assert float(np.abs(state.deposited).max()) == 0 and float(np.abs(state.depth).max()) == 0
+
+
+def test_bristle_streaks_change_the_pigment_load_across_the_stroke_not_the_film():
+    state = deposit.brush_stroke(GRID, length=30e-3, width=14e-3, streaks=0.8, streak_period=2e-3)
+    middle = slice(44, 76), slice(60, 100)  # inside the band, 3 mm from its edges
+    h = np.asarray(state.height)[middle]
+    c = (np.asarray(state.suspended[..., 0]) / np.maximum(np.asarray(state.height) - GRID.precursor, 1e-12))[middle]
+    assert h.max() / h.min() - 1 < 1e-3
+    y = 15e-3 - (np.arange(44, 76) + 0.5) * GRID.dy  # the rows' centres (row 0 at the top)
+    expected = 50.0 * (1 + 0.8 * np.sin(2 * np.pi * y / 2e-3))  # Eq. 42c at c0 = 50 kg/m³
+    assert np.abs(c - expected[:, None]).max() < 1e-3 * 50.0
+
+
+def test_a_dry_brush_runs_out_of_paint_at_its_load():
+    state = deposit.brush_stroke(GRID, length=30e-3, width=6e-3, load=0.6, edge=0.25e-3)
+    row = np.asarray(state.height[60]) - GRID.precursor
+    x = GRID.extent[0] + (np.arange(160) + 0.5) * GRID.dx
+    painted = x[row > 0.5e-4]
+    assert painted.min() == pytest.approx(-15e-3, abs=GRID.dx)
+    assert painted.max() == pytest.approx(-15e-3 + 0.6 * 30e-3, abs=GRID.dx)
+
+
+def test_a_footprint_covers_the_painted_region_and_its_edge_is_the_half_density_contour():
+    y, x = np.mgrid[0:80, 0:80] + 0.5
+    r = np.hypot(x - 40, y - 40)
+    disc = 0.5 * (1 - np.tanh((r - 20) / 1.5)) * 2.0  # density 2, edge at r = 20 cells
+    cover = deposit.footprint(disc, cell=1e-4, smoothing=1e-4)
+    assert cover[r < 15].min() > 0.99 and cover[r > 25].max() < 0.01
+    edge = r[(cover > 0.4) & (cover < 0.6)]
+    assert edge.mean() == pytest.approx(20.0, abs=0.7)
+    with pytest.raises(ValueError, match="no paint"):
+        deposit.footprint(np.zeros((8, 8)), cell=1e-4)
+
+
+def test_a_uniform_stroke_has_a_uniform_load_up_to_its_edge_and_the_mean_load_is_one():
+    y, x = np.mgrid[0:60, 0:90] + 0.5
+    cover = ((np.abs(x - 45) < 30) & (np.abs(y - 30) < 12)).astype(float)
+    load = deposit.load_map(3.0 * cover, cover, cell=1e-4, smoothing=5e-4)
+    assert np.abs(load[cover > 0] - 1.0).max() < 1e-6  # no darkening at the edge (normalised convolution)
+    ramp = cover * (1 + (x - 15) / 60)  # heavier towards +x
+    load = deposit.load_map(ramp, cover, cell=1e-4, smoothing=5e-4)
+    assert np.sum(load * cover) / np.sum(cover) == pytest.approx(1.0, rel=1e-9)
+    assert load[30, 70] > 1.2 > 0.8 > load[30, 20]
+
+
+# ---- fit.toml: a stroke that starts in the film phase ----------------------------------------
+
+FILM_FIT = """
+[scene]
+preset = "film_stroke"
+from_target = true
+options = { paper_thickness = 1e-4 }
+[target]
+image = "target.png"
+kind = "photo"
+crop = "none"
+pixels = 24
+[fit]
+params = ["paint.viscosity", "paint.capillary_radius"]
+method = "lm"
+iterations = 2
+film_seconds = 200
+film_tries = 120
+"""
+
+
+def _case(tmp_path: Path, toml: str) -> Path:
+    d = tmp_path / "case"
+    d.mkdir(exist_ok=True)
+    (d / "fit.toml").write_text(toml)
+    img = np.full((32, 48, 3), 240, np.uint8)
+    img[10:22, 6:42] = 40
+    Image.fromarray(img).save(d / "target.png", dpi=(100, 100))  # 0.254 mm pixels: 12 × 9 mm
+    return d
+
+
+@pytest.mark.parametrize("change, fragment", [
+    (("from_target = true", "from_target = true\nsteps = 40"), "starts in the film phase"),
+    (("paper_thickness = 1e-4", "paper_thicknes = 1e-4"), "paper_thickness"),
+    (("film_seconds = 200", 'film_seconds = 200\nlayer = "total"'), 'layer = "film"'),
+    (('"paint.viscosity", ', '"binder.viscosity", '), "no material 'binder'"),
+    (('"paint.viscosity", ', '"paint.elasticity", '), "not a film parameter"),
+    (("from_target = true", 'from_target = true\ndeposit = "blob"'), "deposit must be one of"),
+    (("film_seconds = 200", "film_seconds = 200\ndrying = { settling_velocity = 1e-7 }"), "options"),
+])
+def test_a_bad_film_stroke_fit_toml_is_named_before_anything_runs(tmp_path, change, fragment):
+    d = _case(tmp_path, FILM_FIT.replace(*change))
+    with pytest.raises(ValueError, match=fragment):
+        read_fit_toml(d)
+
+
+def test_a_band_deposit_takes_its_geometry_from_the_target_and_an_unknown_option_is_named(tmp_path):
+    d = _case(tmp_path, FILM_FIT.replace("from_target = true", 'from_target = true\ndeposit = "band"'))
+    problem, start, _ = build_problem(d, read_fit_toml(d))
+    geo = problem.about["deposit"]
+    assert geo["kind"] == "band" and geo["length"] == pytest.approx(36 * 0.254e-3, rel=0.05)
+    assert geo["width"] == pytest.approx(12 * 0.254e-3, rel=0.1)
+    assert start == {"paint.viscosity": deposit.WATERCOLOUR_FILM["viscosity"],
+                     "paint.capillary_radius": deposit.WATERCOLOUR_FILM["capillary_radius"]}
+    d2 = _case(tmp_path, FILM_FIT.replace("paper_thickness = 1e-4", "load_smoothing = 1e-3").replace(
+        "from_target = true", 'from_target = true\ndeposit = "band"'))
+    with pytest.raises(ValueError, match="load_smoothing"):
+        build_problem(d2, read_fit_toml(d2))
+
+
+def test_a_film_stroke_fit_runs_from_the_cli_and_reports_its_deposit_paper_and_verdicts(tmp_path):
+    d = _case(tmp_path, FILM_FIT)
+    assert main(["fit", str(d), "--quiet"]) == 0
+    out = json.loads((d / "results" / "params.json").read_text())
+    assert out["film"]["deposit"]["kind"] == "footprint" and out["film"]["grid"] == [16, 24]
+    assert out["film"]["paper"]["paper_thickness"] == pytest.approx(1e-4)
+    for k in ("paint.viscosity", "paint.capillary_radius"):
+        assert out[k]["verdict"] in ("determined", "weakly determined", "not determined")
+        assert math.isfinite(out[k]["value"]) and out[k]["value"] > 0
+    assert math.isfinite(out["loss"]) and (d / "results" / "compare.png").exists()
