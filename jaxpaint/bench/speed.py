@@ -344,7 +344,8 @@ def time_orders(scene, steps: int, repeats: int = 3, seed: int = 0) -> list[dict
     cells (:func:`jaxpaint.locality.reorder`), randomly shuffled (a stand-in for the order a
     splashing run drifts into, or a scene sampled in no order), shuffled then reordered.
     Each order is timed ``repeats`` times, interleaved, and the fastest kept (the machine is
-    shared); also the median |i − j| over the neighbour pairs and the cost of one reorder."""
+    shared), in wall and in this process's CPU time (which a loaded machine inflates less); also the
+    median |i − j| over the neighbour pairs and the cost of one reorder."""
     import jax.numpy as jnp
 
     from ..locality import pair_index_distance, permute_state, reorder
@@ -366,14 +367,17 @@ def time_orders(scene, steps: int, repeats: int = 3, seed: int = 0) -> list[dict
         jax.block_until_ready(reorder(grid, shuffled, ident))
     reorder_ms = (time.perf_counter() - t) / 3 * 1e3
     best = {k: np.inf for k in orders}
+    cpu = {k: np.inf for k in orders}  # CPU seconds of this process (all its threads): less load-sensitive
     for _ in range(repeats):
         for k, s in orders.items():
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             jax.block_until_ready(fn(params, s, steps, dt))
             best[k] = min(best[k], (time.perf_counter() - t) / steps * 1e3)
+            cpu[k] = min(cpu[k], (time.process_time() - c) / steps * 1e3)
     base = best["as built"]
     return [{"case": f"{scene.name}_n{scene.n_fluid}", "order": k, "n_particles": n, "steps": steps,
              "repeats": repeats, "ms_per_step": best[k], "ratio_to_as_built": best[k] / base,
+             "cpu_ms_per_step": cpu[k], "cpu_ratio_to_as_built": cpu[k] / cpu["as built"],
              "median_pair_index_distance": pair_index_distance(s.fluid_nbrs), "reorder_ms": reorder_ms,
              "load": _load(), "dtype": str(state.fluid.x.dtype), "device": jax.devices()[0].device_kind}
             for k, s in orders.items()]
@@ -386,10 +390,10 @@ def reorder_main(args) -> int:
     rows = time_orders(make_scene("db3d", dim=3, n=n), args.steps)
     print(f"db3d n = {n}: {rows[0]['n_particles']} fluid particles, {args.steps} steps per timing, best of "
           f"{rows[0]['repeats']}; one reorder {rows[0]['reorder_ms']:.1f} ms; load {before} -> {_load()}")
-    print(f"{'order':<18}{'ms/step':>9}{'ratio':>7}{'median |i-j|':>14}")
+    print(f"{'order':<18}{'ms/step':>9}{'ratio':>7}{'CPU ms/step':>13}{'ratio':>7}{'median |i-j|':>14}")
     for r in rows:
-        print(f"{r['order']:<18}{r['ms_per_step']:>9.1f}{r['ratio_to_as_built']:>7.2f}"
-              f"{r['median_pair_index_distance']:>14.0f}")
+        print(f"{r['order']:<18}{r['ms_per_step']:>9.1f}{r['ratio_to_as_built']:>7.2f}{r['cpu_ms_per_step']:>13.1f}"
+              f"{r['cpu_ratio_to_as_built']:>7.2f}{r['median_pair_index_distance']:>14.0f}")
     s, c = rows[2]["ms_per_step"], rows[3]["ms_per_step"]
     print(f"reordering a shuffled block: {s / c:.2f}x faster per step; the built (lattice) order: "
           f"{rows[0]['ms_per_step'] / rows[1]['ms_per_step']:.2f}x")
