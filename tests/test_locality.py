@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -39,11 +40,19 @@ def shuffled_block():
     x = x[rng.permutation(len(x))]
     material = (x[:, 0] > 0.5 * SIDE * SPACING).astype(np.int32)  # ink on one side, water on the other
     walls = box_walls((0.0, 0.0, 0.0), (SIDE * SPACING,) * 3, SPACING, layers=1, open_top=True)
-    cfg = SimConfig(dim=3, spacing=SPACING, dt=1e-4, features=Features(n_pigments=1))
+    # elastic and DFSPH: the state then has a strain and two warm-start pressures per particle too
+    cfg = SimConfig(dim=3, spacing=SPACING, dt=1e-4, features=Features(n_pigments=1, elastic=True),
+                    pressure_solver="dfsph")
     params = Materials.create({"water": {"rest_density": 1000.0, "viscosity": 1e-3},
                                "ink": {"rest_density": 1100.0, "viscosity": 2e-3}})
     scene = build_scene("block", cfg, params, x, material, boundary_x=walls, pigment=_tag(x)[:, None])
     state = scene.state
+    t = jnp.asarray(_tag(x), state.fluid.x.dtype)  # every field that starts at zero gets its particle's tag
+    f = state.fluid
+    state = eqx.tree_at(lambda s: (s.fluid.v, s.fluid.pressure, s.fluid.absorbed, s.fluid.penetration,
+                                   s.fluid.strain, s.fluid.kappa_density, s.fluid.kappa_divergence), state,
+                        (t[:, None] * jnp.ones_like(f.v), 2 * t, 3 * t, 4 * t, t[:, None, None] * jnp.ones_like(f.strain),
+                         5 * t, 6 * t))
     n = state.fluid.n
     new, order = reorder(scene.cfg.fluid_neighbors.grid, state, jnp.arange(n, dtype=jnp.int32))
     return scene, state, new, np.asarray(order)
@@ -85,11 +94,14 @@ def test_the_permutation_is_a_bijection_into_z_order_of_the_cells(shuffled_block
 def test_every_per_particle_field_moves_with_its_particle(shuffled_block):
     _, state, new, order = shuffled_block
     old_leaves, new_leaves = jax.tree.leaves(state.fluid), jax.tree.leaves(new.fluid)
-    assert len(old_leaves) == len(new_leaves) >= 9
+    assert len(old_leaves) == len(new_leaves) == 12  # every Fluid field exists here
     for o, m in zip(old_leaves, new_leaves):
         assert np.array_equal(np.asarray(m), np.asarray(o)[order])
     x = np.asarray(new.fluid.x, np.float64)
-    np.testing.assert_allclose(np.asarray(new.fluid.pigment)[:, 0], _tag(x), rtol=1e-6)
+    f = new.fluid
+    for k, a in enumerate((f.pigment[:, 0], f.v[:, 2], f.pressure / 2, f.absorbed / 3, f.penetration / 4,
+                           f.strain[:, 1, 2], f.kappa_density / 5, f.kappa_divergence / 6)):
+        np.testing.assert_allclose(np.asarray(a), _tag(x), rtol=1e-6, err_msg=str(k))
     assert np.array_equal(np.asarray(new.fluid.material), (x[:, 0] > 0.5 * SIDE * SPACING).astype(np.int32))
     assert np.array_equal(np.asarray(new.x_ref), np.asarray(state.x_ref)[order])
     # the boundary, the clock and the diagnostics are not per fluid particle: untouched
