@@ -338,7 +338,7 @@ def _fmt_nb(v) -> str:
     return "-" if v is None else f"{v:.1f}"
 
 
-def time_orders(scene, steps: int, repeats: int = 3, seed: int = 0) -> list[dict]:
+def time_orders(scene, steps: int, repeats: int = 5, seed: int = 0) -> list[dict]:
     """``bench speed --reorder``: ms/step of ``scene`` with its particles in four orders, one
     compiled chunk for all (the shapes are the same): as built, as built then reordered by
     cells (:func:`jaxpaint.locality.reorder`), randomly shuffled (a stand-in for the order a
