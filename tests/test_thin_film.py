@@ -196,3 +196,48 @@ def test_pigment_carried_by_the_film_flux_is_conserved_and_moves_with_the_liquid
     # a uniform concentration stays uniform to first order where the liquid goes (σ/h ≈ 2)
     wet = np.asarray(h) > 2e-5
     np.testing.assert_allclose(np.asarray(sigma[..., 0])[wet] / np.asarray(h)[wet], 2.0, rtol=0.05)
+
+
+# --------------------------------------------------------------------------- (6) pinning, Eq. 33a
+
+@pytest.fixture(scope="module")
+def spreading_stroke():
+    """A 1D stroke section 0.1 mm thick and 4 mm wide with 0.25 mm soft edges on 16 mm of dry
+    paper (2 µm precursor), flowed 60 s at μ = 0.05 Pa s with and without pinning (ℓ_pin = 5 µm):
+    13 times the decay time of its slowest mode (4.5 s)."""
+    n, length, hp = 128, 16e-3, 2e-6
+    dx = length / n
+    x = centres(n, dx) - length / 2
+    h0 = jnp.asarray((hp + 1e-4 * 0.5 * (1 - np.tanh((np.abs(x) - 2e-3) / 0.25e-3)))[None, :])
+    out = {}
+    for pin in (0.0, 5e-6):
+        film = tf.ThinFilm(viscosity=0.05, surface_tension=0.07, precursor=hp, pin_thickness=pin)
+        out[pin] = tf.simulate(h0, 60.0, film, dx, max_steps=400)
+    return x, dx, hp, h0, out
+
+
+def _wet_width(h, hp, dx):
+    return float(np.sum(np.asarray(h)[0] - hp > 1e-6)) * dx
+
+
+def test_a_pinned_stroke_keeps_its_edge_where_an_unpinned_one_spreads_over_the_precursor(spreading_stroke):
+    x, dx, hp, h0, out = spreading_stroke
+    free, pinned = out[0.0], out[5e-6]
+    assert bool(free.finished) and bool(pinned.finished)
+    w0 = _wet_width(h0, hp, dx)
+    assert _wet_width(free.h, hp, dx) > w0 + 8 * dx  # spreads by more than 1 mm in 60 s
+    assert abs(_wet_width(pinned.h, hp, dx) - w0) <= 2 * dx  # the edge stays within a cell of where it was
+
+
+def test_a_pinned_stroke_conserves_its_liquid_and_rests_as_the_gravity_capillary_meniscus(spreading_stroke):
+    # at rest p = ρ g h − γ h'' is uniform: h = α − β cosh(x/ℓ_c), ℓ_c = √(γ/ρg) = 2.67 mm (the
+    # meniscus of a ridge pinned at its edges), fitted over the middle 3 mm
+    x, dx, hp, h0, out = spreading_stroke
+    pinned = np.asarray(out[5e-6].h)[0]
+    assert np.sum(pinned) == pytest.approx(float(np.sum(h0)), rel=1e-12)
+    lc = math.sqrt(0.07 / (1000.0 * 9.81))
+    mid = np.abs(x) < 1.5e-3
+    basis = np.stack([np.ones(mid.sum()), np.cosh(x[mid] / lc)], 1)
+    coef, *_ = np.linalg.lstsq(basis, pinned[mid], rcond=None)
+    assert coef[1] < 0  # a cap: thickest in the middle
+    assert np.abs(basis @ coef - pinned[mid]).max() < 1e-3 * pinned.max()

@@ -41,8 +41,10 @@ WATERCOLOUR_FILM = dict(viscosity=0.05, surface_tension=0.07, density=1000.0, ca
                         settling_velocity=5e-7)
 
 # cold-pressed watercolour paper (FilmGrid fields): its pores hold half of a 0.1 mm film; the
-# fibres filter a share of the pigment the liquid carries in, the rest wicks with it (Eq. 38–39b)
-PAPER = dict(paper_thickness=1e-4, paper_porosity=0.5, deposit_fraction=0.3)
+# fibres filter a share of the pigment the liquid carries in, the rest wicks with it (Eq. 38–39b);
+# dry, it pins the film's edge where the brush left it (Eq. 33a: no flow onto cells holding less
+# than 5 µm of liquid)
+PAPER = dict(paper_thickness=1e-4, paper_porosity=0.5, deposit_fraction=0.3, pinning=5e-6)
 
 
 def _soft(distance_past_edge, edge):

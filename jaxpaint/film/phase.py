@@ -83,7 +83,9 @@ class FilmGrid(eqx.Module):
     pressure solve (None: :class:`.thin_film.ThinFilm`'s default); ``deposit_fraction`` f_dep:
     the share of the pigment carried into the paper that its surface filters out (the rest
     enters the pores and moves with the wicking liquid, Eqs. 38–39; the SPH phase's
-    ``cfg.deposit_fraction``)."""
+    ``cfg.deposit_fraction``); ``pinning`` ℓ_pin (m): the dry paper pins the film's edge
+    (:class:`.thin_film.ThinFilm`'s ``pin_thickness``, Eq. 33a; 0: the edge spreads over the
+    precursor)."""
 
     extent: tuple[float, float, float, float] = eqx.field(static=True)
     shape: tuple[int, int] = eqx.field(static=True)
@@ -98,6 +100,7 @@ class FilmGrid(eqx.Module):
     max_enhancement: float = eqx.field(static=True, default=10.0)
     flow_tolerance: float | None = eqx.field(static=True, default=None)
     deposit_fraction: float = eqx.field(static=True, default=1.0)
+    pinning: float = eqx.field(static=True, default=0.0)
 
     def __check_init__(self):
         h, w = self.shape
@@ -105,6 +108,8 @@ class FilmGrid(eqx.Module):
         if not (h >= 1 and w >= 2 and x1 > x0 and (h == 1 or y1 > y0)):
             raise ValueError(f"FilmGrid: shape (H ≥ 1, W ≥ 2) and an extent with x1 > x0 (y1 > y0 for H > 1) "
                              f"are required, got shape {self.shape!r}, extent {self.extent!r}")
+        if not self.pinning >= 0.0:
+            raise ValueError(f"FilmGrid: pinning is a liquid thickness ≥ 0 (m), got {self.pinning!r}")
         if not 0.0 <= self.deposit_fraction <= 1.0:
             raise ValueError(f"FilmGrid: deposit_fraction is a share in [0, 1], got {self.deposit_fraction!r}")
         if not (self.paper_thickness > 0 and 0 < self.paper_porosity <= 1 and self.precursor > 0):
@@ -304,7 +309,8 @@ def step(state: FilmState, dt, paint: FilmPaint, grid: FilmGrid) -> tuple[FilmSt
     h, sig, dep, depth, evap = state.height, state.suspended, state.deposited, state.depth, state.evaporated
     pore = state.pore_pigment
     film = tf.ThinFilm(viscosity=paint.viscosity, surface_tension=paint.surface_tension, density=paint.density,
-                       gravity=paint.gravity, precursor=hp, solver_tolerance=grid.flow_tolerance)
+                       gravity=paint.gravity, precursor=hp, solver_tolerance=grid.flow_tolerance,
+                       pin_thickness=grid.pinning)
     flow = tf.step(h, dt, film, dx, dy)
     sig = tf.advect_pigment(sig, h, flow.qx, flow.qy, dt, dx, dy)
     h = flow.h

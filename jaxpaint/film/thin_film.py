@@ -16,6 +16,13 @@ column); H = 1 is a 1D (plane) film. The walls of the grid carry no flux.
   spreading rate depends on h_p only logarithmically; the gravity current of Huppert 1982 not
   at all to leading order). No disjoining pressure: the equilibrium contact angle is 0
   (complete wetting, as paper wets).
+- **Eq. 33a**, pinning (optional, ``pin_thickness`` ℓ_pin > 0): dry paper pins a contact line
+  (its fibres and sizing hold the edge where the brush left it, the hard edge of a stroke on
+  dry paper). A face carries the mobility M_f π_f with π_f = s(ℓ_f / ℓ_pin − 1), s the smoothstep
+  r²(3 − 2r) of r clipped to [0, 1] and ℓ_f = min(h_L, h_R) − h_p the liquid on the face's drier
+  side: no flow into or out of a cell holding less than ℓ_pin (the edge cannot advance onto dry
+  paper), full flow between cells holding more than 2 ℓ_pin; an edge recedes as its liquid
+  evaporates or soaks in below ℓ_pin. Smooth in h, so differentiable.
 - **Eq. 34**, time step, semi-implicit (linearised mobility): with M frozen at the old step,
   ``h' = h − Δt B p'``, ``p' = S h'``, where ``B p = −∇·(M ∇p)`` (symmetric positive
   semi-definite) and ``S = ρ g − γ ∇²`` (symmetric positive definite for ρ g > 0, constant
@@ -62,6 +69,7 @@ class ThinFilm(eqx.Module):
     - ``viscosity`` μ (Pa s); ``surface_tension`` γ (N/m); ``density`` ρ (kg/m³); ``gravity`` g
       (m/s²; 0 for a capillary-only film);
     - ``precursor`` h_p (m): the precursor film on the dry paper (Eq. 33);
+    - ``pin_thickness`` ℓ_pin (m, static): the pinning of Eq. 33a (0: none, the edge spreads);
     - ``solver_tolerance``: relative residual at which the conjugate gradients of Eq. 34 stop
       (None: 1e-9 in float64, 1e-5 in float32); ``solver_iterations``: their cap;
     - ``preconditioner``: ``"spectral"`` (Eq. 34's operator with the largest face mobility,
@@ -75,6 +83,7 @@ class ThinFilm(eqx.Module):
     gravity: float | Array = GRAVITY
     precursor: float | Array = 2e-6
     solver_tolerance: float | None = eqx.field(static=True, default=None)
+    pin_thickness: float = eqx.field(static=True, default=0.0)
     preconditioner: str = eqx.field(static=True, default="mixed")
     solver_iterations: int = eqx.field(static=True, default=2000)
 
@@ -135,11 +144,21 @@ def pressure(h: Float[Array, "h w"], film: ThinFilm, dx: float, dy: float) -> Fl
     return film.density * film.gravity * h - film.surface_tension * laplacian(h, dx, dy)
 
 
+def _pinned(a, b, film: ThinFilm):
+    """π_f of Eq. 33a for the faces between cells ``a`` and ``b`` (1 without pinning)."""
+    r = jnp.clip((jnp.minimum(a, b) - film.precursor) / film.pin_thickness - 1.0, 0.0, 1.0)
+    return r * r * (3.0 - 2.0 * r)
+
+
 def face_mobility(h: Float[Array, "h w"], film: ThinFilm):
-    """Face mobilities ``M_f = h̄_f³/(3μ)`` (m³/(Pa s)) on the x and y faces (None in 1D), Eq. 32."""
+    """Face mobilities ``M_f = h̄_f³/(3μ)`` (m³/(Pa s)) on the x and y faces (None in 1D), Eq. 32;
+    times π_f (Eq. 33a) where ``film.pin_thickness`` > 0."""
     hp = jnp.maximum(h, 0.0)
     mx = (0.5 * (hp[:, 1:] + hp[:, :-1])) ** 3 / (3 * film.viscosity)
     my = (0.5 * (hp[1:, :] + hp[:-1, :])) ** 3 / (3 * film.viscosity) if h.shape[0] > 1 else None
+    if film.pin_thickness > 0:
+        mx = mx * _pinned(h[:, 1:], h[:, :-1], film)
+        my = None if my is None else my * _pinned(h[1:, :], h[:-1, :], film)
     return mx, my
 
 
