@@ -82,9 +82,9 @@ import numpy as np
 SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options", "viscosity"}
 FILM_SCENE_KEYS = {"preset", "from_target", "options", "deposit"}  # a scene that starts in the film phase
 VISCOSITY_SOLVERS = ("implicit", "explicit")  # [scene] viscosity; a fit's default is the first
-TARGET_EXTRA = {"pixels"}
+TARGET_EXTRA = {"pixels", "images"}  # images: a joint film fit (joint_fit.py)
 FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying",
-            "tolerance", "film_seconds", "film_tries"}
+            "tolerance", "film_seconds", "film_tries", "held_out"}
 STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
@@ -179,6 +179,8 @@ def _check_target(tg: dict, fit_dir: Path):
     from .targets import TARGET_KEYS
 
     _check_keys(tg, set(TARGET_KEYS) | TARGET_EXTRA, "[target]")
+    if "images" in tg:  # a joint fit: checked by joint_fit.check_joint
+        return
     if "image" not in tg:
         raise ValueError("fit.toml [target]: 'image' is required (a photo, or a .npy/.npz density)")
     if not isinstance(tg["image"], str):
@@ -295,6 +297,9 @@ def read_fit_toml(fit_dir: Path) -> dict:
     _check_keys(cfg["scene"], SCENE_KEYS | FILM_SCENE_KEYS, "[scene]")
     _check_keys(cfg["fit"], FIT_KEYS, "[fit]")
     materials = _check_scene(cfg["scene"])
+    from .joint_fit import check_joint
+
+    check_joint(cfg, Path(fit_dir), _film_start(cfg["scene"]))  # [target] images, [fit] held_out
     _check_target(cfg["target"], Path(fit_dir))
     if _film_start(cfg["scene"]):
         cfg["fit"].setdefault("layer", "film")
@@ -342,22 +347,21 @@ def _statistics_only(ft: dict) -> bool:
 
 def build_problem(fit_dir: Path, cfg: dict):
     """The :class:`FitProblem` and start values that ``fit.toml`` describes."""
-    from .film_fit import stroke_problem
     from .fit import FitProblem
     from .targets import load_target
 
     sc, tg, ft = cfg["scene"], dict(cfg["target"]), cfg["fit"]
     pixels = int(tg.pop("pixels", 48))
-    target = load_target(tg, base_dir=fit_dir).centred()
     kw = dict(sc.get("options", {}))
     dim = int(sc.get("dim", 3))
     weights = {k: float(v) for k, v in ft.get("loss", {"l2": 1.0}).items()}
     if _film_start(sc):
-        problem, start = stroke_problem(target, ft["params"], kw, pixels=pixels, from_target=sc.get("from_target", True),
-                                        deposit=sc.get("deposit", "footprint"),
-                                        init=ft.get("init"), bounds=ft.get("bounds"), loss_weights=weights,
-                                        **_film(ft))
-        return problem, start, target
+        from .joint_fit import build_members, joint_problem
+
+        if "images" in tg:  # several scans of one paint: one joint problem (joint_fit.py)
+            return joint_problem(build_members(fit_dir, cfg, tg["images"], lambda t: _film_stroke(cfg, t)))
+        return _film_stroke(cfg, load_target(tg, base_dir=fit_dir).centred())
+    target = load_target(tg, base_dir=fit_dir).centred()
     if _statistics_only(ft):
         return _statistics_problem(sc, ft, target, pixels, kw, dim, weights)
     if sc.get("from_target"):
@@ -379,6 +383,19 @@ def build_problem(fit_dir: Path, cfg: dict):
                          extent=tuple(extent), loss_weights=dict(ft.get("loss", {"l2": 1.0})),
                          layer=ft.get("layer", "total"), normalise=target.kind != "density",
                          drying=_drying(scene, ft), **_film(ft))
+    return problem, start, target
+
+
+def _film_stroke(cfg: dict, target):
+    """(problem, start, target) of a stroke that starts in the film phase, fitted to ``target``."""
+    from .film_fit import stroke_problem
+
+    sc, ft = cfg["scene"], cfg["fit"]
+    weights = {k: float(v) for k, v in ft.get("loss", {"l2": 1.0}).items()}
+    problem, start = stroke_problem(target, ft["params"], dict(sc.get("options", {})),
+                                    pixels=int(cfg["target"].get("pixels", 48)),
+                                    from_target=sc.get("from_target", True), deposit=sc.get("deposit", "footprint"),
+                                    init=ft.get("init"), bounds=ft.get("bounds"), loss_weights=weights, **_film(ft))
     return problem, start, target
 
 
@@ -493,10 +510,18 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     res = run_fit(problem, start, int(ft.get("iterations", 30)), lr=float(ft.get("lr", 0.1)),
                   clip=float(ft.get("clip", 1.0)), out_dir=out_dir, resume=resume, starts=int(ft.get("starts", 1)),
                   progress=progress, method=ft.get("method", "adam"), tolerance=Tolerance.create(ft.get("tolerance")))
-    return write_results(problem, res, start, target, out_dir, time.perf_counter() - t0)
+    extra = {}
+    if "held_out" in ft:  # scans not fitted, predicted from their own footprints (joint_fit.py)
+        from .joint_fit import build_members, held_out_lines, held_out_losses
+
+        held = {f: p for f, (p, _, _) in build_members(fit_dir, cfg, ft["held_out"],
+                                                       lambda t: _film_stroke(cfg, t)).items()}
+        extra["held_out"] = held_out_losses(problem, held, res.u, start)
+        print("\n".join(held_out_lines(extra["held_out"])), flush=True)
+    return write_results(problem, res, start, target, out_dir, time.perf_counter() - t0, extra)
 
 
-def write_results(problem, res, start: dict, target, out_dir: Path, wall: float) -> dict:
+def write_results(problem, res, start: dict, target, out_dir: Path, wall: float, extra: dict | None = None) -> dict:
     """``out_dir/params.json``, ``compare.png`` and ``loss.png`` of a finished fit ``res``; each
     parameter's entry names the search bound or stability limit its value ends on (``bound``,
     :func:`~jaxpaint.inverse.fit.bound_notes`; warned when ``res`` does not carry it yet) and
@@ -532,6 +557,7 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float)
     out["correlation"] = {"params": list(keys), "matrix": np.asarray(res.correlation).tolist()}
     out["wall_time_s"] = wall
     out["target"] = {"source": str(target.source), "kind": target.kind, "extent_m": list(target.extent)}
+    out.update(extra or {})  # e.g. "held_out": the losses of scans not fitted
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     write_json(Path(out_dir) / "params.json", out)
     _figures(problem, res, Path(out_dir), caption="\n".join(summary_lines(found)))
@@ -550,6 +576,11 @@ def _figures(problem, res, out_dir: Path, caption: str | None = None):
     import jax.numpy as jnp
     from ..figures import subplots
 
+    if hasattr(problem, "members"):  # a joint fit: one row per scan
+        from .joint_fit import compare_figure
+
+        compare_figure(problem, res.u, out_dir / "compare.png", caption)
+        return _loss_figure(res, out_dir)
     sim = np.asarray(problem.compared(jnp.asarray(res.u)))
     tgt = np.asarray(problem.target)
     if tgt.shape != sim.shape:

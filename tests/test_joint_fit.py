@@ -1,0 +1,160 @@
+"""Joint film fits over several scans of one paint and the prediction of scans not fitted
+(issue 15 items 5–6; jaxpaint/inverse/joint_fit.py, docs/model.md §12.3 Eq. J1): the joint
+residual is the members' residuals end to end, so its squared norm is the sum of the losses of
+each scan fitted alone; a fit.toml with bad ``images`` or ``held_out`` is named before anything
+runs; a held-out scan's loss is reported with the fitted and the start paint, by the loss the
+fit itself uses."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+
+from jaxpaint.inverse.fitdir import build_problem, read_fit_toml, run_fit_dir
+
+pytestmark = pytest.mark.filterwarnings("ignore:photo .* reports 100 dpi")  # the synthetic scans' scale
+
+FIT = """
+[scene]
+preset = "film_stroke"
+from_target = true
+options = { paper_thickness = 1e-4 }
+[target]
+images = ["a.png", "b.png"]
+kind = "photo"
+crop = "none"
+pixels = 24
+[fit]
+params = ["paint.viscosity", "paint.capillary_radius"]
+method = "lm"
+iterations = 1
+film_seconds = 200
+film_tries = 120
+held_out = ["c.png"]
+"""
+
+# three strokes on one 32 × 48 px canvas at 100 dpi (0.254 mm pixels, 12 × 8 mm): one grid
+# shape (16 × 24 cells at pixels = 24) for every scan, so the film compiles for one shape only
+BARS = {"a.png": (slice(10, 22), slice(6, 42)), "b.png": (slice(8, 26), slice(10, 30)),
+        "c.png": (slice(12, 20), slice(4, 44))}
+
+
+def _write(d: Path, toml: str) -> Path:
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "fit.toml").write_text(toml)
+    for name, box in BARS.items():
+        img = np.full((32, 48, 3), 240, np.uint8)
+        img[box] = 40
+        Image.fromarray(img).save(d / name, dpi=(100, 100))
+    return d
+
+
+def _alone(d: Path, image: str):
+    """The FilmFitProblem of ``image`` fitted on its own (a one-image fit.toml, no joint code)."""
+    one = FIT.replace('images = ["a.png", "b.png"]', f'image = "{image}"').replace('held_out = ["c.png"]\n', "")
+    case = _write(d / f"alone_{image[0]}", one)
+    problem, start, _ = build_problem(case, read_fit_toml(case))
+    assert not hasattr(problem, "members")
+    return problem, start
+
+
+@pytest.fixture(scope="module")
+def case(tmp_path_factory):
+    return _write(tmp_path_factory.mktemp("joint") / "case", FIT)
+
+
+def test_the_joint_residual_is_the_scans_residuals_end_to_end_and_its_norm_the_sum_of_their_losses(case):
+    joint, start, _ = build_problem(case, read_fit_toml(case))
+    assert joint.names == ("a.png", "b.png") and len(joint.about["members"]) == 2
+    u = jnp.asarray(joint.space.coords([start[k] for k in joint.space.keys]), jnp.float32)
+    r = np.asarray(joint.jitted("residuals")(u), np.float64)
+    (pa, sa), (pb, sb) = _alone(case.parent, "a.png"), _alone(case.parent, "b.png")
+    assert sa == sb == start
+    la, lb = (float(p.jitted("loss")(u)) for p in (pa, pb))
+    assert la > 0 and lb > 0 and abs(la - lb) > 1e-3 * la  # two different strokes, both off at the start
+    na = np.asarray(pa.residuals(u)).size
+    assert r.size == na + np.asarray(pb.residuals(u)).size
+    assert float(r[:na] @ r[:na]) == pytest.approx(la, rel=1e-5)  # scan a first, then scan b
+    assert float(r[na:] @ r[na:]) == pytest.approx(lb, rel=1e-5)
+    assert float(r @ r) == pytest.approx(la + lb, rel=1e-5)
+    # the joint "image" that the Laplace std and the verdicts read: both targets, flattened
+    assert joint.target.shape == joint.shape == (pa.target.size + pb.target.size,)
+    assert np.array_equal(joint.target[:pa.target.size], np.asarray(pa.target, np.float64).ravel())
+
+
+@pytest.mark.parametrize("change, error, fragment", [
+    (('images = ["a.png", "b.png"]', "images = []"), ValueError, "at least one image"),
+    (('images = ["a.png", "b.png"]', 'images = ["a.png", "nope.png"]'), FileNotFoundError, "nope.png"),
+    (('images = ["a.png", "b.png"]', 'images = ["a.png", "a.png"]'), ValueError, "listed twice"),
+    (('images = ["a.png", "b.png"]', 'images = ["a.png", "b.png"]\nimage = "c.png"'), ValueError, "not both"),
+    (('held_out = ["c.png"]', 'held_out = "c.png"'), ValueError, r"\[fit\] held_out must list"),
+    (('held_out = ["c.png"]', 'held_out = ["gone.png"]'), FileNotFoundError, "gone.png"),
+    (('held_out = ["c.png"]', 'held_out = ["b.png"]'), ValueError, "also fitted"),
+    (('preset = "film_stroke"\nfrom_target = true\noptions = { paper_thickness = 1e-4 }',
+      'preset = "watercolor_stroke"\ndim = 3'), ValueError, "starts in the film phase"),
+])
+def test_bad_images_or_held_out_are_named_before_anything_runs(tmp_path, change, error, fragment):
+    toml = FIT.replace(*change)
+    assert toml != FIT
+    d = _write(tmp_path / "bad", toml)
+    with pytest.raises(error, match=fragment):
+        read_fit_toml(d)
+
+
+def test_held_out_scans_are_reported_with_the_fitted_and_the_start_paint_by_the_fits_own_loss(case, monkeypatch):
+    # the fit itself is replaced by one that ends at a known paint (twice the start viscosity, half
+    # the radius), and the verdicts and figures (checked in test_film_deposit) are skipped: what is
+    # tested is the report of the held-out scan, not the optimiser
+    from jaxpaint.inverse import fit, fitdir
+    from jaxpaint.inverse import identifiability as ident
+
+    end = {}
+
+    def stub_fit(problem, init, iterations, **kw):
+        values = {"paint.viscosity": 2 * init["paint.viscosity"], "paint.capillary_radius": init["paint.capillary_radius"] / 2}
+        u = np.asarray(problem.space.coords([values[k] for k in problem.space.keys]), np.float32)
+        end.update(values)
+        p = len(values)
+        return fit.FitResult(values=values, std=dict.fromkeys(values, math.nan), correlation=np.full((p, p), np.nan),
+                             loss=1.0, iterations=1, history=[], u=u, converged=False, stop_reason="budget: stub")
+
+    monkeypatch.setattr(fit, "run_fit", stub_fit)
+    monkeypatch.setattr(ident, "verdicts", lambda *a, **k: {})
+    monkeypatch.setattr(fitdir, "_figures", lambda *a, **k: None)
+    out = run_fit_dir(case, out=str(case / "stub_results"), progress=False)
+    saved = json.loads((case / "stub_results" / "params.json").read_text())
+    assert saved["held_out"] == out["held_out"] and set(out["held_out"]) == {"c.png"}
+    got = out["held_out"]["c.png"]
+    pc, start = _alone(case.parent, "c.png")
+    loss = pc.jitted("loss")
+    fitted = float(loss(jnp.asarray(pc.space.coords([end[k] for k in pc.space.keys]), jnp.float32)))
+    default = float(loss(jnp.asarray(pc.space.coords([start[k] for k in pc.space.keys]), jnp.float32)))
+    assert math.isfinite(got["fitted_paint_loss"]) and math.isfinite(got["default_paint_loss"])
+    assert abs(fitted - default) > 1e-4 * default  # the two paints dry the held-out stroke differently
+    assert got["fitted_paint_loss"] == pytest.approx(fitted, rel=1e-5)
+    assert got["default_paint_loss"] == pytest.approx(default, rel=1e-5)
+
+
+@pytest.mark.slow
+def test_a_joint_fit_with_a_held_out_scan_runs_from_the_cli(case):
+    # one Levenberg–Marquardt iteration through the whole pipeline (about 5 min on 2 busy cores)
+    from jaxpaint.cli import main
+
+    assert main(["fit", str(case), "--quiet"]) == 0
+    out = json.loads((case / "results" / "params.json").read_text())
+    assert [m["image"] for m in out["film"]["members"]] == ["a.png", "b.png"]
+    assert all(m["grid"] == [16, 24] for m in out["film"]["members"])
+    assert math.isfinite(out["loss"]) and (case / "results" / "compare.png").exists()
+    for k in ("paint.viscosity", "paint.capillary_radius"):
+        assert out[k]["verdict"] in ("determined", "weakly determined", "not determined")
+    values = [out[k]["value"] for k in ("paint.viscosity", "paint.capillary_radius")]
+    (pa, _), (pb, _), (pc, _) = (_alone(case.parent, f) for f in ("a.png", "b.png", "c.png"))
+    u = jnp.asarray(pa.space.coords(values), jnp.float32)
+    assert out["loss"] == pytest.approx(float(pa.loss(u)) + float(pb.loss(u)), rel=1e-4)
+    assert out["held_out"]["c.png"]["fitted_paint_loss"] == pytest.approx(float(pc.loss(u)), rel=1e-4)
