@@ -1,5 +1,5 @@
 """Joint film fits over several scans of one paint and the prediction of scans not fitted
-(issue 15 items 5–6; jaxpaint/inverse/joint_fit.py, docs/model.md §12.3 Eq. J1): the joint
+(issue 15 items 5–6; jaxpaint/inverse/joint_fit.py, docs/model.md §12.3 Eq. 43): the joint
 residual is the members' residuals end to end, so its squared norm is the sum of the losses of
 each scan fitted alone; a fit.toml with bad ``images`` or ``held_out`` is named before anything
 runs; a held-out scan's loss is reported with the fitted and the start paint, by the loss the

@@ -6,10 +6,10 @@ looks like, and the few paint parameters the film phase (Eqs. 36–42) adds are 
 image. Several strokes of the same paint, each from its own footprint (Eqs. 42d–e) on its own
 grid, share the paint: :class:`JointFilmProblem` fits one :class:`~jaxpaint.inverse.fit.ParamSpace`
 of ``paint.NAME`` parameters to all of them at once. Its residual vector is the concatenation of
-the members' (Eq. J1 below), so Levenberg–Marquardt, the Laplace std and the verdicts of
+the members' (Eq. 43 below), so Levenberg–Marquardt, the Laplace std and the verdicts of
 :mod:`jaxpaint.inverse.identifiability` work on it unchanged:
 
-    r(u) = [r_1(u); r_2(u); …; r_n(u)],   L(u) = |r|² = Σ_i L_i(u)            (J1)
+    r(u) = [r_1(u); r_2(u); …; r_n(u)],   L(u) = |r|² = Σ_i L_i(u)            (43)
 
 with r_i, L_i the residuals and image loss of member i (:func:`jaxpaint.inverse.losses.residuals`,
 dimensionless after the loss's own scaling). The compared "image" of the joint problem is the
@@ -47,7 +47,7 @@ SHARED = ("film_seconds", "film_tries", "layer", "normalise", "levels")
 @dataclass
 class JointFilmProblem:
     """Several :class:`~jaxpaint.inverse.film_fit.FilmFitProblem` s (one per scan: its own
-    deposit, grid and target) fitted with one paint: Eq. J1. ``names`` label the members
+    deposit, grid and target) fitted with one paint: Eq. 43. ``names`` label the members
     (their image files); the members' ``space`` must be the same :class:`ParamSpace`."""
 
     members: tuple[FilmFitProblem, ...]
@@ -137,13 +137,13 @@ class JointFilmProblem:
         return self.compared(u, target), None
 
     def residuals(self, u, target=None):
-        """Eq. J1: the members' residual vectors concatenated, |r|² = Σ_i L_i."""
+        """Eq. 43: the members' residual vectors concatenated, |r|² = Σ_i L_i."""
         if target is not None:
             raise ValueError("a joint problem compares each member with its own target")
         return self._concat("residuals", u)
 
     def loss(self, u, target=None):
-        """Eq. J1: the sum of the members' image losses (dimensionless)."""
+        """Eq. 43: the sum of the members' image losses (dimensionless)."""
         if target is not None:
             raise ValueError("a joint problem compares each member with its own target")
         return sum(m.loss(u) for m in self.members)
