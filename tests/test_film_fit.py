@@ -12,23 +12,29 @@ import pytest
 
 from jaxpaint.bench import film as bench
 from jaxpaint.film import phase
+from jaxpaint.film.deposit import WATERCOLOUR_FILM
 from jaxpaint.inverse.film_fit import FilmFitProblem, film_space
 from jaxpaint.inverse.fit import gauss_newton_std, run_fit
 from jaxpaint.inverse.identifiability import verdicts
 from jaxpaint.inverse.synthetic import blur_and_noise
 
-# the benchmark's watercolour stroke (30 × 8 mm, 0.1 mm thick, bristle streaks in its load) on
-# its 80 × 60 grid at 0.5 mm, 10 minutes wet to dry
-TRUTH = {"paint.diffusivity_weight": bench.STROKE["diffusivity"], "paint.viscosity": bench.STROKE["viscosity"],
-         "paint.capillary_radius": bench.STROKE["capillary_radius"]}
+# a watercolour stroke (30 × 8 mm, 0.1 mm thick, bristle streaks ×(1 ± 0.5) in its load) on the
+# benchmark's 80 × 60 grid at 0.5 mm, on paper that filters all the pigment it drinks and does
+# not pin, 10 minutes wet to dry (wide enough for the coarse grid; the benchmark's own 2 mm
+# stroke, made to be seen at 10 % per unit ln, needs its 0.25 mm grid)
+PAINT = WATERCOLOUR_FILM
+PAPER = dict(deposit_fraction=1.0, pinning=0.0)
+WIDE = dict(width=8e-3, streaks=0.5)
+TRUTH = {"paint.diffusivity_weight": PAINT["diffusivity"], "paint.viscosity": PAINT["viscosity"],
+         "paint.capillary_radius": PAINT["capillary_radius"]}
 START = {"paint.diffusivity_weight": 2.0 * TRUTH["paint.diffusivity_weight"],
          "paint.viscosity": 0.5 * TRUTH["paint.viscosity"],
          "paint.capillary_radius": 2.0 * TRUTH["paint.capillary_radius"]}
 
 
 def problem(grid, target=None):
-    paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in bench.STROKE.items()})
-    return FilmFitProblem(bench.stroke_deposit(grid), grid, paint, film_space(TRUTH),
+    paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in PAINT.items()})
+    return FilmFitProblem(bench.stroke_deposit(grid, **WIDE), grid, paint, film_space(TRUTH),
                           np.zeros(grid.shape) if target is None else target)
 
 
@@ -40,7 +46,7 @@ def truth_coords(p):
 def stroke():
     """The stroke's dried image at the true paint with 1 % noise as the target (no blur: the
     problem has no model of a scanner's blur, and an unmodelled blur biases r_c by 16 %)."""
-    grid = bench.stroke_grid(quick=True)
+    grid = bench.stroke_grid(quick=True, **PAPER)
     clean = np.asarray(problem(grid).jitted("observe")(truth_coords(problem(grid))), np.float64)
     return grid, clean, blur_and_noise(clean, noise=0.01, seed=3)
 
@@ -61,7 +67,7 @@ def test_a_fit_from_starts_two_fold_off_recovers_diffusivity_viscosity_and_capil
 
 
 def test_on_paper_that_drinks_nothing_the_capillary_radius_is_not_determined():
-    grid = bench.stroke_grid(quick=True, absorption=False, wicking=False)
+    grid = bench.stroke_grid(quick=True, absorption=False, wicking=False, **PAPER)
     p0 = problem(grid)
     u = truth_coords(p0)
     target = blur_and_noise(np.asarray(p0.jitted("observe")(u), np.float64), noise=0.01, seed=3)
@@ -80,7 +86,7 @@ def test_on_paper_that_drinks_nothing_the_capillary_radius_is_not_determined():
 
 
 def test_a_film_fit_names_a_target_of_the_wrong_shape_and_an_unknown_parameter():
-    grid = bench.stroke_grid(quick=True)
+    grid = bench.stroke_grid(quick=True, **PAPER)
     with pytest.raises(ValueError, match="shape"):
         problem(grid, np.zeros((3, 4)))
     paint = phase.FilmPaint()

@@ -1,6 +1,6 @@
 """Benchmark of the film phase (issue 14): a brush stroke on absorbent paper from wet to dry.
 
-``jaxpaint bench film [--quick] [--json FILE]`` (or ``python -m jaxpaint.bench.film``) measures, on a 30 × 8 mm stroke
+``jaxpaint bench film [--quick] [--json FILE]`` (or ``python -m jaxpaint.bench.film``) measures, on a 30 × 2 mm stroke
 0.1 mm thick on a 40 × 30 mm grid at 0.25 mm (160 × 120 cells), 10 simulated minutes:
 
 - the forward run's wall time (compiled; compile time apart) and one reverse-mode gradient of a
@@ -15,9 +15,17 @@
   phase (:class:`jaxpaint.inverse.film_fit.FilmFitProblem`), the recovered values over the truth,
   their Laplace stds and verdicts, its wall time.
 
-The stroke starts in the film phase from a brush deposit of physical thickness (a band with
-edges softened over 0.5 mm); its parameters are those of a watercolour on cold-pressed paper
-(:data:`STROKE`).
+The stroke starts in the film phase from a brush deposit of physical thickness
+(:data:`DEPOSIT`: a band with edges softened over 0.5 mm and dry-brush streaks in its pigment
+load, ×(1 ± 0.9) at a 1.5 mm bristle spacing), on the cold-pressed paper of
+:data:`jaxpaint.film.deposit.PAPER` (0.1 mm, porosity 0.5, filters 30 %, pins the edge); its
+paint (:data:`STROKE`) is the watercolour of :data:`~jaxpaint.film.deposit.WATERCOLOUR_FILM`
+with a pigment dispersion ω_D = 3e-8 m²/s and settling at v_s = 2e-7 m/s. The design is the one at which the dried image
+changes by at least 10 % per unit ln of each of ω_D, μ, r_c (issue 14; docs/model.md §12.2 has
+the sweep): a narrow stroke (its edges and halo are much of its image), streaks of high
+contrast (what dispersion blurs), a paper that drinks half the film in seconds and pins its
+edge, and a dispersion fast enough to blur the streaks in the ~100 s the pigment stays
+suspended (at ω_D = 1e-8 and v_s = 5e-7 the image changes 8.9 % per unit ln ω_D).
 """
 
 from __future__ import annotations
@@ -31,34 +39,32 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..film import phase
-from ..film.deposit import WATERCOLOUR_FILM, brush_stroke
+from ..film.deposit import PAPER, WATERCOLOUR_FILM, brush_stroke
 
-STROKE = WATERCOLOUR_FILM  # the synthetic stroke's paint
+STROKE = {**WATERCOLOUR_FILM, "diffusivity": 3e-8, "settling_velocity": 2e-7}  # the synthetic stroke's paint
+DEPOSIT = dict(length=30e-3, width=2e-3, thickness=1e-4, concentration=50.0, edge=0.5e-3, streaks=0.9,
+               streak_period=1.5e-3)  # its brush deposit (brush_stroke's keywords)
 FITTED = ("diffusivity", "viscosity", "capillary_radius")
-PAPER_THICKNESS = 1e-4  # its pores hold half the stroke's 0.1 mm: the rest dries on top
 
 
-def stroke_deposit(grid: phase.FilmGrid, length=30e-3, width=8e-3, thickness=1e-4, concentration=50.0,
-                   edge=0.5e-3, streaks=0.5, streak_period=1.5e-3, dtype=jnp.float32) -> phase.FilmState:
-    """The synthetic stroke's brush deposit (:func:`jaxpaint.film.deposit.brush_stroke`): a band
-    ``length`` × ``width`` (m) of liquid ``thickness`` (m) carrying pigment at ``concentration``
-    (kg/m³), centred on the grid, edges softened over ``edge`` (m), with the brush's streaks
-    along the stroke: the pigment load varies across it by ``1 + streaks · sin(2π y /
-    streak_period)`` (the bristles' spacing)."""
-    return brush_stroke(grid, length=length, width=width, thickness=thickness, concentration=concentration,
-                        edge=edge, streaks=streaks, streak_period=streak_period, dtype=dtype)
+def stroke_deposit(grid: phase.FilmGrid, dtype=jnp.float32, **changes) -> phase.FilmState:
+    """The synthetic stroke's brush deposit, centred on ``grid``: :data:`DEPOSIT` with
+    ``changes`` (:func:`jaxpaint.film.deposit.brush_stroke`'s keywords: length, width and
+    thickness in m, concentration in kg/m³, edge softening in m, streaks' amplitude and spacing)."""
+    return brush_stroke(grid, dtype=dtype, **{**DEPOSIT, **changes})
 
 
-def stroke_grid(quick: bool = False, paper_thickness: float = PAPER_THICKNESS, **options) -> phase.FilmGrid:
+def stroke_grid(quick: bool = False, **paper) -> phase.FilmGrid:
+    """40 × 30 mm at 0.25 mm (``quick``: 0.5 mm) on the paper of
+    :data:`jaxpaint.film.deposit.PAPER` with ``paper``'s changes (FilmGrid fields)."""
     shape = (60, 80) if quick else (120, 160)
     dx = 0.5e-3 if quick else 0.25e-3
-    return phase.FilmGrid(extent=(0.0, shape[1] * dx, 0.0, shape[0] * dx), shape=shape,
-                          paper_thickness=paper_thickness, paper_porosity=0.5, **options)
+    return phase.FilmGrid(extent=(0.0, shape[1] * dx, 0.0, shape[0] * dx), shape=shape, **{**PAPER, **paper})
 
 
 def measure(quick: bool = False, t_end: float = 600.0, max_steps: int = 400, dtype=jnp.float32,
-            paint: dict | None = None, paper_thickness: float = PAPER_THICKNESS, gradient: bool = True) -> dict:
-    grid = stroke_grid(quick, paper_thickness)
+            paint: dict | None = None, paper: dict | None = None, gradient: bool = True) -> dict:
+    grid = stroke_grid(quick, **(paper or {}))
     state = stroke_deposit(grid, dtype=dtype)
     base = {k: jnp.asarray(v, dtype) for k, v in {**STROKE, **(paint or {})}.items()}
 
