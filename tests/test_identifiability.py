@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable, gauss_newton_std
-from jaxpaint.inverse.identifiability import judge, verdicts
+from jaxpaint.inverse.identifiability import judge, tied_to_bounds, verdicts
 from jaxpaint.scenes import geometry as geo
 from jaxpaint.scenes.paint import paint_scene
 
@@ -38,6 +38,24 @@ def test_on_a_bound_faint_loose_or_rough_is_weakly_determined():
     assert judge("k", 1.0, fd=0.5, ad=0.5, std=0.5, bound=None).verdict == "weakly determined"
     rough = judge("k", 1.0, fd=0.5, ad=20.0, std=0.01, bound=None)
     assert rough.verdict == "weakly determined" and "rough" in rough.reason
+
+
+def test_a_parameter_traded_off_against_one_held_by_its_bound_is_only_weakly_determined():
+    bound = "at the upper search bound 3e-07 m"
+    found = {"paint.viscosity": judge("paint.viscosity", 0.56, fd=0.12, ad=0.12, std=0.03, bound=None),
+             "paint.capillary_radius": judge("paint.capillary_radius", 3e-7, fd=0.13, ad=0.13, std=2e-8, bound=bound),
+             "paint.diffusivity_weight": judge("paint.diffusivity_weight", 4e-8, fd=0.2, ad=0.2, std=1e-9, bound=None)}
+    assert found["paint.viscosity"].verdict == "determined"
+    rho = np.array([[1.0, 0.93, 0.1], [0.93, 1.0, -0.2], [0.1, -0.2, 1.0]])
+    tied = tied_to_bounds(found, rho)
+    assert tied["paint.viscosity"].verdict == "weakly determined"
+    assert "paint.capillary_radius" in tied["paint.viscosity"].reason and "0.93" in tied["paint.viscosity"].reason
+    assert tied["paint.diffusivity_weight"].verdict == "determined"  # |ρ| 0.2 with the bound one: untouched
+    assert tied["paint.capillary_radius"] == found["paint.capillary_radius"]
+    # without a bound there is nothing to trade against
+    free = dict(found, **{"paint.capillary_radius": judge("paint.capillary_radius", 3e-8, fd=0.13, ad=0.13,
+                                                           std=2e-9, bound=None)})
+    assert tied_to_bounds(free, rho)["paint.viscosity"].verdict == "determined"
 
 
 def test_the_capillary_radius_over_a_plate_is_not_determined_and_the_viscosity_is_seen():

@@ -537,7 +537,7 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float,
     out = {k: {"value": res.values[k], "std": res.std[k], "start": start[k],
                "bounds": [space.lower[i], space.upper[i]], "bound": notes.get(k)} for i, k in enumerate(keys)}
     # what this image determines (issue 15): each parameter's verdict and why, beside its value
-    found = verdicts(problem, res.u, res.std, notes)
+    found = verdicts(problem, res.u, res.std, notes, correlation=res.correlation)
     for k, v in found.items():
         out[k].update({"verdict": v.verdict, "reason": v.reason, "sensitivity_fd": v.as_dict()["sensitivity_fd"],
                        "sensitivity_ad": v.as_dict()["sensitivity_ad"]})

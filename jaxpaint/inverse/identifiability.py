@@ -17,7 +17,9 @@ and says **determined**, **weakly determined** or **not determined** by this ima
   σ_k infinite, or σ_k > the value itself;
 - weakly determined: s_FD < :data:`VISIBLE` (10 %), or σ_k > :data:`LOOSE` × the value, or the
   value on a search bound or stability limit, or s_AD and s_FD differ by more than
-  :data:`ROUGH`× (the gradient measures roughness, not the trend);
+  :data:`ROUGH`× (the gradient measures roughness, not the trend), or (with the fit's
+  correlation matrix) correlated by |ρ| > :data:`TIED` with a parameter that ends on a bound:
+  the two trade off along the image's valley and the bound, not the image, holds the other;
 - determined otherwise.
 
 Norms are Euclidean over the image's pixels. Host-side; each sensitivity costs two forward
@@ -38,6 +40,7 @@ VISIBLE = 0.1  # s_FD at least this: the image sees it clearly (issue 14's ident
 LOOSE = 0.25  # σ / value above this: only weakly pinned down
 ROUGH = 3.0  # s_AD / s_FD outside [1/ROUGH, ROUGH]: the image is rough in the parameter
 STEP = 0.3  # δ in ln p of the finite difference
+TIED = 0.9  # |correlation| above this with a parameter on a bound: the bound, not the image, holds it
 
 
 @dataclass(frozen=True)
@@ -126,14 +129,37 @@ def judge(key: str, value: float, fd: float, ad: float, std: float, bound: str |
 
 
 def verdicts(problem, u, std: dict[str, float], bounds: dict[str, str | None] | None = None,
-             step: float = STEP) -> dict[str, Verdict]:
+             step: float = STEP, correlation=None) -> dict[str, Verdict]:
     """The verdict of every fitted parameter at coordinates ``u`` (the fit's end), from the
-    Laplace stds ``std`` and the bound notes ``bounds`` (key → note or None)."""
+    Laplace stds ``std``, the bound notes ``bounds`` (key → note or None) and, when given, the
+    fit's ``correlation`` matrix (in the order of ``problem.space.keys``; :func:`tied_to_bounds`)."""
     bounds = bounds or {}
     sens = sensitivities(problem, u, step)
     values = np.asarray(problem.space.values(jnp.asarray(u)), np.float64)
-    return {key: judge(key, float(values[k]), *sens[key], float(std.get(key, math.inf)), bounds.get(key))
-            for k, key in enumerate(problem.space.keys)}
+    found = {key: judge(key, float(values[k]), *sens[key], float(std.get(key, math.inf)), bounds.get(key))
+             for k, key in enumerate(problem.space.keys)}
+    return found if correlation is None else tied_to_bounds(found, correlation)
+
+
+def tied_to_bounds(found: dict[str, Verdict], correlation, limit: float = TIED) -> dict[str, Verdict]:
+    """``found`` with each "determined" parameter correlated by |ρ| > ``limit`` with one that
+    ends on a bound made "weakly determined", saying with which (``correlation``: the matrix in
+    the order of ``found``'s keys)."""
+    keys = list(found)
+    rho = np.asarray(correlation, np.float64)
+    out = dict(found)
+    for i, key in enumerate(keys):
+        v = found[key]
+        if v.verdict != "determined":
+            continue
+        ties = [(keys[j], rho[i, j]) for j in range(len(keys))
+                if j != i and found[keys[j]].bound and math.isfinite(rho[i, j]) and abs(rho[i, j]) > limit]
+        if ties:
+            other, r = max(ties, key=lambda t: abs(t[1]))
+            out[key] = Verdict(v.key, v.value, v.sensitivity_fd, v.sensitivity_ad, v.std, v.bound, "weakly determined",
+                               f"it is correlated (ρ = {r:.2f}) with {other}, which ends {found[other].bound}: the "
+                               f"bound, not the image, holds their trade-off ({v.reason})")
+    return out
 
 
 def summary_lines(found: dict[str, Verdict]) -> list[str]:
