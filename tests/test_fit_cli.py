@@ -165,7 +165,8 @@ def test_shipped_fit_cases_are_valid():
     assert any("spectrum" in read_fit_toml(c)["fit"].get("loss", {}) for c in cases)  # a wash fitted on statistics
     for c in cases:
         cfg = read_fit_toml(c)
-        assert (c / cfg["target"]["image"]).exists()
+        for image in cfg["target"].get("images", [cfg["target"].get("image")]):  # a joint fit names several
+            assert (c / image).exists()
         assert (c / "LICENSE").exists()
 
 

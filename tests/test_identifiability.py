@@ -7,7 +7,6 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxpaint.inverse.fit import FitProblem, ParamSpace, differentiable, gauss_newton_std
 from jaxpaint.inverse.identifiability import judge, tied_to_bounds, verdicts
