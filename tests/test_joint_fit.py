@@ -55,13 +55,18 @@ def _write(d: Path, toml: str) -> Path:
     return d
 
 
+_ALONE: dict = {}  # one problem (and its compiled loss) per scan, shared by the tests
+
+
 def _alone(d: Path, image: str):
     """The FilmFitProblem of ``image`` fitted on its own (a one-image fit.toml, no joint code)."""
-    one = FIT.replace('images = ["a.png", "b.png"]', f'image = "{image}"').replace('held_out = ["c.png"]\n', "")
-    case = _write(d / f"alone_{image[0]}", one)
-    problem, start, _ = build_problem(case, read_fit_toml(case))
-    assert not hasattr(problem, "members")
-    return problem, start
+    if image not in _ALONE:
+        one = FIT.replace('images = ["a.png", "b.png"]', f'image = "{image}"').replace('held_out = ["c.png"]\n', "")
+        case = _write(d / f"alone_{image[0]}", one)
+        problem, start, _ = build_problem(case, read_fit_toml(case))
+        assert not hasattr(problem, "members")
+        _ALONE[image] = problem, start
+    return _ALONE[image]
 
 
 @pytest.fixture(scope="module")
@@ -127,11 +132,14 @@ def test_held_out_scans_are_reported_with_the_fitted_and_the_start_paint_by_the_
     monkeypatch.setattr(fit, "run_fit", stub_fit)
     monkeypatch.setattr(ident, "verdicts", lambda *a, **k: {})
     monkeypatch.setattr(fitdir, "_figures", lambda *a, **k: None)
-    out = run_fit_dir(case, out=str(case / "stub_results"), progress=False)
-    saved = json.loads((case / "stub_results" / "params.json").read_text())
-    assert saved["held_out"] == out["held_out"] and set(out["held_out"]) == {"c.png"}
-    got = out["held_out"]["c.png"]
-    pc, start = _alone(case.parent, "c.png")
+    # fit a alone and hold b out: b's own problem (and its compiled loss) is shared with the test above
+    d = _write(case.parent / "held", FIT.replace('images = ["a.png", "b.png"]', 'images = ["a.png"]')
+               .replace('held_out = ["c.png"]', 'held_out = ["b.png"]'))
+    out = run_fit_dir(d, out=str(d / "stub_results"), progress=False)
+    saved = json.loads((d / "stub_results" / "params.json").read_text())
+    assert saved["held_out"] == out["held_out"] and set(out["held_out"]) == {"b.png"}
+    got = out["held_out"]["b.png"]
+    pc, start = _alone(case.parent, "b.png")
     loss = pc.jitted("loss")
     fitted = float(loss(jnp.asarray(pc.space.coords([end[k] for k in pc.space.keys]), jnp.float32)))
     default = float(loss(jnp.asarray(pc.space.coords([start[k] for k in pc.space.keys]), jnp.float32)))
