@@ -151,7 +151,7 @@ def test_held_out_scans_are_reported_with_the_fitted_and_the_start_paint_by_the_
 
 @pytest.mark.slow
 def test_a_joint_fit_with_a_held_out_scan_runs_from_the_cli(case):
-    # one Levenberg–Marquardt iteration through the whole pipeline (about 5 min on 2 busy cores)
+    # one Levenberg–Marquardt iteration through the whole pipeline (259 s at load 2.9-3.0 on 2 cores)
     from jaxpaint.cli import main
 
     assert main(["fit", str(case), "--quiet"]) == 0
