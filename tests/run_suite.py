@@ -16,6 +16,9 @@ with JAX's default of keeping only compilations over 1 s). ``JAXPAINT_TEST_CACHE
 
 XLA's CPU code generator is chosen by tests/conftest.py (the legacy fusion emitters: a third
 less compilation); each pytest process reads it from there.
+
+Tests marked ``slow`` (whole CLI fits that the suite's faster tests cover piece by piece) are
+deselected unless ``JAXPAINT_TEST_SLOW=1`` or the arguments give their own ``-m``.
 """
 
 from __future__ import annotations
@@ -48,9 +51,12 @@ if os.environ.get("JAXPAINT_TEST_CACHE", "1") != "0":
                JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
 
+slow = [] if os.environ.get("JAXPAINT_TEST_SLOW") == "1" or "-m" in sys.argv[1:] else ["-m", "not slow"]
+
+
 def run(f: Path):
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(f), *sys.argv[1:]],
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(f), *slow, *sys.argv[1:]],
                           check=False, capture_output=True, text=True, env=env)
     return f, proc, time.perf_counter() - t
 
