@@ -138,6 +138,9 @@ def test_held_out_scans_are_reported_with_the_fitted_and_the_start_paint_by_the_
     out = run_fit_dir(d, out=str(d / "stub_results"), progress=False)
     saved = json.loads((d / "stub_results" / "params.json").read_text())
     assert saved["held_out"] == out["held_out"] and set(out["held_out"]) == {"b.png"}
+    # each fitted scan's own loss at the joint optimum, beside the joint total
+    assert set(saved["member_losses"]) == {"a.png"} and math.isfinite(saved["member_losses"]["a.png"])
+    assert saved["member_losses"]["a.png"] > 0
     got = out["held_out"]["b.png"]
     pc, start = _alone(case.parent, "b.png")
     loss = pc.jitted("loss")

@@ -518,6 +518,8 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
                                                        lambda t: _film_stroke(cfg, t)).items()}
         extra["held_out"] = held_out_losses(problem, held, res.u, start)
         print("\n".join(held_out_lines(extra["held_out"])), flush=True)
+    if hasattr(problem, "member_losses"):  # a joint fit: each scan's own loss at the joint optimum
+        extra["member_losses"] = problem.member_losses(res.u)
     return write_results(problem, res, start, target, out_dir, time.perf_counter() - t0, extra)
 
 
