@@ -121,6 +121,7 @@ def _case(tmp_path: Path, toml: str) -> Path:
     (('"paint.viscosity", ', '"binder.viscosity", '), "no material 'binder'"),
     (('"paint.viscosity", ', '"paint.elasticity", '), "not a film parameter"),
     (("from_target = true", 'from_target = true\ndeposit = "blob"'), "deposit must be one of"),
+    (("from_target = true", 'from_target = "yes"'), "from_target must be true or false"),
     (("film_seconds = 200", "film_seconds = 200\ndrying = { settling_velocity = 1e-7 }"), "options"),
 ])
 def test_a_bad_film_stroke_fit_toml_is_named_before_anything_runs(tmp_path, change, fragment):

@@ -149,6 +149,8 @@ def _check_scene(sc: dict) -> tuple[str, ...]:
         if sph:
             raise ValueError(f"fit.toml [scene]: {sc['preset']} starts in the film phase (no SPH run): "
                              f"{', '.join(map(repr, sph))} not used; it takes {', '.join(sorted(FILM_SCENE_KEYS))}")
+        if not isinstance(sc.get("from_target", True), bool):
+            raise ValueError(f"fit.toml [scene] from_target must be true or false, got {sc['from_target']!r}")
         if sc.get("deposit", DEPOSITS[0]) not in DEPOSITS:
             raise ValueError(f"fit.toml [scene] deposit must be one of {', '.join(DEPOSITS)}, got {sc['deposit']!r}")
         _check_keys(_table(sc, "options", "[scene]"), set(FILM_OPTIONS), f"[scene] options ({sc['preset']})")
