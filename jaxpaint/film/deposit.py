@@ -96,6 +96,12 @@ def brush_stroke(grid: phase.FilmGrid, length: float = 30e-3, width: float = 8e-
     return _state(grid, film, concentration * film * bristles, pigments, dtype)
 
 
+def _paint(density) -> np.ndarray:
+    """A density image in float64 with negative and non-finite pixels as no paint (0)."""
+    d = np.asarray(density, np.float64)
+    return np.where(np.isfinite(d), np.maximum(d, 0.0), 0.0)
+
+
 def footprint(density: np.ndarray, cell: float, smoothing: float = 0.5e-3, level: float = 0.5,
               softness: float = 0.1) -> np.ndarray:
     """The painted region of a stroke's density image [H, W] as a coverage in [0, 1] (Eq. 42d):
@@ -104,7 +110,7 @@ def footprint(density: np.ndarray, cell: float, smoothing: float = 0.5e-3, level
     the contour at half the stroke's strong density is its edge."""
     from scipy.ndimage import gaussian_filter
 
-    d = np.where(np.isfinite(density), np.maximum(np.asarray(density, np.float64), 0.0), 0.0)
+    d = _paint(density)
     d_s = gaussian_filter(d, smoothing / cell, mode="constant") if smoothing > 0 else d
     d_ref = float(np.percentile(d_s, 95))
     if not d_ref > 0:
@@ -122,7 +128,7 @@ def load_map(density: np.ndarray, cover: np.ndarray, cell: float, smoothing: flo
 
     if smoothing <= 0:
         return np.ones_like(cover)
-    d = np.where(np.isfinite(density), np.maximum(np.asarray(density, np.float64), 0.0), 0.0)
+    d = _paint(density)
     sig = smoothing / cell
     num = gaussian_filter(d * cover, sig, mode="constant")
     den = gaussian_filter(cover, sig, mode="constant")

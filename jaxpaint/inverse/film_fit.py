@@ -135,11 +135,17 @@ class FilmFitProblem:
 
     def jitted(self, name: str):
         """The compiled ``"loss"``, ``"value_and_grad"``, ``"residuals"`` or ``"observe"``."""
-        fns = {"loss": lambda: self.loss, "value_and_grad": lambda: jax.value_and_grad(self.loss),
-               "residuals": lambda: self.residuals, "observe": lambda: self.observe}
-        if name not in fns:
-            raise ValueError(f"no compiled {name!r}; choose from {sorted(fns)}")
-        return compiled_on(self, name, lambda: jax.jit(fns[name]()))
+        return jitted_by_name(self, name)
+
+
+def jitted_by_name(problem, name: str):
+    """``problem``'s compiled ``"loss"``, ``"value_and_grad"``, ``"residuals"`` or ``"observe"``
+    (kept on it by :func:`~jaxpaint.inverse.fit.compiled_on`): the film fits' ``jitted``."""
+    fns = {"loss": lambda: problem.loss, "value_and_grad": lambda: jax.value_and_grad(problem.loss),
+           "residuals": lambda: problem.residuals, "observe": lambda: problem.observe}
+    if name not in fns:
+        raise ValueError(f"no compiled {name!r}; choose from {sorted(fns)}")
+    return compiled_on(problem, name, lambda: jax.jit(fns[name]()))
 
 
 FILM_SCENES = ("film_stroke",)  # fit.toml [scene] presets that start in the film phase (no SPH)
@@ -240,4 +246,5 @@ def film_space(truth_or_start: dict[str, float], spread: float = 10.0) -> ParamS
                                                             for k, v in truth_or_start.items()})
 
 
-__all__ = ["DEPOSITS", "FILM_KEYS", "FILM_OPTIONS", "FILM_SCENES", "FilmFitProblem", "film_space", "stroke_problem"]
+__all__ = ["DEPOSITS", "FILM_KEYS", "FILM_OPTIONS", "FILM_SCENES", "FilmFitProblem", "film_space", "jitted_by_name",
+           "stroke_problem"]

@@ -33,15 +33,18 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .film_fit import FilmFitProblem
-from .fit import compiled_on
+from .film_fit import FilmFitProblem, jitted_by_name
 
 # the settings every member must share (the joint problem reports them once)
 SHARED = ("film_seconds", "film_tries", "layer", "normalise", "levels")
+
+
+def _first(name: str) -> property:
+    """A read-only attribute of the first member (one the members share)."""
+    return property(lambda self: getattr(self.members[0], name))
 
 
 @dataclass
@@ -77,46 +80,25 @@ class JointFilmProblem:
         self.target = np.concatenate([np.asarray(m.target, np.float64).ravel() for m in self.members])
 
     # ---- what run_fit, gauss_newton_std and verdicts read (FilmFitProblem's interface) -------
-    @property
-    def space(self):
-        return self.members[0].space
-
-    @property
-    def loss_weights(self) -> dict:
-        return self.members[0].loss_weights
-
-    @property
-    def film_seconds(self) -> float:
-        return self.members[0].film_seconds
-
-    @property
-    def film_tries(self) -> int:
-        return self.members[0].film_tries
+    # the first member's: space, loss weights and film settings are shared (__post_init__ checks);
+    # extent and pixel size are the first scan's (its own grid)
+    space = _first("space")
+    loss_weights = _first("loss_weights")
+    film_seconds = _first("film_seconds")
+    film_tries = _first("film_tries")
+    layer = _first("layer")
+    normalise = _first("normalise")
+    extent = _first("extent")
+    pixel_size = _first("pixel_size")
 
     @property
     def steps(self) -> int:
         return self.film_tries
 
     @property
-    def layer(self) -> str:
-        return self.members[0].layer
-
-    @property
-    def normalise(self) -> bool:
-        return self.members[0].normalise
-
-    @property
     def shape(self) -> tuple[int]:
         """The concatenated image's length (the target is the flattened members' targets)."""
         return (int(self.target.size),)
-
-    @property
-    def extent(self):
-        return self.members[0].extent
-
-    @property
-    def pixel_size(self) -> float:
-        return self.members[0].pixel_size
 
     def _concat(self, name: str, u):
         return jnp.concatenate([jnp.ravel(getattr(m, name)(u)) for m in self.members])
@@ -154,11 +136,7 @@ class JointFilmProblem:
 
     def jitted(self, name: str):
         """The compiled ``"loss"``, ``"value_and_grad"``, ``"residuals"`` or ``"observe"``."""
-        fns = {"loss": lambda: self.loss, "value_and_grad": lambda: jax.value_and_grad(self.loss),
-               "residuals": lambda: self.residuals, "observe": lambda: self.observe}
-        if name not in fns:
-            raise ValueError(f"no compiled {name!r}; choose from {sorted(fns)}")
-        return compiled_on(self, name, lambda: jax.jit(fns[name]()))
+        return jitted_by_name(self, name)
 
 
 def held_out_losses(problem, held: dict[str, FilmFitProblem], u_fit, start: dict[str, float]) -> dict[str, dict]:
