@@ -154,3 +154,90 @@ def test_a_film_stroke_fit_runs_from_the_cli_and_reports_its_deposit_paper_and_v
         assert out[k]["verdict"] in ("determined", "weakly determined", "not determined")
         assert math.isfinite(out[k]["value"]) and out[k]["value"] > 0
     assert math.isfinite(out["loss"]) and (d / "results" / "compare.png").exists()
+
+
+# ---- a wet-in-wet wash (Eq. 42f) --------------------------------------------------------------
+
+WASH_GRID = phase.FilmGrid(extent=(-24e-3, 24e-3, -24e-3, 24e-3), shape=(96, 96), paper_thickness=1e-4)
+
+
+def test_a_wash_is_a_film_over_the_whole_paper_with_discs_of_paint_dropped_into_it():
+    # one disc: its liquid is h_b π R² (the soft edge is symmetric about R), its pigment c₀ times
+    # that, and the film's own pigment b c₀ h_w over the whole square
+    state = deposit.wash(WASH_GRID, thickness=5e-5, blobs=1, radius_min=6e-3, radius_max=6e-3, blob_thickness=1e-4,
+                         concentration=40.0, background=0.25, edge=0.25e-3)
+    area = 48e-3 ** 2
+    liquid = float(np.sum(np.asarray(state.height, np.float64) - WASH_GRID.precursor)) * WASH_GRID.cell_area
+    pigment = float(np.sum(np.asarray(state.suspended, np.float64))) * WASH_GRID.cell_area
+    disc = 1e-4 * math.pi * 6e-3 ** 2
+    assert liquid == pytest.approx(5e-5 * area + disc, rel=0.01)
+    assert pigment == pytest.approx(40.0 * (0.25 * 5e-5 * area + disc), rel=0.01)
+    h = np.asarray(state.height) - WASH_GRID.precursor
+    assert h.min() == pytest.approx(5e-5, rel=1e-4)  # the film covers every cell
+    assert h.max() == pytest.approx(1.5e-4, rel=1e-3)  # film + disc at the disc's centre
+
+
+def test_a_wash_is_seeded_and_its_discs_are_centred_in_the_inner_part_of_the_paper():
+    a, b = (np.asarray(deposit.wash(WASH_GRID, seed=s).suspended[..., 0]) for s in (3, 3))
+    c = np.asarray(deposit.wash(WASH_GRID, seed=4).suspended[..., 0])
+    assert np.array_equal(a, b) and not np.allclose(a, c)
+    # sharp 2 mm discs centred within the inner 70 % (|x|, |y| ≤ 16.8 mm) leave 4 mm of the square clear
+    small = np.asarray(deposit.wash(WASH_GRID, blobs=40, radius_min=2e-3, radius_max=2e-3, edge=0.1e-3).suspended[..., 0])
+    ring = np.ones(WASH_GRID.shape, bool)
+    ring[8:-8, 8:-8] = False  # the outer 4 mm (0.5 mm cells)
+    assert small[ring].max() < 1e-6 * small.max() and small.max() > 0
+    with pytest.raises(ValueError, match="blobs"):
+        deposit.wash(WASH_GRID, blobs=2.5)
+
+
+WASH_FIT = """
+[scene]
+preset = "film_wash"
+options = { blobs = 3, size = 24e-3, radius_min = 3e-3, radius_max = 5e-3 }
+[target]
+image = "target.png"
+kind = "photo"
+crop = "none"
+pixel_size = 6.35e-4
+pixels = 16
+[fit]
+params = ["paint.viscosity", "paint.diffusivity_weight"]
+method = "lm"
+iterations = 1
+film_seconds = 300
+film_tries = 100
+"""
+
+
+def _wash_case(tmp_path: Path, toml: str) -> Path:
+    d = tmp_path / "wash"
+    d.mkdir(exist_ok=True)
+    (d / "fit.toml").write_text(toml)
+    rng = np.random.default_rng(0)
+    img = (200 + 40 * rng.random((48, 48, 3))).astype(np.uint8)  # a mottled 30 mm tile (no pixel match)
+    img[10:30, 5:25] -= 120
+    Image.fromarray(img).save(d / "target.png", dpi=(40, 40))  # 0.635 mm pixels
+    Image.fromarray(img[::-1]).save(d / "other.png", dpi=(40, 40))
+    return d
+
+
+@pytest.mark.parametrize("change, fragment", [
+    (('preset = "film_wash"', 'preset = "film_wash"\nfrom_target = true'), "nothing taken from the target"),
+    (("blobs = 3", "blob = 3"), "blobs"),
+    (("film_seconds = 300", "film_seconds = 300\nloss = { l2 = 1.0 }"), "compares statistics"),
+    (("film_seconds = 300", 'film_seconds = 300\nheld_out = ["other.png"]'), "film_wash fits the statistics"),
+])
+def test_a_bad_film_wash_fit_toml_is_named_before_anything_runs(tmp_path, change, fragment):
+    d = _wash_case(tmp_path, WASH_FIT.replace(*change))
+    with pytest.raises(ValueError, match=fragment):
+        read_fit_toml(d)
+
+
+def test_a_film_wash_fit_compares_statistics_of_its_own_square_with_the_whole_scan(tmp_path):
+    d = _wash_case(tmp_path, WASH_FIT)
+    problem, start, _ = build_problem(d, read_fit_toml(d))
+    assert problem.grid.shape == (16, 16) and problem.pixel_size == pytest.approx(1.5e-3)
+    assert problem.target.shape == (20, 20)  # the 30.5 mm scan at the simulated 1.5 mm pixels
+    assert problem.loss_weights == {"spectrum": 1.0, "edge": 1.0} and problem.film_seconds == 300
+    assert problem.about["deposit"]["blobs"] == 3 and problem.about["deposit"]["kind"] == "wash"
+    assert start["paint.viscosity"] == deposit.WATERCOLOUR_FILM["viscosity"]

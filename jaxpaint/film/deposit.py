@@ -21,6 +21,10 @@ above a few millimetres (:func:`load_map`, Eq. 42e), with a film of uniform thic
 (:func:`painted`): what is finer — soft or dark edges, a halo, the streaks' contrast — is left
 to the physics the fit measures.
 
+A wet-in-wet wash (:func:`wash`, Eq. 42f) is a clear film over the whole paper into which the
+brush drops discs of pigmented paint (seeded): flow, dispersion, uptake and drying turn them
+into the mottled wash whose statistics a fit compares with a scan.
+
 :data:`WATERCOLOUR_FILM` holds the film paint of a watercolour on cold-pressed paper that the
 benchmark's synthetic stroke and the film-start fits use by default.
 """
@@ -96,6 +100,43 @@ def brush_stroke(grid: phase.FilmGrid, length: float = 30e-3, width: float = 8e-
     return _state(grid, film, concentration * film * bristles, pigments, dtype)
 
 
+def wash(grid: phase.FilmGrid, thickness: float = 5e-5, blobs: int = 7, radius_min: float = 5e-3,
+         radius_max: float = 10e-3, blob_thickness: float = 1e-4, concentration: float = 50.0,
+         edge: float = 0.5e-3, seed: int = 0, background: float = 0.0, pigments: int = 1,
+         dtype=jnp.float32) -> phase.FilmState:
+    """A wet-in-wet wash (Eq. 42f): liquid ``thickness`` h_w (m) over the whole grid carrying
+    pigment at ``background`` b times c₀ (0: clear water), and
+    ``blobs`` discs of pigmented paint dropped into it, each ``blob_thickness`` h_b (m) of liquid
+    at ``concentration`` c₀ (kg/m³) over a radius R uniform in [``radius_min``, ``radius_max``]
+    (m) about a centre uniform in the inner 70 % of the grid (``seed``), softened over ``edge``
+    (m) as Eq. 42b; where discs overlap they are one disc (the union, coverage max_i S_i):
+    h = h_p + h_w + h_b χ, σ = c₀ (b h_w + h_b χ) with χ = max_i S(|x − c_i| − R_i)."""
+    if grid.shape[0] < 2:
+        raise ValueError("a wash is a 3D scene (its statistics need an image): the grid needs H ≥ 2 rows")
+    if not (thickness >= 0 and blob_thickness > 0 and concentration >= 0 and edge > 0 and background >= 0):
+        raise ValueError(f"a wash needs thickness ≥ 0, blob_thickness > 0, edge > 0 (m), concentration ≥ 0 "
+                         f"(kg/m³) and background ≥ 0; got {thickness!r}, {blob_thickness!r}, {edge!r}, "
+                         f"{concentration!r}, {background!r}")
+    if not (float(blobs) == int(blobs) and int(blobs) >= 1 and 0 < radius_min <= radius_max):
+        raise ValueError(f"a wash needs a whole number of blobs ≥ 1 and 0 < radius_min ≤ radius_max (m); got "
+                         f"{blobs!r}, {radius_min!r}, {radius_max!r}")
+    h, w = grid.shape
+    x0, x1, y0, y1 = grid.extent
+    x = x0 + (np.arange(w) + 0.5) * grid.dx
+    y = y1 - (np.arange(h) + 0.5) * grid.dy  # row 0 at the top (y1)
+    X, Y = np.meshgrid(x, y)
+    rng = np.random.default_rng(int(seed))
+    half = 0.35 * np.array([x1 - x0, y1 - y0])
+    mid = 0.5 * np.array([x0 + x1, y0 + y1])
+    cover = np.zeros(grid.shape)
+    for _ in range(int(blobs)):
+        cx, cy = mid + rng.uniform(-half, half)
+        radius = rng.uniform(radius_min, radius_max)
+        cover = np.maximum(cover, _soft(np.hypot(X - cx, Y - cy) - radius, edge))
+    film = thickness + blob_thickness * cover
+    return _state(grid, film, concentration * (background * thickness + blob_thickness * cover), pigments, dtype)
+
+
 def _paint(density) -> np.ndarray:
     """A density image in float64 with negative and non-finite pixels as no paint (0)."""
     d = np.asarray(density, np.float64)
@@ -160,4 +201,4 @@ def _state(grid, film, sigma, pigments, dtype) -> phase.FilmState:
                            depth=zeros, evaporated=zeros, time=jnp.zeros((), dtype))
 
 
-__all__ = ["PAPER", "WATERCOLOUR_FILM", "brush_stroke", "footprint", "load_map", "painted", "stroke_profile"]
+__all__ = ["PAPER", "WATERCOLOUR_FILM", "brush_stroke", "footprint", "load_map", "painted", "stroke_profile", "wash"]

@@ -24,7 +24,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..film import phase
-from ..film.deposit import PAPER, WATERCOLOUR_FILM, brush_stroke, footprint, load_map, painted
+from ..film.deposit import PAPER, WATERCOLOUR_FILM, brush_stroke, footprint, load_map, painted, wash
 from .fit import ParamSpace, compiled_on
 from .losses import image_loss, residuals
 
@@ -62,9 +62,11 @@ class FilmFitProblem:
 
     def __post_init__(self):
         t = np.asarray(self.target)
-        if t.shape != tuple(self.grid.shape) or not np.all(np.isfinite(t)):
-            raise ValueError(f"target must be a finite density image of the grid's shape {tuple(self.grid.shape)}, "
-                             f"got shape {t.shape}")
+        pixels = [k for k in ("l2", "sinkhorn", "mass") if self.loss_weights.get(k, 0.0)]
+        if t.ndim != 2 or (t.shape != tuple(self.grid.shape) and pixels) or not np.all(np.isfinite(t)):
+            raise ValueError(f"target must be a finite density image of the grid's shape {tuple(self.grid.shape)} "
+                             f"(or, for a loss of statistics only, spectrum/edge, any image at the grid's pixel "
+                             f"size), got shape {t.shape} with loss terms {sorted(self.loss_weights)}")
         if not (self.film_seconds > 0 and self.film_tries >= 1):
             raise ValueError(f"film_seconds > 0 and film_tries >= 1 are required, got {self.film_seconds!r}, "
                              f"{self.film_tries!r}")
@@ -148,7 +150,7 @@ def jitted_by_name(problem, name: str):
     return compiled_on(problem, name, lambda: jax.jit(fns[name]()))
 
 
-FILM_SCENES = ("film_stroke",)  # fit.toml [scene] presets that start in the film phase (no SPH)
+FILM_SCENES = ("film_stroke", "film_wash")  # fit.toml [scene] presets that start in the film phase (no SPH)
 DEPOSITS = ("footprint", "band")  # fit.toml [scene] deposit: the scan's footprint, or a band of its geometry
 DEPOSIT_OPTIONS = {"band": ("length", "width", "angle", "bend", "load", "thickness", "concentration", "edge",
                             "streaks", "streak_period"),
@@ -156,6 +158,10 @@ DEPOSIT_OPTIONS = {"band": ("length", "width", "angle", "bend", "load", "thickne
 PAINT_OPTIONS = tuple(k for k in WATERCOLOUR_FILM)
 FILM_OPTIONS = tuple(dict.fromkeys(DEPOSIT_OPTIONS["band"] + DEPOSIT_OPTIONS["footprint"] + tuple(PAPER)
                                    + PAINT_OPTIONS))
+# film_wash's deposit (jaxpaint.film.deposit.wash, Eq. 42f) and the side of its square (m)
+WASH_DEFAULTS = dict(size=48e-3, thickness=5e-5, blobs=7, radius_min=5e-3, radius_max=10e-3, blob_thickness=1e-4,
+                     concentration=50.0, edge=0.5e-3, seed=0, background=0.2)
+WASH_OPTIONS = tuple(WASH_DEFAULTS) + tuple(PAPER) + PAINT_OPTIONS
 
 
 def stroke_problem(target, params, options: dict | None = None, pixels: int = 120, from_target: bool = True,
@@ -180,21 +186,10 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
     other than "density") is compared as a shape (``normalise``)."""
     from .targets import stroke_geometry
 
-    opts = dict(options or {})
     if deposit not in DEPOSITS:
         raise ValueError(f"film_stroke: deposit must be one of {', '.join(DEPOSITS)}, got {deposit!r}")
-    known = DEPOSIT_OPTIONS[deposit] + tuple(PAPER) + PAINT_OPTIONS
-    unknown = sorted(set(opts) - set(known))
-    if unknown:
-        raise ValueError(f"film_stroke ({deposit} deposit): unknown option(s) {', '.join(map(repr, unknown))}; "
-                         f"known: {', '.join(known)}")
-    for k, v in opts.items():
-        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)):
-            raise ValueError(f"film_stroke option {k!r} must be a number, got {v!r}")
-    for k in params:
-        mat, _, name = k.partition(".")
-        if mat != "paint" or name not in FILM_KEYS:
-            raise ValueError(f"film_stroke fits paint.NAME with NAME one of {', '.join(FILM_KEYS)}; got {k!r}")
+    opts = _film_options(f"film_stroke ({deposit} deposit)", options,
+                         DEPOSIT_OPTIONS[deposit] + tuple(PAPER) + PAINT_OPTIONS, params)
     x0, x1, y0, y1 = map(float, target.extent)
     w = min(int(pixels), target.density.shape[1])
     h = max(2, int(round(w * (y1 - y0) / (x1 - x0))))
@@ -219,6 +214,77 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
         if not {"length", "width"} <= set(geometry):
             raise ValueError("film_stroke: give the stroke's length and width in options, or from_target = true")
         state = brush_stroke(grid, **{k: v for k, v in geometry.items() if k != "kind"})
+    paint, start, space, fixed = _paint_and_space(opts, params, init, bounds)
+    about = {"grid": [h, w], "cell_m": grid.dx, "film_seconds": film_seconds,
+             "deposit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in geometry.items()},
+             "paper": {k: getattr(grid, k) for k in PAPER}, "paint_fixed": _unfitted(fixed, params)}
+    problem = FilmFitProblem(state, grid, paint, space, image,
+                             film_seconds=film_seconds, film_tries=film_tries,
+                             loss_weights=dict(loss_weights or {"l2": 1.0}), normalise=target.kind != "density",
+                             about=about)
+    return problem, start
+
+
+def wash_problem(target, params, options: dict | None = None, pixels: int = 48, film_seconds: float = 900.0,
+                 init: dict | None = None, bounds: dict | None = None, loss_weights: dict | None = None,
+                 film_tries: int = 400) -> tuple[FilmFitProblem, dict]:
+    """(the fit of a wet-in-wet wash on statistics, its start values): ``fit.toml``'s
+    ``[scene] preset = "film_wash"``.
+
+    A scanned wash has no pixel that corresponds to a simulated one, so the fit compares
+    statistics (``loss_weights`` of ``spectrum`` and ``edge`` only, default both 1;
+    :mod:`jaxpaint.inverse.losses`): the simulated square of side ``size`` (m, default 48 mm)
+    at ``pixels`` columns starts as :func:`jaxpaint.film.deposit.wash` (Eq. 42f; ``options``
+    of :data:`WASH_DEFAULTS`, the paper :data:`~jaxpaint.film.deposit.PAPER` and the paint's
+    fixed values :data:`~jaxpaint.film.deposit.WATERCOLOUR_FILM`), is carried ``film_seconds``
+    wet to dry, and its statistics are compared with the whole ``target`` (a
+    :class:`~jaxpaint.inverse.targets.Target`) resampled to the same pixel size and averaged
+    over its tiles. ``params``, ``init``, ``bounds`` as :func:`stroke_problem`."""
+    opts = _film_options("film_wash", options, WASH_OPTIONS, params)
+    weights = dict(loss_weights or {"spectrum": 1.0, "edge": 1.0})
+    pixel_terms = sorted(k for k in ("l2", "sinkhorn", "mass") if weights.get(k, 0.0))
+    if pixel_terms:
+        raise ValueError(f"film_wash compares statistics (a scanned wash has no pixel that corresponds to a "
+                         f"simulated one): loss terms spectrum and edge only, got {', '.join(pixel_terms)}")
+    deposit = {k: opts.pop(k, v) for k, v in WASH_DEFAULTS.items()}
+    size = float(deposit.pop("size"))
+    if not (size > 0 and int(pixels) >= 8):
+        raise ValueError(f"film_wash: size > 0 (m) and at least 8 pixels are required, got {size!r}, {pixels!r}")
+    w = int(pixels)
+    grid = phase.FilmGrid(extent=(-0.5 * size, 0.5 * size, -0.5 * size, 0.5 * size), shape=(w, w),
+                          **{k: float(opts.pop(k, v)) for k, v in PAPER.items()})
+    state = wash(grid, **deposit)
+    tx0, tx1, ty0, ty1 = map(float, target.extent)
+    shape_t = (max(1, int(round((ty1 - ty0) / grid.dx))), max(1, int(round((tx1 - tx0) / grid.dx))))
+    image = np.asarray(target.resampled(target.extent, shape_t).density)
+    paint, start, space, fixed = _paint_and_space(opts, params, init, bounds)
+    about = {"grid": [w, w], "cell_m": grid.dx, "film_seconds": film_seconds,
+             "deposit": {"kind": "wash", "size": size, **deposit}, "target_pixels": list(shape_t),
+             "paper": {k: getattr(grid, k) for k in PAPER}, "paint_fixed": _unfitted(fixed, params)}
+    problem = FilmFitProblem(state, grid, paint, space, image, film_seconds=film_seconds, film_tries=film_tries,
+                             loss_weights=weights, about=about)
+    return problem, start
+
+
+def _film_options(scene: str, options: dict | None, known: tuple, params) -> dict:
+    """``options`` checked: every key known, every value a finite number; ``params`` film keys."""
+    opts = dict(options or {})
+    unknown = sorted(set(opts) - set(known))
+    if unknown:
+        raise ValueError(f"{scene}: unknown option(s) {', '.join(map(repr, unknown))}; known: {', '.join(known)}")
+    for k, v in opts.items():
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)):
+            raise ValueError(f"{scene} option {k!r} must be a number, got {v!r}")
+    for k in params:
+        mat, _, name = k.partition(".")
+        if mat != "paint" or name not in FILM_KEYS:
+            raise ValueError(f"{scene} fits paint.NAME with NAME one of {', '.join(FILM_KEYS)}; got {k!r}")
+    return opts
+
+
+def _paint_and_space(opts: dict, params, init: dict | None, bounds: dict | None):
+    """(the film paint: :data:`WATERCOLOUR_FILM` with the remaining ``opts``, the start values
+    of ``params`` (``init`` or the paint's), their :class:`ParamSpace`, the fixed values)."""
     fixed = {**WATERCOLOUR_FILM, **{k: float(v) for k, v in opts.items()}}
     paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in fixed.items()})
     init = dict(init or {})
@@ -228,16 +294,12 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
             raise ValueError(f"{k}: the start value is {v}; give a positive start in [fit.init] "
                              "(parameters are fitted in log space)")
     space = ParamSpace.create(tuple(params), bounds={k: tuple(v) for k, v in (bounds or {}).items()}, around=start)
-    about = {"grid": [h, w], "cell_m": grid.dx, "film_seconds": film_seconds,
-             "deposit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in geometry.items()},
-             "paper": {k: getattr(grid, k) for k in PAPER}, "paint_fixed": {k: v for k, v in fixed.items()
-                                                                              if k not in {FILM_KEYS[p.split(".")[1]]
-                                                                                           for p in params}}}
-    problem = FilmFitProblem(state, grid, paint, space, image,
-                             film_seconds=film_seconds, film_tries=film_tries,
-                             loss_weights=dict(loss_weights or {"l2": 1.0}), normalise=target.kind != "density",
-                             about=about)
-    return problem, start
+    return paint, start, space, fixed
+
+
+def _unfitted(fixed: dict, params) -> dict:
+    fitted = {FILM_KEYS[p.split(".")[1]] for p in params}
+    return {k: v for k, v in fixed.items() if k not in fitted}
 
 
 def film_space(truth_or_start: dict[str, float], spread: float = 10.0) -> ParamSpace:
@@ -246,5 +308,5 @@ def film_space(truth_or_start: dict[str, float], spread: float = 10.0) -> ParamS
                                                             for k, v in truth_or_start.items()})
 
 
-__all__ = ["DEPOSITS", "FILM_KEYS", "FILM_OPTIONS", "FILM_SCENES", "FilmFitProblem", "film_space", "jitted_by_name",
-           "stroke_problem"]
+__all__ = ["DEPOSITS", "FILM_KEYS", "FILM_OPTIONS", "FILM_SCENES", "FilmFitProblem", "WASH_DEFAULTS", "WASH_OPTIONS",
+           "film_space", "jitted_by_name", "stroke_problem", "wash_problem"]

@@ -84,7 +84,7 @@ FILM_SCENE_KEYS = {"preset", "from_target", "options", "deposit"}  # a scene tha
 VISCOSITY_SOLVERS = ("implicit", "explicit")  # [scene] viscosity; a fit's default is the first
 TARGET_EXTRA = {"pixels", "images"}  # images: a joint film fit (joint_fit.py)
 FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying",
-            "tolerance", "film_seconds", "film_tries", "held_out"}
+            "tolerance", "film_seconds", "film_tries", "held_out", "held_out_own", "held_out_iterations"}
 STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
@@ -139,11 +139,22 @@ def scene_materials(name) -> tuple[str, ...]:
 
 def _check_scene(sc: dict) -> tuple[str, ...]:
     """[scene]: every key and value; returns the preset's material names."""
-    from .film_fit import DEPOSITS, FILM_OPTIONS, FILM_SCENES
+    from .film_fit import DEPOSITS, FILM_OPTIONS, FILM_SCENES, WASH_OPTIONS
 
     if "preset" not in sc:
         raise ValueError("fit.toml [scene]: 'preset' is required")
     materials = scene_materials(sc["preset"])
+    if sc["preset"] == "film_wash":  # a wet-in-wet wash dried by the film phase (film_fit.wash_problem)
+        takes = FILM_SCENE_KEYS - {"from_target", "deposit"}
+        other = sorted(set(sc) - takes)
+        if other:
+            raise ValueError(f"fit.toml [scene]: film_wash starts in the film phase from a wash of its own (no SPH "
+                             f"run, nothing taken from the target): {', '.join(map(repr, other))} not used; it takes "
+                             f"{', '.join(sorted(takes))}")
+        _check_keys(_table(sc, "options", "[scene]"), set(WASH_OPTIONS), "[scene] options (film_wash)")
+        for k, v in sc.get("options", {}).items():
+            _number(v, f"[scene] options {k}", minimum=None)
+        return materials
     if sc["preset"] in FILM_SCENES:  # a brush deposit dried by the film phase: no SPH settings
         sph = sorted(set(sc) - FILM_SCENE_KEYS)
         if sph:
@@ -334,7 +345,14 @@ def _check_film_start(cfg: dict):
     if "drying" in ft:
         raise ValueError(f"fit.toml [fit]: {name} has no separate drying stage: give the film's evaporation_rate, "
                          "settling_velocity, ... in [scene] options")
-    if _statistics_only(ft):
+    if name == "film_wash":
+        if "loss" in ft and not _statistics_only(ft):  # (the default: spectrum and edge, weight 1 each)
+            raise ValueError("fit.toml [fit]: film_wash compares statistics (a scanned wash has no pixel that "
+                             "corresponds to a simulated one): loss = { spectrum = ..., edge = ... } only")
+        for key, table in (("images", cfg["target"]), ("held_out", ft)):
+            if key in table:
+                raise ValueError(f"fit.toml: film_wash fits the statistics of one scan: {key} is for film_stroke")
+    elif _statistics_only(ft):
         raise ValueError(f"fit.toml [fit]: {name} compares images pixel by pixel: give a loss with l2")
     for k in ft["params"]:
         if k.split(".")[1] not in FILM_KEYS:
@@ -362,7 +380,8 @@ def build_problem(fit_dir: Path, cfg: dict):
 
         if "images" in tg:  # several scans of one paint: one joint problem (joint_fit.py)
             return joint_problem(build_members(fit_dir, cfg, tg["images"], lambda t: _film_stroke(cfg, t)))
-        return _film_stroke(cfg, load_target(tg, base_dir=fit_dir).centred())
+        target = load_target(tg, base_dir=fit_dir).centred()
+        return _film_wash(cfg, target) if sc["preset"] == "film_wash" else _film_stroke(cfg, target)
     target = load_target(tg, base_dir=fit_dir).centred()
     if _statistics_only(ft):
         return _statistics_problem(sc, ft, target, pixels, kw, dim, weights)
@@ -398,6 +417,19 @@ def _film_stroke(cfg: dict, target):
                                     pixels=int(cfg["target"].get("pixels", 48)),
                                     from_target=sc.get("from_target", True), deposit=sc.get("deposit", "footprint"),
                                     init=ft.get("init"), bounds=ft.get("bounds"), loss_weights=weights, **_film(ft))
+    return problem, start, target
+
+
+def _film_wash(cfg: dict, target):
+    """(problem, start, target) of a wash that starts in the film phase, fitted on statistics."""
+    from .film_fit import wash_problem
+
+    sc, ft = cfg["scene"], cfg["fit"]
+    weights = {k: float(v) for k, v in ft.get("loss", {"spectrum": 1.0, "edge": 1.0}).items()}
+    problem, start = wash_problem(target, ft["params"], dict(sc.get("options", {})),
+                                  pixels=int(cfg["target"].get("pixels", 48)), init=ft.get("init"),
+                                  bounds=ft.get("bounds"), loss_weights=weights,
+                                  **{"film_seconds": 900.0, **_film(ft)})
     return problem, start, target
 
 
@@ -519,6 +551,14 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
         held = {f: p for f, (p, _, _) in build_members(fit_dir, cfg, ft["held_out"],
                                                        lambda t: _film_stroke(cfg, t)).items()}
         extra["held_out"] = held_out_losses(problem, held, res.u, start)
+        if ft.get("held_out_own"):  # each held-out scan fitted on its own, for scale
+            from .joint_fit import held_out_own_fits
+
+            own = held_out_own_fits(held, start, int(ft.get("held_out_iterations", ft.get("iterations", 30))),
+                                    method=ft.get("method", "adam"), tolerance=Tolerance.create(ft.get("tolerance")),
+                                    lr=float(ft.get("lr", 0.1)), clip=float(ft.get("clip", 1.0)))
+            for f, v in own.items():
+                extra["held_out"][f].update(v)
         print("\n".join(held_out_lines(extra["held_out"])), flush=True)
     if hasattr(problem, "member_losses"):  # a joint fit: each scan's own loss at the joint optimum
         extra["member_losses"] = problem.member_losses(res.u)
