@@ -98,7 +98,7 @@ def _check_simulate(args):
         raise ValueError(f"--time must be a positive number of seconds, got {args.time}")
     if args.frames and args.frames < 2:
         raise ValueError("--frames must be at least 2 (the first frame is t = 0)")
-    if args.chunk < 1:
+    if args.chunk is not None and args.chunk < 1:
         raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
     if args.resolution is not None and not (args.resolution > 0 and math.isfinite(args.resolution)):
         raise ValueError(f"--resolution must be a positive number of pixels per metre, got {args.resolution}")
@@ -177,6 +177,8 @@ def cmd_simulate(args) -> int:
     from .driver import SimulationError, simulate
     from .io import conservation, state_arrays, write_json, write_npz
 
+    if args.scene in FILM_START_SCENES:  # a brush deposit carried by the film phase alone, no SPH run
+        return _simulate_film_start(args, t0, startup)
     try:
         _, sets, dry = _check_simulate(args)
         papers = {k[len("paper."):]: sets.pop(k) for k in list(sets) if k.startswith("paper.")}
@@ -197,7 +199,7 @@ def cmd_simulate(args) -> int:
     if args.steps is not None:
         steps = args.steps
     elif args.time is not None:
-        steps = int(math.ceil(args.time / dt - 1e-9))
+        steps = math.ceil(args.time / dt - 1e-9)
     else:
         steps = scene.default_steps
     out = Path(args.out)
@@ -211,10 +213,10 @@ def cmd_simulate(args) -> int:
     try:
         if getattr(args, "adaptive_dt", False):  # the run covers steps * dt seconds, dt picked per chunk
             t_end = args.time if args.time is not None else steps * dt
-            res = simulate(scene, t_end=t_end, chunk=args.chunk, frames=args.frames or 0,
+            res = simulate(scene, t_end=t_end, chunk=args.chunk or SPH_CHUNK, frames=args.frames or 0,
                            progress=not args.quiet, adaptive_dt=True, on_frame=on_frame)
         else:
-            res = simulate(scene, steps, chunk=args.chunk, frames=args.frames or 0, progress=not args.quiet,
+            res = simulate(scene, steps, chunk=args.chunk or SPH_CHUNK, frames=args.frames or 0, progress=not args.quiet,
                            on_frame=on_frame)
     except SimulationError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -279,27 +281,239 @@ def _run_film(args, res, out: Path) -> dict:
     from .film.output import write_film
     from .film.phase import after_sph
 
-    bar = None
-    if not args.quiet:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=float(args.film), unit="s", desc="film phase", file=sys.stderr)
-
-    def progress(t, end):
-        if bar is not None:
-            bar.n = min(t, end)
-            bar.refresh()
-
+    progress, close = _film_progress(args, float(args.film))
     resolution = None if args.resolution is None else 1.0 / float(args.resolution)
     run = after_sph(res.scene, res.state, float(args.film), resolution=resolution, frames=args.frames or 0,
                     progress=progress)
-    if bar is not None:
-        bar.close()
+    close()
     rec = write_film(run, out, pigment_names=res.scene.view.pigments)
+    _say_film(rec, out)
+    return rec
+
+
+def _film_progress(args, seconds: float):
+    """(progress(t, end), close()) of the film phase's tqdm bar in simulated seconds (none with --quiet)."""
+    if args.quiet:
+        return None, lambda: None
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=seconds, unit="s", desc="film phase", file=sys.stderr)
+
+    def progress(t, end):
+        bar.n = min(t, end)
+        bar.refresh()
+
+    return progress, bar.close
+
+
+def _say_film(rec: dict, out: Path) -> None:
     print(f"film phase: {rec['seconds']:g} s on a {rec['grid'][0]} x {rec['grid'][1]} grid of {rec['cell_m'] * 1e3:.3g} mm "
           f"({rec['accepted']} steps, {rec['rejected']} rejected); liquid drift {rec['liquid_drift']:.1e}; wrote "
           f"{', '.join(str(out / f) for f in rec['files'])}", file=sys.stderr)
-    return rec
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenes that start in the film phase from a brush deposit (issue 14 item 2; docs/model.md §12.3)
+# ---------------------------------------------------------------------------------------------
+
+SPH_CHUNK = 50  # --chunk's default for an SPH run (steps per compiled chunk)
+FILM_CHUNK = 100  # --chunk's default for a film-start scene (film tries per compiled chunk)
+# simulate presets that start in the film phase (fit.toml's [scene] presets of the same names,
+# jaxpaint.inverse.film_fit.FILM_SCENES): no particles, the film phase alone
+FILM_START_SCENES = ("film_stroke", "film_wash")
+STROKE_MARGIN = 5e-3  # m of bare paper on every side of a film_stroke's band (its grid)
+FILM_START_RESOLUTION = {"film_stroke": 4000.0, "film_wash": 2000.0}  # default px/m: 0.25 mm, 0.5 mm cells
+# the flags of an SPH run that a film-start scene has no use for (a named error, not ignored)
+_SPH_ONLY = {"steps": "--steps", "adaptive_dt": "--adaptive-dt", "export": "--export", "dry_set": "--dry-set",
+             "dt": "--dt", "spacing": "--spacing", "full": "--full", "relief": "--relief"}
+
+
+def _film_start_keys(name: str) -> dict[str, dict]:
+    """The ``--set`` keys of film-start scene ``name`` and their defaults, by group: ``deposit``
+    (film_stroke: the keywords of :func:`jaxpaint.film.deposit.brush_stroke`; film_wash:
+    :data:`jaxpaint.inverse.film_fit.WASH_DEFAULTS`), ``paper`` (:data:`~jaxpaint.film.deposit.PAPER`)
+    and ``paint`` (:data:`~jaxpaint.film.deposit.WATERCOLOUR_FILM`)."""
+    import inspect
+
+    from .film.deposit import PAPER, WATERCOLOUR_FILM, brush_stroke
+
+    if name == "film_stroke":
+        deposit = {k: p.default for k, p in inspect.signature(brush_stroke).parameters.items()
+                   if k not in ("grid", "centre", "pigments", "dtype")}
+    else:
+        from .inverse.film_fit import WASH_DEFAULTS
+
+        deposit = dict(WASH_DEFAULTS)
+    return {"deposit": deposit, "paper": dict(PAPER), "paint": dict(WATERCOLOUR_FILM)}
+
+
+def _parse_film_set(name: str, items: list[str] | None) -> tuple[dict[str, dict], str | None]:
+    """``--set KEY=VALUE`` items of a film-start scene as its settings by group (defaults filled
+    in) and the library pigment of ``--set pigment=NAME`` (None: the default one); an unknown key
+    is a ValueError naming it and the closest known key, a value that is not a finite number too."""
+    import difflib
+
+    from .colour import pigment_key
+
+    groups = _film_start_keys(name)
+    known = [k for g in groups.values() for k in g] + ["pigment"]
+    pigment = None
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep:
+            raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
+        if key not in known:
+            near = difflib.get_close_matches(key, known, n=1, cutoff=0.0)
+            hint = f"; did you mean {near[0]!r}?" if near else ""
+            raise ValueError(f"--set {key}: {name} has no setting {key!r}{hint} (its keys: {', '.join(known)})")
+        if key == "pigment":
+            try:
+                pigment = pigment_key(value.strip().strip("\"'"))
+            except ValueError as e:
+                raise ValueError(f"--set pigment: {e}") from None
+            continue
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not math.isfinite(number):
+            raise ValueError(f"--set {key}: value {value!r} is not a finite number")
+        next(g for g in groups.values() if key in g)[key] = number
+    paint = groups["paint"]
+    if not all(paint[k] > 0 for k in ("viscosity", "surface_tension", "density")):
+        raise ValueError("--set: the film's viscosity (Pa s), surface_tension (N/m) and density (kg/m³) must be > 0")
+    negative = [k for k in paint if k not in ("viscosity", "surface_tension", "density") and paint[k] < 0]
+    if negative:
+        raise ValueError(f"--set: {', '.join(negative)} must be >= 0")
+    if not paint["contact_angle"] <= 0.5 * math.pi:
+        raise ValueError(f"--set contact_angle: a wetting paint's angle in [0, π/2] rad, got {paint['contact_angle']}")
+    return groups, pigment
+
+
+def _film_start_grid(name: str, deposit: dict, paper: dict, cell: float):
+    """The film grid of a film-start scene (square cells of ``cell`` m, centred on the origin):
+    film_stroke, the box around its band (rotated by ``angle``, the arc of ``bend`` included:
+    half sizes L/2 along and w/2 + |β| w 2/π across, Eq. 42a) with :data:`STROKE_MARGIN` of bare
+    paper on each side; film_wash, its square of side ``size``; each side rounded up to whole
+    cells. The paper is ``paper`` (:class:`~jaxpaint.film.phase.FilmGrid` fields)."""
+    from .film.phase import FilmGrid
+
+    if name == "film_stroke":
+        a, along = float(deposit["angle"]), 0.5 * float(deposit["length"])
+        across = float(deposit["width"]) * (0.5 + abs(float(deposit["bend"])) * 2.0 / math.pi)
+        half_x = abs(math.cos(a)) * along + abs(math.sin(a)) * across + STROKE_MARGIN
+        half_y = abs(math.sin(a)) * along + abs(math.cos(a)) * across + STROKE_MARGIN
+    else:
+        half_x = half_y = 0.5 * float(deposit["size"])
+    if not (half_x > 0 and half_y > 0):
+        raise ValueError(f"{name}: the deposit's size must be > 0 (m)")
+    nx, ny = (max(2, math.ceil(2.0 * h / cell - 1e-9)) for h in (half_x, half_y))
+    if nx * ny > 4_000_000:
+        raise ValueError(f"{name}: a {ny} x {nx} grid of {cell * 1e3:.3g} mm cells is too large; lower --resolution")
+    return FilmGrid(extent=(-0.5 * nx * cell, 0.5 * nx * cell, -0.5 * ny * cell, 0.5 * ny * cell), shape=(ny, nx),
+                    **{k: float(v) for k, v in paper.items()})
+
+
+def _check_film_start(args) -> tuple[float, dict[str, dict], str | None]:
+    """Every argument of a film-start scene checked before anything is built: (the film's
+    seconds, the settings by group, the pigment); a flag of an SPH run, a missing --film or a bad
+    --set is a ValueError naming it."""
+    used = [flag for attr, flag in _SPH_ONLY.items() if getattr(args, attr, None) not in (None, False, [], ())]
+    if args.drying != "auto":
+        used.append(f"--drying {args.drying}")
+    if args.dim == 2:
+        used.append("--dim 2")
+    if used:
+        raise ValueError(f"{args.scene} starts in the film phase from a brush deposit (no SPH run): "
+                         f"{', '.join(used)} do not apply (the film's step is adaptive; its evaporation and settling "
+                         f"are --set evaporation_rate=..., settling_velocity=...)")
+    if args.film is not None and args.time is not None:
+        raise ValueError(f"{args.scene}: give the film's duration once, --film SECONDS (--time is its synonym)")
+    seconds = args.film if args.film is not None else args.time
+    if seconds is None:
+        raise ValueError(f"{args.scene} starts in the film phase: give its duration with --film SECONDS "
+                         f"(e.g. --film 600 to dry a stroke)")
+    if not (seconds > 0 and math.isfinite(seconds)):
+        raise ValueError(f"--film must be a positive number of seconds, got {seconds}")
+    if args.frames and args.frames < 2:
+        raise ValueError("--frames must be at least 2 (the first frame is the deposit)")
+    if args.animation != "gif":
+        raise ValueError(f"{args.scene}: the film's animation is DIR/film.gif (--animation {args.animation} "
+                         "applies to an SPH run's rollout)")
+    if args.chunk is not None and args.chunk < 1:
+        raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
+    if args.resolution is not None and not (args.resolution > 0 and math.isfinite(args.resolution)):
+        raise ValueError(f"--resolution must be a positive number of pixels per metre, got {args.resolution}")
+    groups, pigment = _parse_film_set(args.scene, args.set)
+    return float(seconds), groups, pigment
+
+
+def _simulate_film_start(args, t0: float, startup: float) -> int:
+    """`jaxpaint simulate film_stroke|film_wash --film SECONDS`: lay the brush deposit
+    (:func:`jaxpaint.film.deposit.brush_stroke`, Eqs. 42a–c, or :func:`~jaxpaint.film.deposit.wash`,
+    Eq. 42f) on its grid (:func:`_film_start_grid`, cells of 1/--resolution m), carry it SECONDS
+    wet to dry by the film phase (:func:`jaxpaint.film.phase.carry`, Eqs. 31–41) and write
+    film_final.png, film.npz, film.gif (with --frames) and summary.json; exit 0, or 2 for a bad
+    argument (named before anything runs)."""
+    import time
+
+    import jax.numpy as jnp
+
+    from .film import deposit as dep
+    from .film.output import write_film
+    from .film.phase import FilmPaint, carry
+    from .io import write_json
+
+    try:
+        seconds, groups, pigment = _check_film_start(args)
+        res = float(args.resolution) if args.resolution is not None else FILM_START_RESOLUTION[args.scene]
+        cell = 1.0 / res
+        deposit = dict(groups["deposit"])
+        grid = _film_start_grid(args.scene, deposit, groups["paper"], cell)
+        if args.scene == "film_stroke":
+            state = dep.brush_stroke(grid, **deposit)
+        else:
+            state = dep.wash(grid, **{k: v for k, v in deposit.items() if k != "size"})
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    paint = FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in groups["paint"].items()})
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"{args.scene}: a brush deposit on a {grid.shape[0]} x {grid.shape[1]} grid of {cell * 1e3:.3g} mm cells "
+          f"({(grid.extent[1] - grid.extent[0]) * 1e3:.3g} x {(grid.extent[3] - grid.extent[2]) * 1e3:.3g} mm), "
+          f"{seconds:g} s of film phase", file=sys.stderr)
+    progress, close = _film_progress(args, seconds)
+    t_built = time.perf_counter()
+    try:
+        run = carry(state, seconds, paint, grid, frames=args.frames or 0, chunk=args.chunk or FILM_CHUNK,
+                    progress=progress)
+    except RuntimeError as e:
+        close()
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    close()
+    t_run = time.perf_counter()
+    rec = write_film(run, out, pigment_names=(pigment,) if pigment else ())
+    _say_film(rec, out)
+    t_out = time.perf_counter()
+    summary = {
+        "scene": args.scene, "start": "brush deposit (the film phase alone, no SPH run)",
+        "grid": list(grid.shape), "cell_m": cell, "extent_m": list(grid.extent), "film_seconds": seconds,
+        "deposit": deposit, "paper": groups["paper"], "paint": groups["paint"], "pigment": pigment,
+        "film": rec,
+        "film_wall_time": t_run - t_built,  # s: the film phase, its compilation included
+        "command_wall_time": startup + (t_out - t0),
+        "command_wall_time_parts": {"startup": startup, "checks_and_deposit": t_built - t0,
+                                    "film": t_run - t_built, "outputs": t_out - t_run},
+        "machine": {"platform": platform.platform(), "python": platform.python_version()},
+        "jaxpaint_version": __version__,
+    }
+    write_json(out / "summary.json", summary)
+    print(f"wrote {out}/summary.json (film phase {summary['film_wall_time']:.2f} s wall; whole command "
+          f"{summary['command_wall_time']:.2f} s)", file=sys.stderr)
+    return 0
 
 
 def _make_coloured(args, pigments: dict[str, str]):
@@ -465,7 +679,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("simulate", help="run a named preset scene or a scene file and write its results",
                        description="Run a named preset (or a TOML scene file) and write summary.json, state0.npz, "
                                    "state.npz (and frames.npz with --frames) to --out.")
-    s.add_argument("scene", help=f"a scene name ({', '.join(preset_names())}) or a scene file NAME.toml "
+    s.add_argument("scene", help=f"a scene name ({', '.join(preset_names())}), a scene that starts in the film "
+                                 f"phase from a brush deposit, no SPH run ({', '.join(FILM_START_SCENES)}: needs "
+                                 "--film SECONDS; settings by --set KEY=VALUE with plain keys, e.g. --set length=0.03 "
+                                 "--set viscosity=0.1 --set paper_thickness=2e-4), or a scene file NAME.toml "
                                  "(README: Scenes from a file)")
     s.add_argument("--dim", type=int, choices=(2, 3), help="2 (x-z slice) or 3 (default: the scene's; 2 for presets)")
     g = s.add_mutually_exclusive_group()
@@ -477,7 +694,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="set a material parameter, or a material's library pigment "
                         "(binder.pigment=\"burnt sienna\"), or the picture's paper "
                         "(paper.kind=watercolour|canvas, paper.colour=R,G,B, paper.grain=M, paper.seed=N, "
-                        "paper.contrast=C; repeatable)")
+                        "paper.contrast=C; repeatable); for film_stroke / film_wash plain keys: the deposit's "
+                        "(film_stroke: length, width, thickness, concentration, angle, bend, load, edge, streaks, "
+                        "streak_period; film_wash: size, thickness, blobs, radius_min, radius_max, blob_thickness, "
+                        "concentration, edge, seed, background), the paper's (paper_thickness, paper_porosity, "
+                        "deposit_fraction, pinning), the paint's (viscosity, surface_tension, density, "
+                        "capillary_radius, contact_angle, diffusivity, evaporation_rate, edge_exponent, "
+                        "settling_velocity) in SI units, and pigment=NAME")
     s.add_argument("--frames", type=int, default=0, help="record F frames evenly spaced over the run (first at t=0)")
     s.add_argument("--full", action="store_true", help="the preset's full size instead of the small default")
     s.add_argument("--animation", choices=("gif", "mp4"), default="gif",
@@ -493,7 +716,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "on = every material evaporates unless the preset names its volatile ones")
     s.add_argument("--dry-set", action="append", metavar="NAME=VALUE",
                    help="a drying setting, e.g. settling_velocity=1e-7 or edge_exponent=0 (repeatable)")
-    s.add_argument("--chunk", type=int, default=50, help="steps per compiled chunk (progress and checks between)")
+    s.add_argument("--chunk", type=int, help=f"steps per compiled chunk (progress and checks between; default "
+                                             f"{SPH_CHUNK}); for film_stroke / film_wash the film's tries per chunk "
+                                             f"(default {FILM_CHUNK})")
     s.add_argument("--adaptive-dt", action="store_true",
                    help="pick dt per chunk from the CFL, viscous, elastic and diffusion bounds (docs/model.md §6) for "
                         "the same simulated time (--time, or --steps x the scene's dt); summary.json records it")
@@ -507,7 +732,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="after the SPH run, hand the paint on the paper over to the film phase (docs/model.md "
                         "§12.2: flow, uptake, wicking, dispersion, evaporation, settling on the image grid) and run "
                         "it SECONDS on, e.g. --film 600 to dry a stroke; writes DIR/film_final.png, DIR/film.npz "
-                        "(and DIR/film.gif with --frames); --resolution sets its grid")
+                        "(and DIR/film.gif with --frames); --resolution sets its grid. Required by film_stroke and "
+                        "film_wash, which start in the film phase (their grid: the stroke's box with 5 mm of paper "
+                        "around it, or the wash's square; default --resolution 4000 (0.25 mm) and 2000 (0.5 mm))")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 

@@ -431,9 +431,11 @@ def grid_for(scene, sph_state, resolution: float | None = None, **options) -> Fi
 
 
 class FilmRun(NamedTuple):
-    """What :func:`after_sph` returns: the film's final state, its grid and paint, the hand-off
-    (its ``moving`` share), the states at the frame times, and the totals of accepted and
-    rejected tries."""
+    """What :func:`carry` and :func:`after_sph` return: the film's final state, its grid and
+    paint, the film's start (``handoff``: after an SPH run the hand-off of Eq. 36 with its
+    ``moving`` share; for a scene that starts in the film phase, the brush deposit itself with
+    ``moving`` 0 — nothing was in flight), the states at the frame times, and the totals of
+    accepted and rejected tries."""
 
     state: FilmState
     grid: FilmGrid
@@ -447,17 +449,49 @@ class FilmRun(NamedTuple):
 _RUN = jax.jit(run, static_argnames=("grid", "max_steps", "controller"))
 
 
+def carry(state: FilmState, seconds: float, paint: FilmPaint, grid: FilmGrid, frames: int = 0,
+          controller: tf.Controller | None = None, chunk: int = 100, max_tries: int = 20000,
+          progress=None) -> FilmRun:
+    """Carry the film ``state`` on ``grid`` with ``paint`` ``seconds`` (s) on from its time
+    (Eqs. 36–41 by :func:`run`), in compiled chunks of ``chunk`` tries (one compilation serves
+    them all per grid), reporting ``progress(t, seconds)`` between chunks and recording
+    ``frames`` states evenly spaced in time (the first is ``state``); raises ``RuntimeError``
+    naming the time reached if ``max_tries`` tries do not reach the end (a film the controller
+    cannot step). The run's ``handoff`` is ``state`` with ``moving`` 0 (a brush deposit:
+    :mod:`jaxpaint.film.deposit`); :func:`after_sph` puts the SPH hand-off there."""
+    if not seconds > 0:
+        raise ValueError(f"the film phase: seconds must be > 0, got {seconds!r}")
+    t0 = float(state.time)
+    end = t0 + float(seconds)
+    targets = t0 + np.linspace(0.0, seconds, frames)[1:] if frames > 1 else np.zeros(0)
+    st, recorded, acc, rej = state, ([state] if frames > 0 else []), 0, 0
+    dt = 1e-3
+    for goal in list(targets) + [end]:
+        while float(st.time) < goal * (1 - 1e-12):
+            st, stats = _RUN(st, goal, paint, grid=grid, dt0=dt, controller=controller, max_steps=chunk)
+            acc, rej, dt = acc + int(stats.accepted), rej + int(stats.rejected), float(stats.dt)
+            if progress is not None:
+                progress(float(st.time) - t0, seconds)
+            if acc + rej >= max_tries and float(st.time) < goal * (1 - 1e-12):
+                raise RuntimeError(f"the film phase reached t = {float(st.time) - t0:.4g} s of {seconds:g} s in "
+                                   f"{acc + rej} tries ({rej} rejected, last Δt {dt:.3g} s): raise max_tries or "
+                                   f"coarsen the grid")
+        if frames > 1 and goal < end:
+            recorded.append(st)
+    if frames > 1:
+        recorded.append(st)
+    start = HandOff(state, paint, jnp.zeros((), state.height.dtype))
+    return FilmRun(st, grid, paint, start, recorded, acc, rej)
+
+
 def after_sph(scene, sph_state, seconds: float, resolution: float | None = None, frames: int = 0,
               controller: tf.Controller | None = None, chunk: int = 100, max_tries: int = 20000,
               progress=None, drying=None) -> FilmRun:
     """The film phase after an SPH run: hand ``sph_state`` of ``scene`` over (Eq. 36, on
-    :func:`grid_for`'s grid at ``resolution`` m) and carry the film ``seconds`` (s) on.
-
-    Runs in compiled chunks of ``chunk`` tries (one compilation serves them all), so a long run
-    reports ``progress(t, seconds)`` between chunks and records ``frames`` states evenly spaced in
-    time (the first at the hand-off); raises ``RuntimeError`` naming the time reached if
-    ``max_tries`` tries do not reach the end (a film the controller cannot step). ``drying``
-    defaults to the scene's (:func:`jaxpaint.render.drying_for`)."""
+    :func:`grid_for`'s grid at ``resolution`` m) and carry the film ``seconds`` (s) on
+    (:func:`carry`: ``frames``, ``controller``, ``chunk``, ``max_tries``, ``progress``; the
+    first frame is the hand-off). ``drying`` defaults to the scene's
+    (:func:`jaxpaint.render.drying_for`)."""
     from ..render import drying_for
 
     if not seconds > 0:
@@ -467,24 +501,9 @@ def after_sph(scene, sph_state, seconds: float, resolution: float | None = None,
         drying = spec[0] if spec else None
     grid = grid_for(scene, sph_state, resolution)
     ho = hand_off(sph_state, scene.params, grid, drying=drying)
-    targets = np.linspace(0.0, seconds, frames)[1:] if frames > 1 else np.zeros(0)
-    state, recorded, acc, rej = ho.state, ([ho.state] if frames > 0 else []), 0, 0
-    dt = 1e-3
-    for goal in list(targets) + [seconds]:
-        while float(state.time) < goal * (1 - 1e-12):
-            state, stats = _RUN(state, goal, ho.paint, grid=grid, dt0=dt, controller=controller, max_steps=chunk)
-            acc, rej, dt = acc + int(stats.accepted), rej + int(stats.rejected), float(stats.dt)
-            if progress is not None:
-                progress(float(state.time), seconds)
-            if acc + rej >= max_tries and float(state.time) < goal * (1 - 1e-12):
-                raise RuntimeError(f"the film phase reached t = {float(state.time):.4g} s of {seconds:g} s in "
-                                   f"{acc + rej} tries ({rej} rejected, last Δt {dt:.3g} s): raise max_tries or "
-                                   f"coarsen the grid")
-        if frames > 1 and goal < seconds:
-            recorded.append(state)
-    if frames > 1:
-        recorded.append(state)
-    return FilmRun(state, grid, ho.paint, ho, recorded, acc, rej)
+    film = carry(ho.state, seconds, ho.paint, grid, frames=frames, controller=controller, chunk=chunk,
+                 max_tries=max_tries, progress=progress)
+    return film._replace(handoff=ho)
 
 
 def dried(state: FilmState, grid: FilmGrid) -> Float[Array, "h w p"]:
@@ -499,5 +518,6 @@ def dried_density(state: FilmState, stats: RunStats, grid: FilmGrid) -> Float[Ar
     return jnp.where(stats.finished, jnp.sum(dried(state, grid), axis=-1), jnp.nan)
 
 
-__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmState", "HandOff", "after_sph", "RunStats", "StepDiagnostics", "budgets", "carry_in_pores", "dried", "dried_density",
-           "grid_for", "hand_off", "implicit_exchange", "run", "step"]
+__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmState", "HandOff", "RunStats", "StepDiagnostics", "after_sph",
+           "budgets", "carry", "carry_in_pores", "dried", "dried_density", "grid_for", "hand_off", "implicit_exchange",
+           "run", "step"]
