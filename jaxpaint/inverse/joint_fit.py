@@ -20,10 +20,15 @@ A fit means something when it predicts what it was not fitted to: :func:`held_ou
 carries each held-out scan's own footprint wet to dry with (a) the fitted paint and (b) the
 start ("default") paint and reports its image loss against its scan, the same loss
 (:meth:`FilmFitProblem.loss <jaxpaint.inverse.film_fit.FilmFitProblem.loss>`) the fit minimises.
+For scale, :func:`held_out_own_fits` fits each held-out scan on its own (the same method, from
+the start paint): its loss is what the film model can do for that stroke at best within the
+budget, the floor against which the fitted paint's prediction is read.
 
 ``fit.toml``: ``[target] images = ["a.png", "b.png", …]`` (instead of ``image``; each loaded
 with the same other [target] keys) for a ``film_stroke`` scene builds the joint problem;
-``[fit] held_out = ["c.png", …]`` the held-out report (params.json ``"held_out"``).
+``[fit] held_out = ["c.png", …]`` the held-out report (params.json ``"held_out"``);
+``held_out_own = true`` adds each held-out scan's own fit (``held_out_iterations``, default the
+fit's ``iterations``).
 """
 
 from __future__ import annotations
@@ -158,17 +163,50 @@ def held_out_losses(problem, held: dict[str, FilmFitProblem], u_fit, start: dict
     return out
 
 
+def held_out_own_fits(held: dict[str, FilmFitProblem], start: dict[str, float], iterations: int, *,
+                      method: str = "lm", tolerance=None, lr: float = 0.1, clip: float = 1.0,
+                      say=print) -> dict[str, dict]:
+    """``{name: {"own_fit_loss", "own_fit_values", "own_fit_iterations", "own_fit_converged",
+    "own_fit_stop_reason", "own_fit_bound"}}``: each held-out scan fitted on its own
+    (:func:`~jaxpaint.inverse.fit.run_fit` on its own problem, the single-scan case of Eq. 43)
+    from the start paint ``start`` (values) with the fit's ``method``, ``tolerance``, ``lr`` and
+    ``clip`` and at most ``iterations`` iterations, without the Laplace std. ``own_fit_loss`` is
+    its final loss (:meth:`FilmFitProblem.loss`, dimensionless; None when not finite),
+    ``own_fit_values`` its parameter values (SI units of each key), ``own_fit_bound`` the search
+    bound or stability limit a value ends on (None per key where none). ``say`` gets one line per
+    scan when its fit ends."""
+    from . import fit as fit_module  # looked up at call time (tests replace run_fit)
+
+    out = {}
+    for name, h in held.items():
+        res = fit_module.run_fit(h, {k: start[k] for k in h.space.keys}, int(iterations), method=method,
+                                 tolerance=tolerance, lr=lr, clip=clip, uncertainty=False, progress=False)
+        out[name] = {"own_fit_loss": _finite(res.loss),
+                     "own_fit_values": {k: float(res.values[k]) for k in h.space.keys},
+                     "own_fit_iterations": int(res.iterations), "own_fit_converged": bool(res.converged),
+                     "own_fit_stop_reason": res.stop_reason,
+                     "own_fit_bound": {k: (res.bound or {}).get(k) for k in h.space.keys}}
+        if say is not None:
+            say(f"held out {name} fitted on its own: loss {_fmt(out[name]['own_fit_loss'])} after "
+                f"{res.iterations} iterations ({res.stop_reason})")
+    return out
+
+
+def _fmt(v) -> str:
+    return "NaN (not dry in film_tries)" if v is None else f"{v:.4g}"
+
+
 def _finite(x) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None  # a film that did not dry in its tries (null in params.json)
 
 
 def held_out_lines(found: dict[str, dict]) -> list[str]:
-    """One console line per held-out scan."""
-    def fmt(v):
-        return "NaN (not dry in film_tries)" if v is None else f"{v:.4g}"
-    return [f"held out {n}: loss {fmt(v['fitted_paint_loss'])} with the fitted paint, "
-            f"{fmt(v['default_paint_loss'])} with the start paint" for n, v in found.items()]
+    """One console line per held-out scan (with its own fit's loss where it was fitted alone)."""
+    def own(v):
+        return f", {_fmt(v['own_fit_loss'])} fitted on its own" if "own_fit_loss" in v else ""
+    return [f"held out {n}: loss {_fmt(v['fitted_paint_loss'])} with the fitted paint, "
+            f"{_fmt(v['default_paint_loss'])} with the start paint{own(v)}" for n, v in found.items()]
 
 
 # ---- fit.toml ---------------------------------------------------------------------------------
@@ -192,7 +230,9 @@ def _files(value, where: str, fit_dir: Path) -> list[Path]:
 
 def check_joint(cfg: dict, fit_dir: Path, film_start: bool):
     """``[target] images`` and ``[fit] held_out``: lists of existing, distinct image files, for a
-    scene that starts in the film phase only; ``images`` replaces ``image``."""
+    scene that starts in the film phase only; ``images`` replaces ``image``. ``[fit]
+    held_out_own`` a boolean (true needs ``held_out``), ``held_out_iterations`` a whole number
+    ≥ 1 (needs ``held_out_own = true``)."""
     tg, ft = cfg["target"], cfg["fit"]
     preset = cfg["scene"].get("preset")
     for key, where, table in (("images", "[target] images", tg), ("held_out", "[fit] held_out", ft)):
@@ -210,6 +250,17 @@ def check_joint(cfg: dict, fit_dir: Path, film_start: bool):
         if both:
             raise ValueError(f"fit.toml [fit] held_out: {', '.join(both)} is also fitted; a held-out scan is one "
                              "the fit does not see")
+    own = ft.get("held_out_own", False)
+    if not isinstance(own, bool):
+        raise ValueError(f"fit.toml [fit] held_out_own must be true or false, got {own!r}")  # noqa: TRY004
+    if own and "held_out" not in ft:
+        raise ValueError("fit.toml [fit] held_out_own = true needs held_out (the scans to fit on their own)")
+    if "held_out_iterations" in ft:
+        n = ft["held_out_iterations"]
+        if not own:
+            raise ValueError("fit.toml [fit] held_out_iterations needs held_out_own = true")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"fit.toml [fit] held_out_iterations must be a whole number ≥ 1, got {n!r}")
 
 
 def build_members(fit_dir: Path, cfg: dict, files, build_one) -> dict[str, tuple]:
@@ -262,4 +313,4 @@ def compare_figure(problem: JointFilmProblem, u, path: Path, caption: str | None
 
 
 __all__ = ["JointFilmProblem", "build_members", "check_joint", "compare_figure", "held_out_lines",
-           "held_out_losses", "joint_problem"]
+           "held_out_losses", "held_out_own_fits", "joint_problem"]
