@@ -241,3 +241,60 @@ def test_a_film_wash_fit_compares_statistics_of_its_own_square_with_the_whole_sc
     assert problem.loss_weights == {"spectrum": 1.0, "edge": 1.0} and problem.film_seconds == 300
     assert problem.about["deposit"]["blobs"] == 3 and problem.about["deposit"]["kind"] == "wash"
     assert start["paint.viscosity"] == deposit.WATERCOLOUR_FILM["viscosity"]
+
+
+# ---- the deposit's geometry refined with the paint (issue 15 item 4) -------------------------
+
+def test_a_band_deposit_is_differentiable_in_its_geometry_and_thickness():
+    import jax
+    import jax.numpy as jnp
+
+    def liquid(width, thickness):
+        s = deposit.brush_stroke(GRID, length=24e-3, width=width, thickness=thickness, angle=0.2)
+        return jnp.sum(s.height - GRID.precursor) * GRID.cell_area
+
+    d_width, d_thickness = jax.grad(liquid, argnums=(0, 1))(jnp.float32(6e-3), jnp.float32(1e-4))
+    # the band holds h₀ L w: ∂/∂w = h₀ L, ∂/∂h₀ = L w (to the 1 % the band holds h₀ L w)
+    assert float(d_width) == pytest.approx(1e-4 * 24e-3, rel=0.02)
+    assert float(d_thickness) == pytest.approx(24e-3 * 6e-3, rel=0.02)
+
+
+def test_a_footprint_deposit_at_a_lower_contour_level_covers_more_and_is_differentiable_in_it():
+    import jax
+    import jax.numpy as jnp
+
+    img = np.zeros((60, 80))
+    img[20:40, 10:70] = 1.0
+    share = deposit.density_share(img, cell=2.5e-4, smoothing=5e-4)
+    cover = {lv: np.asarray(deposit.cover_at(share, lv)) for lv in (0.3, 0.5, 0.7)}
+    assert cover[0.3].sum() > cover[0.5].sum() > cover[0.7].sum()
+    np.testing.assert_array_equal(cover[0.5], deposit.footprint(img, 2.5e-4, 5e-4))  # the fixed contour
+    area = jax.grad(lambda lv: jnp.sum(deposit.cover_at(share, lv)))(jnp.float32(0.5))
+    fd = (cover[0.7].sum() - cover[0.3].sum()) / 0.4
+    assert float(area) < 0 and float(area) == pytest.approx(fd, rel=0.2)
+
+
+@pytest.mark.parametrize("params, fragment", [
+    ('"paint.viscosity", "deposit.thikness"', "did you mean 'deposit.thickness'"),
+    ('"paint.viscosity", "deposit.length"', "not a parameter of this scene"),  # a band's, not a footprint's
+])
+def test_the_deposit_geometry_a_film_stroke_fit_can_refine_is_named(tmp_path, params, fragment):
+    d = _case(tmp_path, FILM_FIT.replace('"paint.viscosity", "paint.capillary_radius"', params))
+    with pytest.raises(ValueError, match=fragment):
+        read_fit_toml(d)
+
+
+def test_a_film_stroke_fit_refines_the_deposit_thickness_and_contour_with_the_paint(tmp_path):
+    d = _case(tmp_path, FILM_FIT.replace('"paint.viscosity", "paint.capillary_radius"',
+                                         '"paint.viscosity", "deposit.thickness", "deposit.level"'))
+    problem, start, _ = build_problem(d, read_fit_toml(d))
+    assert start["deposit.thickness"] == 1e-4 and start["deposit.level"] == 0.5
+    i = problem.space.keys.index("deposit.level")
+    assert (problem.space.lower[i], problem.space.upper[i]) == (0.2, 0.8)
+    u = np.asarray(problem.space.coords([start[k] for k in problem.space.keys]), np.float32)
+    thick = u.copy()
+    thick[problem.space.keys.index("deposit.thickness")] = problem.space.coords(
+        [start["paint.viscosity"], 2e-4, 0.5])[1]
+    h0, h1 = (np.asarray(problem.deposit_at(x).height) - problem.grid.precursor for x in (u, thick))
+    np.testing.assert_allclose(h0, np.asarray(problem.deposit.height) - problem.grid.precursor, atol=1e-9)
+    assert h1.sum() == pytest.approx(2 * h0.sum(), rel=1e-4)  # twice the film, the same footprint

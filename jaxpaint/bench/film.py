@@ -155,6 +155,59 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
             "verdicts": {k: v.as_dict() for k, v in found.items()}}
 
 
+def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterations: int = 20,
+                  t_end: float = 900.0, max_steps: int = 400, other_wash: bool = False) -> dict:
+    """A wash fitted on statistics (issue 15's synthetic wash): the fit is
+    :func:`jaxpaint.inverse.film_fit.wash_problem`'s 48 mm square (48 × 48 cells of 1 mm, seed 0)
+    from starts 2× off (ω_D ×2, μ ×½, r_c ×2) at the true paint :data:`STROKE`, comparing the
+    spectrum and edge statistics of its dried image with the target's. The target is the same
+    wash dried at the true paint with ``noise`` (share of its maximum) and, with ``blur``, a
+    [¼, ½, ¼] blur along rows; with ``other_wash``, another wash of the same paint instead: a 96 mm
+    square (96 × 96 cells, 28 discs: the same density of discs, another seed) whose statistics
+    are averaged over its tiles, so that no pixel and no disc of the fit corresponds to one of the
+    target. Returns the record (as :func:`recovery`'s, with the loss at the truth)."""
+    import warnings
+
+    from ..film.deposit import wash
+    from ..inverse.film_fit import WASH_DEFAULTS, wash_problem
+    from ..inverse.fit import run_fit
+    from ..inverse.identifiability import verdicts
+    from ..inverse.synthetic import blur_and_noise
+    from ..inverse.targets import Target
+
+    truth = {"paint.diffusivity_weight": STROKE["diffusivity"], "paint.viscosity": STROKE["viscosity"],
+             "paint.capillary_radius": STROKE["capillary_radius"]}
+    half, cells, blobs, tseed = (48e-3, 96, 28, 1) if other_wash else (24e-3, 48, WASH_DEFAULTS["blobs"], 0)
+    big = phase.FilmGrid(extent=(-half, half, -half, half), shape=(cells, cells), **PAPER)
+    deposit = {k: v for k, v in WASH_DEFAULTS.items() if k not in ("size", "seed", "blobs")}
+    paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in STROKE.items()})
+    state, stats = jax.jit(lambda s: phase.run(s, t_end, paint, big, max_steps=max_steps))(
+        wash(big, blobs=blobs, seed=tseed, **deposit))
+    clean = np.asarray(phase.dried_density(state, stats, big), np.float64)
+    if not np.all(np.isfinite(clean)):
+        raise RuntimeError("the target wash did not dry in its tries")
+    target = Target(density=blur_and_noise(clean, noise=noise, blur=blur, seed=seed), extent=big.extent,
+                    pixel_size=big.dx, kind="density", source="synthetic wash")
+    fixed = {k: v for k, v in STROKE.items() if k not in ("diffusivity", "viscosity", "capillary_radius")}
+    start = {k: v * (0.5 if k == "paint.viscosity" else 2.0) for k, v in truth.items()}
+    problem, _ = wash_problem(target, tuple(truth), fixed, pixels=48, film_seconds=t_end, init=start,
+                              bounds={k: (v / 10, v * 10) for k, v in truth.items()}, film_tries=max_steps)
+    u_true = jnp.asarray(problem.space.coords([truth[k] for k in problem.space.keys]), jnp.float32)
+    at_truth = float(problem.jitted("loss")(u_true))
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = run_fit(problem, start, iterations, method="lm", tolerance={"loss": 1e-6, "step": 1e-3})
+        found = verdicts(problem, jnp.asarray(res.u, jnp.float32), res.std, res.bound, correlation=res.correlation)
+    wall = time.perf_counter() - t0
+    return {"target": "another wash (96 mm, 28 discs, seed 1)" if other_wash else "the same wash",
+            "noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
+            "stop_reason": res.stop_reason, "loss": res.loss, "loss_at_truth": at_truth, "wall_s": wall,
+            "recovered_over_truth": {k: res.values[k] / truth[k] for k in truth},
+            "std_over_truth": {k: res.std[k] / truth[k] for k in truth},
+            "verdicts": {k: v.as_dict() for k, v in found.items()}}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m jaxpaint.bench.film", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="80 × 60 cells at 0.5 mm")
@@ -164,11 +217,19 @@ def main(argv=None) -> int:
     ap.add_argument("--recover", action="store_true", help="also fit (ω_D, μ, r_c) from starts 2× off")
     ap.add_argument("--noise", type=float, default=0.05, help="--recover: noise, share of the image's maximum")
     ap.add_argument("--blur", action="store_true", help="--recover: blur the target by [1/4, 1/2, 1/4]")
+    ap.add_argument("--wash", action="store_true",
+                    help="instead: fit a wash on statistics from starts 2x off (wash_recovery; --noise, --blur)")
+    ap.add_argument("--other-wash", action="store_true",
+                    help="--wash: the target is another wash of the same paint, not the same deposit")
     args = ap.parse_args(argv)
     if not 0.0 <= args.noise < 1.0:
         ap.error(f"--noise is a share of the image's maximum in [0, 1), got {args.noise!r}")
-    rec = measure(args.quick, args.t_end, args.max_steps)
-    if args.recover:
+    if args.wash:
+        rec = {"wash_recovery": wash_recovery(args.noise, args.blur, max_steps=args.max_steps,
+                                              other_wash=args.other_wash)}
+    else:
+        rec = measure(args.quick, args.t_end, args.max_steps)
+    if args.recover and not args.wash:
         rec["recovery"] = recovery(args.quick, args.noise, args.blur, t_end=args.t_end, max_steps=args.max_steps)
     print(json.dumps(rec, indent=2))
     if args.json:

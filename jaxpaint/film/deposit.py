@@ -31,8 +31,8 @@ benchmark's synthetic stroke and the film-start fits use by default.
 
 from __future__ import annotations
 
-import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -51,9 +51,20 @@ WATERCOLOUR_FILM = dict(viscosity=0.05, surface_tension=0.07, density=1000.0, ca
 PAPER = dict(paper_thickness=1e-4, paper_porosity=0.5, deposit_fraction=0.3, pinning=5e-6)
 
 
-def _soft(distance_past_edge, edge):
+def _xp(*values):
+    """jax.numpy where any of ``values`` is traced (a deposit refined by a fit, issue 15 item
+    4), else numpy (float64 construction, checked arguments)."""
+    return jnp if any(isinstance(v, jax.core.Tracer) for v in values) else np
+
+
+def _checked(*values) -> bool:
+    """Whether ``values`` are concrete (their ranges can be checked here)."""
+    return _xp(*values) is np
+
+
+def _soft(distance_past_edge, edge, xp=np):
     """½(1 − tanh(d/e)): 1 inside, ½ on the edge, 0 outside (Eq. 42b)."""
-    return 0.5 * (1.0 - np.tanh(distance_past_edge / edge))
+    return 0.5 * (1.0 - xp.tanh(distance_past_edge / edge))
 
 
 def stroke_profile(grid: phase.FilmGrid, length: float, width: float, angle: float = 0.0, bend: float = 0.0,
@@ -61,10 +72,13 @@ def stroke_profile(grid: phase.FilmGrid, length: float, width: float, angle: flo
                    ) -> tuple[np.ndarray, np.ndarray]:
     """(coverage in [0, 1] [H, W], across coordinate y' − arc (m) [H, W]) of a stroke on ``grid``
     (Eqs. 42a–b; ``centre`` default the grid's centre, ``angle`` in rad counter-clockwise from +x,
-    ``bend`` the sagitta over the width, ``load`` the painted share of the length from its start)."""
-    if not (length > 0 and width > 0 and edge > 0):
+    ``bend`` the sagitta over the width, ``load`` the painted share of the length from its start).
+    Differentiable in ``length``, ``width``, ``angle``, ``bend`` and ``load`` (jax arrays in,
+    jax arrays out; their ranges are then not checked)."""
+    xp = _xp(length, width, angle, bend, load)
+    if _checked(length, width, edge) and not (length > 0 and width > 0 and edge > 0):
         raise ValueError(f"a brush stroke needs length, width and edge > 0 (m), got {length!r}, {width!r}, {edge!r}")
-    if not 0.0 < load <= 1.0:
+    if _checked(load) and not 0.0 < load <= 1.0:
         raise ValueError(f"load is the painted share of the stroke's length in (0, 1], got {load!r}")
     h, w = grid.shape
     x0, x1, y0, y1 = grid.extent
@@ -72,14 +86,14 @@ def stroke_profile(grid: phase.FilmGrid, length: float, width: float, angle: flo
     x = x0 + (np.arange(w) + 0.5) * grid.dx - cx
     y = (y1 - (np.arange(h) + 0.5) * grid.dy - cy) if h > 1 else np.zeros(1)  # row 0 at the top (y1)
     X, Y = np.meshgrid(x, y)
-    c, s = math.cos(angle), math.sin(angle)
+    c, s = xp.cos(angle), xp.sin(angle)
     along, across = X * c + Y * s, -X * s + Y * c
-    across = across - bend * width * (np.cos(np.pi * np.clip(along / length, -0.5, 0.5)) - 2.0 / np.pi)
-    cover = _soft(np.abs(along) - 0.5 * length, edge)
+    across = across - bend * width * (xp.cos(np.pi * xp.clip(along / length, -0.5, 0.5)) - 2.0 / np.pi)
+    cover = _soft(xp.abs(along) - 0.5 * length, edge, xp)
     if h > 1:
-        cover = cover * _soft(np.abs(across) - 0.5 * width, edge)
-    if load < 1.0:
-        cover = cover * _soft(along - (load - 0.5) * length, edge)
+        cover = cover * _soft(xp.abs(across) - 0.5 * width, edge, xp)
+    if not _checked(load) or load < 1.0:
+        cover = cover * _soft(along - (load - 0.5) * length, edge, xp)
     return cover, across
 
 
@@ -90,13 +104,17 @@ def brush_stroke(grid: phase.FilmGrid, length: float = 30e-3, width: float = 8e-
     """The film a brush stroke leaves (module docstring, Eqs. 42a–c): ``length`` × ``width`` (m)
     of liquid ``thickness`` (m) over the grid's precursor, carrying pigment at ``concentration``
     (kg/m³, each of ``pigments``) with bristle ``streaks`` (amplitude in [0, 1)) of
-    ``streak_period`` (m) across it; nothing absorbed, deposited or evaporated; time 0."""
-    if not (thickness > 0 and concentration >= 0 and 0.0 <= streaks < 1.0 and streak_period > 0):
+    ``streak_period`` (m) across it; nothing absorbed, deposited or evaporated; time 0.
+    Differentiable in the geometry (:func:`stroke_profile`), ``thickness``, ``concentration``,
+    ``streaks`` and ``streak_period``."""
+    if _checked(thickness, concentration, streaks, streak_period) and not (
+            thickness > 0 and concentration >= 0 and 0.0 <= streaks < 1.0 and streak_period > 0):
         raise ValueError(f"a brush stroke needs thickness > 0 (m), concentration ≥ 0 (kg/m³), streaks in [0, 1) and "
                          f"streak_period > 0 (m); got {thickness!r}, {concentration!r}, {streaks!r}, {streak_period!r}")
     cover, across = stroke_profile(grid, length, width, angle, bend, load, centre, edge)
+    xp = _xp(cover, streaks, streak_period)
     film = thickness * cover
-    bristles = 1.0 + streaks * np.sin(2 * np.pi * across / streak_period) if grid.shape[0] > 1 else 1.0
+    bristles = 1.0 + streaks * xp.sin(2 * np.pi * across / streak_period) if grid.shape[0] > 1 else 1.0
     return _state(grid, film, concentration * film * bristles, pigments, dtype)
 
 
@@ -143,12 +161,9 @@ def _paint(density) -> np.ndarray:
     return np.where(np.isfinite(d), np.maximum(d, 0.0), 0.0)
 
 
-def footprint(density: np.ndarray, cell: float, smoothing: float = 0.5e-3, level: float = 0.5,
-              softness: float = 0.1) -> np.ndarray:
-    """The painted region of a stroke's density image [H, W] as a coverage in [0, 1] (Eq. 42d):
-    the density d smoothed by a Gaussian of σ = ``smoothing`` (m; ``cell`` the pixel size, m),
-    d_s, over its 95th percentile d_ref, covered by ½(1 + tanh((d_s/d_ref − ``level``)/``softness``)):
-    the contour at half the stroke's strong density is its edge."""
+def density_share(density: np.ndarray, cell: float, smoothing: float = 0.5e-3) -> np.ndarray:
+    """d_s/d_95 of Eq. 42d: the density [H, W] smoothed by a Gaussian of σ = ``smoothing`` (m;
+    ``cell`` the pixel size, m) over the 95th percentile of the smoothed image (numpy, float64)."""
     from scipy.ndimage import gaussian_filter
 
     d = _paint(density)
@@ -156,7 +171,23 @@ def footprint(density: np.ndarray, cell: float, smoothing: float = 0.5e-3, level
     d_ref = float(np.percentile(d_s, 95))
     if not d_ref > 0:
         raise ValueError("the target shows no paint to take a stroke's footprint from (its density is 0)")
-    return 0.5 * (1.0 + np.tanh((d_s / d_ref - level) / softness))
+    return d_s / d_ref
+
+
+def cover_at(share, level=0.5, softness: float = 0.1):
+    """½(1 + tanh((share − ``level``)/``softness``)) (Eq. 42d): the coverage of the contour at
+    ``level`` of the strong density; differentiable in ``level`` (a jax array in, one out)."""
+    xp = _xp(level)
+    return 0.5 * (1.0 + xp.tanh((xp.asarray(share) - level) / softness))
+
+
+def footprint(density: np.ndarray, cell: float, smoothing: float = 0.5e-3, level: float = 0.5,
+              softness: float = 0.1) -> np.ndarray:
+    """The painted region of a stroke's density image [H, W] as a coverage in [0, 1] (Eq. 42d):
+    the density d smoothed by a Gaussian of σ = ``smoothing`` (m; ``cell`` the pixel size, m),
+    d_s, over its 95th percentile d_ref, covered by ½(1 + tanh((d_s/d_ref − ``level``)/``softness``)):
+    the contour at half the stroke's strong density is its edge."""
+    return cover_at(density_share(density, cell, smoothing), level, softness)
 
 
 def load_map(density: np.ndarray, cover: np.ndarray, cell: float, smoothing: float = 2e-3) -> np.ndarray:
@@ -182,10 +213,11 @@ def painted(grid: phase.FilmGrid, cover: np.ndarray, thickness: float = 1e-4, co
     """A deposit of liquid ``thickness`` (m) over the coverage ``cover`` [H, W] (in [0, 1], on
     the grid's cells, row 0 at the top) with pigment at ``concentration`` (kg/m³) times ``load``
     [H, W] (default 1): h = h_p + h₀ cover, σ = c₀ h₀ cover load; nothing absorbed yet."""
-    cover = np.asarray(cover, np.float64)
+    xp = _xp(cover, thickness, concentration)
+    cover = xp.asarray(cover, np.float64 if xp is np else None)
     if cover.shape != tuple(grid.shape):
         raise ValueError(f"the coverage is {cover.shape}, the grid {tuple(grid.shape)}")
-    if not (thickness > 0 and concentration >= 0):
+    if _checked(thickness, concentration) and not (thickness > 0 and concentration >= 0):
         raise ValueError(f"a deposit needs thickness > 0 (m) and concentration ≥ 0 (kg/m³), got {thickness!r}, "
                          f"{concentration!r}")
     film = thickness * cover
@@ -194,11 +226,12 @@ def painted(grid: phase.FilmGrid, cover: np.ndarray, thickness: float = 1e-4, co
 
 
 def _state(grid, film, sigma, pigments, dtype) -> phase.FilmState:
-    sigma = np.repeat(np.asarray(sigma)[..., None], pigments, axis=-1)
+    sigma = jnp.repeat(jnp.asarray(sigma, dtype)[..., None], pigments, axis=-1)
     zeros = jnp.zeros(grid.shape, dtype)
     return phase.FilmState(height=jnp.asarray(film + grid.precursor, dtype), suspended=jnp.asarray(sigma, dtype),
                            deposited=jnp.zeros(sigma.shape, dtype), pore_pigment=jnp.zeros(sigma.shape, dtype),
                            depth=zeros, evaporated=zeros, time=jnp.zeros((), dtype))
 
 
-__all__ = ["PAPER", "WATERCOLOUR_FILM", "brush_stroke", "footprint", "load_map", "painted", "stroke_profile", "wash"]
+__all__ = ["PAPER", "WATERCOLOUR_FILM", "brush_stroke", "cover_at", "density_share", "footprint", "load_map", "painted",
+           "stroke_profile", "wash"]

@@ -24,7 +24,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ..film import phase
-from ..film.deposit import PAPER, WATERCOLOUR_FILM, brush_stroke, footprint, load_map, painted, wash
+from ..film.deposit import (PAPER, WATERCOLOUR_FILM, brush_stroke, cover_at, density_share, load_map, painted,
+                            wash)
 from .fit import ParamSpace, compiled_on
 from .losses import image_loss, residuals
 
@@ -53,6 +54,10 @@ class FilmFitProblem:
     loss_weights: dict[str, float] = field(default_factory=lambda: {"l2": 1.0})
     levels: int = 3
     about: dict = field(default_factory=dict)  # how the deposit was made (params.json's "film")
+    # the deposit as a function of its latent geometry (``deposit.NAME`` keys of ``space``,
+    # issue 15 item 4): ``geometry(**{NAME: value})`` → FilmState; None: ``deposit`` is fixed
+    geometry: object = None
+    geometry_keys: tuple = ()
     # what FitProblem's callers read: a film fit compares densities on its own grid, no bounds
     # other than the search range, no stability limits
     normalise: bool = False  # compare shapes only: the image scaled to the target's total (a photo)
@@ -72,9 +77,13 @@ class FilmFitProblem:
                              f"{self.film_tries!r}")
         for k in self.space.keys:
             mat, name = k.split(".")
+            if mat == "deposit" and self.geometry is not None and name in self.geometry_keys:
+                continue
             if mat != "paint" or name not in FILM_KEYS:
-                raise ValueError(f"a film fit's parameters are paint.NAME with NAME one of {', '.join(FILM_KEYS)}; "
-                                 f"got {k!r}")
+                latent = (f", or deposit.NAME with NAME one of {', '.join(self.geometry_keys)}"
+                          if self.geometry is not None else "")
+                raise ValueError(f"a film fit's parameters are paint.NAME with NAME one of {', '.join(FILM_KEYS)}"
+                                 f"{latent}; got {k!r}")
         if tuple(self.deposit.height.shape) != tuple(self.grid.shape):
             raise ValueError(f"the deposit's fields are {tuple(self.deposit.height.shape)}, the grid is "
                              f"{tuple(self.grid.shape)}")
@@ -95,15 +104,24 @@ class FilmFitProblem:
     def pixel_size(self) -> float:
         return self.grid.dx
 
+    def _fitted(self, u, material: str) -> dict:
+        values = self.space.values(u)
+        return {k.split(".")[1]: values[i] for i, k in enumerate(self.space.keys) if k.startswith(material + ".")}
+
     def paint_at(self, u) -> phase.FilmPaint:
         """The film's paint with the fitted parameters at coordinates ``u``."""
-        values = self.space.values(u)
-        changes = {FILM_KEYS[k.split(".")[1]]: values[i] for i, k in enumerate(self.space.keys)}
+        changes = {FILM_KEYS[name]: v for name, v in self._fitted(u, "paint").items()}
         return dataclasses.replace(self.paint, **changes)
+
+    def deposit_at(self, u) -> phase.FilmState:
+        """The brush deposit with its latent geometry (``deposit.NAME`` keys) at ``u``."""
+        latent = self._fitted(u, "deposit")
+        return self.geometry(**latent) if latent else self.deposit
 
     def dried_state(self, u) -> tuple[phase.FilmState, phase.RunStats]:
         """The film at ``film_seconds`` from the deposit, with the paint at ``u``."""
-        return phase.run(self.deposit, self.film_seconds, self.paint_at(u), self.grid, max_steps=self.film_tries)
+        return phase.run(self.deposit_at(u), self.film_seconds, self.paint_at(u), self.grid,
+                         max_steps=self.film_tries)
 
     def observe(self, u) -> Float[Array, "h w"]:
         """The dried image [H, W] (kg/m², summed over pigments; NaN if the film did not finish)."""
@@ -156,6 +174,13 @@ DEPOSIT_OPTIONS = {"band": ("length", "width", "angle", "bend", "load", "thickne
                             "streaks", "streak_period"),
                    "footprint": ("thickness", "concentration", "footprint_smoothing", "load_smoothing")}
 PAINT_OPTIONS = tuple(k for k in WATERCOLOUR_FILM)
+# the deposit's latent geometry a film_stroke fit may refine with the paint (``deposit.NAME`` in
+# [fit] params; issue 15 item 4), with their default search ranges (factors of the start, or
+# absolute where the quantity is a share)
+LATENT = {"footprint": ("thickness", "level"), "band": ("thickness", "length", "width", "load", "streaks")}
+LATENT_RANGE = {"thickness": ("factor", 10.0), "length": ("factor", 1.5), "width": ("factor", 2.0),
+                "level": ("absolute", (0.2, 0.8)), "load": ("absolute", (0.05, 1.0)),
+                "streaks": ("absolute", (0.01, 0.99))}
 FILM_OPTIONS = tuple(dict.fromkeys(DEPOSIT_OPTIONS["band"] + DEPOSIT_OPTIONS["footprint"] + tuple(PAPER)
                                    + PAINT_OPTIONS))
 # film_wash's deposit (jaxpaint.film.deposit.wash, Eq. 42f) and the side of its square (m)
@@ -189,7 +214,7 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
     if deposit not in DEPOSITS:
         raise ValueError(f"film_stroke: deposit must be one of {', '.join(DEPOSITS)}, got {deposit!r}")
     opts = _film_options(f"film_stroke ({deposit} deposit)", options,
-                         DEPOSIT_OPTIONS[deposit] + tuple(PAPER) + PAINT_OPTIONS, params)
+                         DEPOSIT_OPTIONS[deposit] + tuple(PAPER) + PAINT_OPTIONS, params, LATENT[deposit])
     x0, x1, y0, y1 = map(float, target.extent)
     w = min(int(pixels), target.density.shape[1])
     h = max(2, int(round(w * (y1 - y0) / (x1 - x0))))
@@ -199,11 +224,16 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
     geometry = {"kind": deposit}
     if deposit == "footprint":
         fp = {k: float(opts.pop(k, v)) for k, v in dict(footprint_smoothing=0.5e-3, load_smoothing=2e-3).items()}
-        cover = footprint(image, grid.dx, fp["footprint_smoothing"])
-        load = load_map(image, cover, grid.dx, fp["load_smoothing"])
-        film = {k: float(opts.pop(k)) for k in ("thickness", "concentration") if k in opts}
+        share = density_share(image, grid.dx, fp["footprint_smoothing"])
+        load = load_map(image, cover_at(share), grid.dx, fp["load_smoothing"])
+        film = {"thickness": 1e-4, "concentration": 50.0, "level": 0.5,
+                **{k: float(opts.pop(k)) for k in ("thickness", "concentration") if k in opts}}
         geometry.update(fp, **film)
-        state = painted(grid, cover, load=load, **film)
+
+        def laid(thickness=film["thickness"], level=film["level"]):
+            # the load map stays the one of the starting contour (Eq. 42e is not differentiable)
+            return painted(grid, cover_at(share, level), thickness=thickness, concentration=film["concentration"],
+                           load=load)
     else:
         if from_target:
             geo = stroke_geometry(target.density, extent=target.extent)
@@ -213,15 +243,21 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
         geometry.update({k: float(opts.pop(k)) for k in DEPOSIT_OPTIONS["band"] if k in opts})
         if not {"length", "width"} <= set(geometry):
             raise ValueError("film_stroke: give the stroke's length and width in options, or from_target = true")
-        state = brush_stroke(grid, **{k: v for k, v in geometry.items() if k != "kind"})
-    paint, start, space, fixed = _paint_and_space(opts, params, init, bounds)
+        band = {"thickness": 1e-4, "streaks": 0.0, "load": 1.0, **{k: v for k, v in geometry.items() if k != "kind"}}
+        geometry.update(thickness=band["thickness"], streaks=band["streaks"], load=band["load"])
+
+        def laid(**latent):
+            return brush_stroke(grid, **{**band, **latent})
+    state = laid()
+    latent = {k: geometry[k.split(".")[1]] for k in params if k.startswith("deposit.")}
+    paint, start, space, fixed = _paint_and_space(opts, params, init, bounds, latent)
     about = {"grid": [h, w], "cell_m": grid.dx, "film_seconds": film_seconds,
              "deposit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in geometry.items()},
              "paper": {k: getattr(grid, k) for k in PAPER}, "paint_fixed": _unfitted(fixed, params)}
     problem = FilmFitProblem(state, grid, paint, space, image,
                              film_seconds=film_seconds, film_tries=film_tries,
                              loss_weights=dict(loss_weights or {"l2": 1.0}), normalise=target.kind != "density",
-                             about=about)
+                             about=about, geometry=laid, geometry_keys=LATENT[deposit])
     return problem, start
 
 
@@ -266,8 +302,9 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     return problem, start
 
 
-def _film_options(scene: str, options: dict | None, known: tuple, params) -> dict:
-    """``options`` checked: every key known, every value a finite number; ``params`` film keys."""
+def _film_options(scene: str, options: dict | None, known: tuple, params, latent: tuple = ()) -> dict:
+    """``options`` checked: every key known, every value a finite number; ``params`` film keys
+    (``paint.NAME``, or ``deposit.NAME`` with NAME in ``latent``)."""
     opts = dict(options or {})
     unknown = sorted(set(opts) - set(known))
     if unknown:
@@ -277,28 +314,40 @@ def _film_options(scene: str, options: dict | None, known: tuple, params) -> dic
             raise ValueError(f"{scene} option {k!r} must be a number, got {v!r}")
     for k in params:
         mat, _, name = k.partition(".")
+        if mat == "deposit" and name in latent:
+            continue
         if mat != "paint" or name not in FILM_KEYS:
-            raise ValueError(f"{scene} fits paint.NAME with NAME one of {', '.join(FILM_KEYS)}; got {k!r}")
+            also = f", or deposit.NAME with NAME one of {', '.join(latent)}" if latent else ""
+            raise ValueError(f"{scene} fits paint.NAME with NAME one of {', '.join(FILM_KEYS)}{also}; got {k!r}")
     return opts
 
 
-def _paint_and_space(opts: dict, params, init: dict | None, bounds: dict | None):
+def _paint_and_space(opts: dict, params, init: dict | None, bounds: dict | None, latent: dict | None = None):
     """(the film paint: :data:`WATERCOLOUR_FILM` with the remaining ``opts``, the start values
-    of ``params`` (``init`` or the paint's), their :class:`ParamSpace`, the fixed values)."""
+    of ``params`` (``init``, else the paint's or, for ``deposit.NAME``, the deposit's ``latent``
+    value), their :class:`ParamSpace` (``bounds``, else start/100 … start·100, the deposit's
+    :data:`LATENT_RANGE`), the fixed values)."""
     fixed = {**WATERCOLOUR_FILM, **{k: float(v) for k, v in opts.items()}}
     paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in fixed.items()})
-    init = dict(init or {})
-    start = {k: float(init.get(k, fixed[FILM_KEYS[k.split(".")[1]]])) for k in params}
+    init, latent, bounds = dict(init or {}), dict(latent or {}), {k: tuple(v) for k, v in (bounds or {}).items()}
+    start = {k: float(init.get(k, latent[k] if k in latent else fixed[FILM_KEYS[k.split(".")[1]]])) for k in params}
     for k, v in start.items():
         if not v > 0:
             raise ValueError(f"{k}: the start value is {v}; give a positive start in [fit.init] "
                              "(parameters are fitted in log space)")
-    space = ParamSpace.create(tuple(params), bounds={k: tuple(v) for k, v in (bounds or {}).items()}, around=start)
+    for k in latent:
+        kind, span = LATENT_RANGE[k.split(".")[1]]
+        if k not in bounds:
+            bounds[k] = (start[k] / span, start[k] * span) if kind == "factor" else span
+        if not bounds[k][0] < start[k] < bounds[k][1]:
+            raise ValueError(f"{k}: the start {start[k]:g} is outside its search range {bounds[k]}; give "
+                             f"[fit.init] or [fit.bounds]")
+    space = ParamSpace.create(tuple(params), bounds=bounds, around=start)
     return paint, start, space, fixed
 
 
 def _unfitted(fixed: dict, params) -> dict:
-    fitted = {FILM_KEYS[p.split(".")[1]] for p in params}
+    fitted = {FILM_KEYS[p.split(".")[1]] for p in params if p.startswith("paint.")}
     return {k: v for k, v in fixed.items() if k not in fitted}
 
 

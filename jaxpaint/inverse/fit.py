@@ -70,7 +70,8 @@ class ParamSpace:
             raise ValueError("a fit needs at least one parameter")
         lo, hi = [], []
         for k in keys:
-            split_key(k)
+            if not k.startswith("deposit."):  # (a film fit's latent deposit geometry: film_fit.LATENT)
+                split_key(k)
             if k in bounds:
                 a, b = bounds[k]
             else:

@@ -205,15 +205,16 @@ def _check_target(tg: dict, fit_dir: Path):
         _number(tg["pixels"], "[target] pixels", integer=True)
 
 
-def _check_params(names, materials: tuple[str, ...]) -> list[str]:
+def _check_params(names, materials: tuple[str, ...], latent: tuple[str, ...] = ()) -> list[str]:
     """[fit] params: distinct ``MATERIAL.PARAM`` names of the parameter table
-    (:data:`jaxpaint.params.PARAMS`) and the scene's ``materials``; a misspelt one is named with
-    the closest valid name."""
+    (:data:`jaxpaint.params.PARAMS`) and the scene's ``materials``, or ``deposit.NAME`` of the
+    deposit's ``latent`` geometry (a film_stroke); a misspelt one is named with the closest valid
+    name."""
     from ..params import PARAMS
 
     if not isinstance(names, list) or not names:
         raise ValueError("fit.toml [fit]: 'params' must list at least one MATERIAL.PARAM")
-    valid = [f"{m}.{p}" for m in materials for p in PARAMS]
+    valid = [f"{m}.{p}" for m in materials for p in PARAMS] + [f"deposit.{n}" for n in latent]
     for key in names:
         if key in valid:
             continue
@@ -229,14 +230,14 @@ def _check_params(names, materials: tuple[str, ...]) -> list[str]:
     return names
 
 
-def _check_fit(fit: dict, materials: tuple[str, ...]):
+def _check_fit(fit: dict, materials: tuple[str, ...], latent: tuple[str, ...] = ()):
     """[fit]: every key and value; ``params`` first, so that a misspelling there is named as such
     and not as an unknown [fit.init] or [fit.bounds] entry."""
     from ..film.drying import Drying
     from .fit import LAYERS
     from .losses import LOSSES
 
-    params = _check_params(fit.get("params"), materials)
+    params = _check_params(fit.get("params"), materials, latent)
     _number(fit.get("iterations", 30), "[fit] iterations", integer=True)
     _number(fit.get("starts", 1), "[fit] starts", integer=True)
     for key in ("lr", "clip"):
@@ -316,11 +317,18 @@ def read_fit_toml(fit_dir: Path) -> dict:
     _check_target(cfg["target"], Path(fit_dir))
     if _film_start(cfg["scene"]):
         cfg["fit"].setdefault("layer", "film")
-    _check_fit(cfg["fit"], materials)
+    _check_fit(cfg["fit"], materials, _latent(cfg["scene"]))
     _check_film_start(cfg)
     if _statistics_only(cfg["fit"]) and cfg["scene"].get("dim", 3) != 3:
         raise ValueError("fit.toml: a fit on statistics (spectrum/edge) needs a 3D scene (an image)")
     return cfg
+
+
+def _latent(sc: dict) -> tuple[str, ...]:
+    """The deposit's latent geometry a film_stroke may fit (``deposit.NAME``; issue 15 item 4)."""
+    from .film_fit import DEPOSITS, LATENT
+
+    return LATENT[sc.get("deposit", DEPOSITS[0])] if sc.get("preset") == "film_stroke" else ()
 
 
 def _film_start(sc: dict) -> bool:
@@ -354,7 +362,12 @@ def _check_film_start(cfg: dict):
                 raise ValueError(f"fit.toml: film_wash fits the statistics of one scan: {key} is for film_stroke")
     elif _statistics_only(ft):
         raise ValueError(f"fit.toml [fit]: {name} compares images pixel by pixel: give a loss with l2")
+    if ("images" in cfg["target"] or "held_out" in ft) and any(k.startswith("deposit.") for k in ft["params"]):
+        raise ValueError("fit.toml [fit] params: a joint fit or held-out scans share the paint, not the deposit: "
+                         "the deposit's geometry (deposit.NAME) is per scan and not fitted with several scans yet")
     for k in ft["params"]:
+        if k.startswith("deposit."):
+            continue
         if k.split(".")[1] not in FILM_KEYS:
             raise ValueError(f"fit.toml [fit] params: {k!r} is not a film parameter; {name} fits paint.NAME with "
                              f"NAME one of {', '.join(FILM_KEYS)}")
