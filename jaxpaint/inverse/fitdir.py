@@ -43,6 +43,19 @@ statistics are averaged over tiles of the simulated image's size. ``preset`` may
 fitting scene of :mod:`jaxpaint.scenes.fitting` (``mottled_wash``,
 ``recovery_band``).
 
+Scenes that start in the film phase (a brush deposit on the paper, no SPH run;
+:mod:`jaxpaint.inverse.film_fit`, docs/model.md §12.3): ``preset = "film_stroke"`` (the
+target's footprint, or ``deposit = "band"``; pixel losses) and ``preset = "film_wash"`` (a
+wet-in-wet wash of its own, compared by statistics only). Their ``[fit] params`` are
+``paint.NAME`` film parameters and, for a film_stroke fitted to one scan, ``deposit.NAME``: the
+deposit's geometry refined with the paint (footprint: ``thickness``, ``level`` of its contour;
+band: ``thickness``, ``length``, ``width``, ``load``, ``streaks``)::
+
+    [scene]
+    preset = "film_stroke"
+    [fit]
+    params = ["paint.viscosity", "paint.capillary_radius", "deposit.thickness", "deposit.level"]
+
 :func:`read_fit_toml` checks every key and value before anything is read or built: an unknown
 key or name is reported with the closest valid one, the fitted ``params`` against the parameter
 table (docs/model.md §8.1) and the scene's materials (known from the scene registry without
