@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from jaxpaint.cli import STROKE_MARGIN, _film_start_grid, build_parser, main
 from jaxpaint.film import deposit as dep
@@ -26,7 +27,8 @@ STROKE = ["--set", f"length={L}", "--set", f"width={W}", "--set", f"thickness={H
 @pytest.fixture(scope="module")
 def stroke(tmp_path_factory):
     out = tmp_path_factory.mktemp("film_stroke")
-    code = main(["simulate", "film_stroke", "--film", "600", "--frames", "3", "--resolution", str(1 / CELL),
+    # 30 frames: their times (k 600/29 s) are not float32 numbers, the film's time is
+    code = main(["simulate", "film_stroke", "--film", "600", "--frames", "30", "--resolution", str(1 / CELL),
                  "--quiet", "--out", str(out), *STROKE])
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
@@ -50,6 +52,9 @@ def test_a_stroke_writes_the_dried_paper_its_fields_an_animation_and_a_summary(s
     for name in ("film.gif", "film.npz", "film_final.png", "summary.json"):
         assert (out / name).stat().st_size > 0
     assert not (out / "state.npz").exists()  # no SPH run
+    assert summary["film"]["frame_times"] == pytest.approx(np.linspace(0.0, 600.0, 30), rel=1e-6)
+    with Image.open(out / "film.gif") as gif:
+        assert gif.size[0] == summary["grid"][1]
     assert summary["scene"] == "film_stroke" and summary["film_seconds"] == 600.0
     assert summary["film"]["seconds"] == pytest.approx(600.0, rel=1e-6)
     # the box around the band: 5 mm of paper on every side, in 0.5 mm cells

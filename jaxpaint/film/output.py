@@ -3,8 +3,12 @@
 :func:`write_film` takes a :class:`jaxpaint.film.phase.FilmRun` and writes to a directory
 ``film.npz`` (the final fields and the grid), ``film_final.png`` (the dried paper by
 Kubelka–Munk, docs/model.md §9.1, at the grid's resolution), with frames ``film.gif`` (the
-pigment on the paper and in the film, frame by frame), and returns the summary record
-(budgets at the hand-off and the end, tries, the hand-off's moving share).
+pigment on the paper and in the film, frame by frame; identical frames are merged by the
+GIF, the record's ``frame_times`` (s) are the states'), and returns the summary record (budgets
+at the film's start and end, tries, the hand-off's moving share). The start is the SPH
+hand-off (:func:`jaxpaint.film.phase.after_sph`) or, for a scene that starts in the film phase,
+the brush deposit (:func:`jaxpaint.film.phase.carry`; ``budgets["hand_off"]`` is then the
+deposit's and the moving share 0).
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ def write_film(run: phase.FilmRun, out, pigment_names=(), min_height: int = 64) 
     sref = km.suggest_reference_density(dried)
     png = save_image(film_colour(dried, pigment_names, sref), out / "film_final.png", min_height=min_height)
     files = [png.name, "film.npz"]
+    times = [float(s.time) for s in run.frames]
     if len(run.frames) > 1:
         images = [film_colour(np.asarray(phase.dried(s, grid)), pigment_names, sref) for s in run.frames]
         files.append(animate_images(images, out / "film.gif", min_height=min_height).name)
@@ -60,7 +65,7 @@ def write_film(run: phase.FilmRun, out, pigment_names=(), min_height: int = 64) 
                        "evaporation_rate", "edge_exponent", "settling_velocity")},
             "budgets": {"hand_off": rec(b0), "end": rec(b1)},
             "liquid_drift": (b1["liquid_total"] - b0["liquid_total"]) / max(b0["liquid_total"], 1e-300),
-            "files": files}
+            "frame_times": times, "files": files}
 
 
 __all__ = ["film_colour", "write_film"]

@@ -462,17 +462,23 @@ def carry(state: FilmState, seconds: float, paint: FilmPaint, grid: FilmGrid, fr
     if not seconds > 0:
         raise ValueError(f"the film phase: seconds must be > 0, got {seconds!r}")
     t0 = float(state.time)
-    end = t0 + float(seconds)
-    targets = t0 + np.linspace(0.0, seconds, frames)[1:] if frames > 1 else np.zeros(0)
+    # the frame times and the end in the state's own precision: the run stops at exactly these
+    # (a float64 goal that float32 rounds down would never be reached)
+    goals = t0 + np.append(np.linspace(0.0, seconds, frames)[1:-1] if frames > 2 else np.zeros(0), seconds)
+    goals = [float(g) for g in goals.astype(np.dtype(state.height.dtype))]
+    end = goals[-1]
     st, recorded, acc, rej = state, ([state] if frames > 0 else []), 0, 0
     dt = 1e-3
-    for goal in list(targets) + [end]:
-        while float(st.time) < goal * (1 - 1e-12):
+    for goal in goals:
+        while float(st.time) < goal:
             st, stats = _RUN(st, goal, paint, grid=grid, dt0=dt, controller=controller, max_steps=chunk)
-            acc, rej, dt = acc + int(stats.accepted), rej + int(stats.rejected), float(stats.dt)
+            tries = int(stats.accepted) + int(stats.rejected)
+            acc, rej, dt = acc + int(stats.accepted), rej + tries - int(stats.accepted), float(stats.dt)
             if progress is not None:
                 progress(float(st.time) - t0, seconds)
-            if acc + rej >= max_tries and float(st.time) < goal * (1 - 1e-12):
+            if tries == 0:  # the run saw its end reached (round-off of the goal): nothing left to do
+                break
+            if acc + rej >= max_tries and float(st.time) < goal:
                 raise RuntimeError(f"the film phase reached t = {float(st.time) - t0:.4g} s of {seconds:g} s in "
                                    f"{acc + rej} tries ({rej} rejected, last Δt {dt:.3g} s): raise max_tries or "
                                    f"coarsen the grid")
