@@ -69,6 +69,10 @@ def _fit_dir(tmp_path: Path, toml: str, image: str | None = "png") -> Path:
     (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "dry"'), "png", "'dry'"),
     (GOOD.replace("iterations = 2", "iterations = 2\nfilm_seconds = 600"), "png", 'film_seconds needs layer = "film"'),
     (GOOD.replace("iterations = 2", 'iterations = 2\nlayer = "film"\nfilm_seconds = -1'), "png", "film_seconds"),
+    (GOOD.replace("iterations = 2", 'iterations = 2\njacobian = "fd"'), "png", 'needs method = "lm"'),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nmethod = "lm"\njacobian = "secant"'), "png", "'secant'"),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nmethod = "lm"\nfd_step = 0.1'), "png", 'fd_step needs jacobian'),
+    (GOOD.replace("iterations = 2", 'iterations = 2\nmethod = "lm"\njacobian = "fd"\nfd_step = 0'), "png", "fd_step"),
 ])
 def test_bad_fit_directory_is_a_named_error(tmp_path, capsys, toml, image, fragment):
     d = _fit_dir(tmp_path, toml, image)

@@ -120,8 +120,10 @@ def measure(quick: bool = False, t_end: float = 600.0, max_steps: int = 400, dty
 
 
 def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed: int = 3, iterations: int = 15,
-             t_end: float = 600.0, max_steps: int = 400) -> dict:
-    """The fit from starts 2× off of the module docstring; returns its record."""
+             t_end: float = 600.0, max_steps: int = 400, latent: tuple[str, ...] = ()) -> dict:
+    """The fit from starts 2× off of the module docstring; returns its record. ``latent``:
+    the deposit's geometry (:data:`DEPOSIT` keys, e.g. "thickness", "width") fitted with the
+    paint (issue 15 item 4), each started 1.5× off (×1.5 for the thickness, ÷1.5 for the rest)."""
     import warnings
 
     from ..inverse.film_fit import FilmFitProblem, film_space
@@ -133,15 +135,19 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
     truth = {"paint.diffusivity_weight": STROKE["diffusivity"], "paint.viscosity": STROKE["viscosity"],
              "paint.capillary_radius": STROKE["capillary_radius"]}
     start = {k: v * (0.5 if k == "paint.viscosity" else 2.0) for k, v in truth.items()}
+    for name in latent:
+        truth[f"deposit.{name}"] = DEPOSIT[name]
+        start[f"deposit.{name}"] = DEPOSIT[name] * (1.5 if name == "thickness" else 1 / 1.5)
     paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in STROKE.items()})
     space = film_space(truth)
     deposit = stroke_deposit(grid)
+    geometry = {"geometry": (lambda **kw: stroke_deposit(grid, **kw)), "geometry_keys": tuple(latent)}
     clean_problem = FilmFitProblem(deposit, grid, paint, space, np.zeros(grid.shape), film_seconds=t_end,
-                                   film_tries=max_steps)
+                                   film_tries=max_steps, **geometry)
     u_true = jnp.asarray(space.coords([truth[k] for k in space.keys]), jnp.float32)
     clean = np.asarray(clean_problem.jitted("observe")(u_true), np.float64)
     target = blur_and_noise(clean, noise=noise, blur=blur, seed=seed)
-    problem = FilmFitProblem(deposit, grid, paint, space, target, film_seconds=t_end, film_tries=max_steps)
+    problem = FilmFitProblem(deposit, grid, paint, space, target, film_seconds=t_end, film_tries=max_steps, **geometry)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -149,14 +155,14 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
         found = verdicts(problem, jnp.asarray(res.u, jnp.float32), res.std, res.bound)
     wall = time.perf_counter() - t0
     return {"noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
-            "stop_reason": res.stop_reason, "loss": res.loss, "wall_s": wall,
+            "stop_reason": res.stop_reason, "loss": res.loss, "wall_s": wall, "latent": list(latent),
             "recovered_over_truth": {k: res.values[k] / truth[k] for k in truth},
             "std_over_truth": {k: res.std[k] / truth[k] for k in truth},
             "verdicts": {k: v.as_dict() for k, v in found.items()}}
 
 
 def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterations: int = 20,
-                  t_end: float = 900.0, max_steps: int = 400, other_wash: bool = False) -> dict:
+                  t_end: float = 900.0, max_steps: int = 400, other_wash: bool = False, jacobian: str = "ad") -> dict:
     """A wash fitted on statistics (issue 15's synthetic wash): the fit is
     :func:`jaxpaint.inverse.film_fit.wash_problem`'s 48 mm square (48 × 48 cells of 1 mm, seed 0)
     from starts 2× off (ω_D ×2, μ ×½, r_c ×2) at the true paint :data:`STROKE`, comparing the
@@ -165,7 +171,9 @@ def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterat
     [¼, ½, ¼] blur along rows; with ``other_wash``, another wash of the same paint instead: a 96 mm
     square (96 × 96 cells, 28 discs: the same density of discs, another seed) whose statistics
     are averaged over its tiles, so that no pixel and no disc of the fit corresponds to one of the
-    target. Returns the record (as :func:`recovery`'s, with the loss at the truth)."""
+    target. ``jacobian``: Levenberg–Marquardt's (:func:`jaxpaint.inverse.fit.run_fit`; "fd":
+    central differences at ±0.1 in u). Returns the record (as :func:`recovery`'s, with the loss
+    at the truth)."""
     import warnings
 
     from ..film.deposit import wash
@@ -197,10 +205,11 @@ def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterat
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = run_fit(problem, start, iterations, method="lm", tolerance={"loss": 1e-6, "step": 1e-3})
+        res = run_fit(problem, start, iterations, method="lm", tolerance={"loss": 1e-6, "step": 1e-3},
+                      jacobian=jacobian)
         found = verdicts(problem, jnp.asarray(res.u, jnp.float32), res.std, res.bound, correlation=res.correlation)
     wall = time.perf_counter() - t0
-    return {"target": "another wash (96 mm, 28 discs, seed 1)" if other_wash else "the same wash",
+    return {"jacobian": jacobian, "target": "another wash (96 mm, 28 discs, seed 1)" if other_wash else "the same wash",
             "noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
             "stop_reason": res.stop_reason, "loss": res.loss, "loss_at_truth": at_truth, "wall_s": wall,
             "recovered_over_truth": {k: res.values[k] / truth[k] for k in truth},
@@ -219,6 +228,10 @@ def main(argv=None) -> int:
     ap.add_argument("--blur", action="store_true", help="--recover: blur the target by [1/4, 1/2, 1/4]")
     ap.add_argument("--wash", action="store_true",
                     help="instead: fit a wash on statistics from starts 2x off (wash_recovery; --noise, --blur)")
+    ap.add_argument("--latent", default="", help="--recover: deposit geometry fitted with the paint, "
+                    "comma-separated DEPOSIT keys (e.g. thickness,width)")
+    ap.add_argument("--jacobian", choices=("ad", "fd"), default="ad",
+                    help="--wash: Levenberg-Marquardt's Jacobian (fd: central differences)")
     ap.add_argument("--other-wash", action="store_true",
                     help="--wash: the target is another wash of the same paint, not the same deposit")
     args = ap.parse_args(argv)
@@ -226,11 +239,16 @@ def main(argv=None) -> int:
         ap.error(f"--noise is a share of the image's maximum in [0, 1), got {args.noise!r}")
     if args.wash:
         rec = {"wash_recovery": wash_recovery(args.noise, args.blur, max_steps=args.max_steps,
-                                              other_wash=args.other_wash)}
+                                              other_wash=args.other_wash, jacobian=args.jacobian)}
     else:
         rec = measure(args.quick, args.t_end, args.max_steps)
     if args.recover and not args.wash:
-        rec["recovery"] = recovery(args.quick, args.noise, args.blur, t_end=args.t_end, max_steps=args.max_steps)
+        latent = tuple(k for k in args.latent.split(",") if k)
+        unknown = [k for k in latent if k not in DEPOSIT]
+        if unknown:
+            ap.error(f"--latent: {', '.join(unknown)} not among the deposit's keys {', '.join(DEPOSIT)}")
+        rec["recovery"] = recovery(args.quick, args.noise, args.blur, t_end=args.t_end, max_steps=args.max_steps,
+                                   latent=latent)
     print(json.dumps(rec, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

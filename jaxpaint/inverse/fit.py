@@ -52,6 +52,9 @@ from ..step import rollout
 from .losses import image_loss, residuals
 
 
+JACOBIANS = ("ad", "fd")  # how Levenberg–Marquardt takes J: forward mode, or central differences
+
+
 @dataclass(frozen=True)
 class ParamSpace:
     """Bounded log-space coordinates for the fitted ``keys`` (``MATERIAL.PARAM``)."""
@@ -672,7 +675,8 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
             out_dir: str | Path | None = None, resume: bool = False, starts: int = 1, probe_iterations: int = 3,
             start_spread: float = 2.0, progress: bool = False, uncertainty: bool = True,
             stop_after: int | None = None, method: str = "adam", damping: float = 1e-2,
-            max_step: float = 0.25, tolerance: Tolerance | dict | None = None) -> FitResult:
+            max_step: float = 0.25, tolerance: Tolerance | dict | None = None, jacobian: str = "ad",
+            fd_step: float = 0.1) -> FitResult:
     """Fit ``problem.space.keys`` starting from ``init`` (values); see the module docstring.
 
     ``iterations`` is the budget: before each step the fit tests ``tolerance`` (a
@@ -694,6 +698,12 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
     non-finite trial (never applied). ``damping`` is the first λ. With correlated parameters of
     very different sensitivity (here K ∝ r_c/μ_v ties r_c to μ_v, and ω_D moves the image 100×
     less) Adam's per-coordinate steps wander; Gauss–Newton steps follow the valley.
+
+    ``jacobian="fd"`` (LM only; issue 15 item 3): J by central differences of the residuals at
+    ±``fd_step`` in each coordinate u (2p + 1 forward runs, no reverse or forward-mode pass),
+    for images that are rough in a parameter on scales below the step (a film's adaptive steps,
+    a particle crossing a cell), where the derivative at a point measures the roughness and not
+    the trend; the Laplace std then uses the same Jacobian.
     """
     space = problem.space
     missing = [k for k in space.keys if k not in init]
@@ -702,9 +712,16 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
     if method not in ("adam", "lm"):
         raise ValueError(f"method must be 'adam' or 'lm', got {method!r}")
     tol = Tolerance.create(tolerance)
+    if jacobian not in JACOBIANS:
+        raise ValueError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {jacobian!r}")
+    if jacobian == "fd" and method != "lm":
+        raise ValueError('jacobian = "fd" is for method = "lm" (Adam takes the reverse-mode gradient)')
+    if not (isinstance(fd_step, (int, float)) and fd_step > 0):
+        raise ValueError(f"fd_step must be > 0 (a step in the fit coordinates u), got {fd_step!r}")
     if method == "lm":
         return _run_lm(problem, init, iterations, damping=damping, max_step=max_step, out_dir=out_dir, resume=resume,
-                       progress=progress, uncertainty=uncertainty, stop_after=stop_after, tol=tol)
+                       progress=progress, uncertainty=uncertainty, stop_after=stop_after, tol=tol,
+                       fd_step=fd_step if jacobian == "fd" else None)
     value_and_grad = problem.jitted("value_and_grad")
     out = Path(out_dir) if out_dir else None
     hist_path = out / "history.jsonl" if out else None
@@ -771,24 +788,40 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
 
 
 def _result(problem: FitProblem, u, final_loss: float, it: int, history: list, uncertainty: bool, converged: bool,
-            reason: str) -> FitResult:
+            reason: str, fd_step: float | None = None) -> FitResult:
     """The :class:`FitResult` at coordinates ``u`` (the Gauss–Newton std when ``uncertainty``)."""
     space = problem.space
     values = dict(zip(space.keys, map(float, np.asarray(space.values(u)))))
     std = {k: float("nan") for k in space.keys}
     corr = np.full((len(space.keys),) * 2, np.nan)
     if uncertainty:
-        std, corr = gauss_newton_std(problem, u)
+        std, corr = gauss_newton_std(problem, u, fd_step=fd_step)
     return FitResult(values=values, std=std, correlation=corr, loss=final_loss, iterations=it, history=history,
                      u=np.asarray(u), bound=report_bounds(problem, values), converged=converged, stop_reason=reason)
 
 
+def fd_jacobian(fun, u, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """(J, r(u)): the Jacobian of the vector function ``fun`` at ``u`` [p] by central differences,
+    J[:, k] = (r(u + h e_k) − r(u − h e_k)) / 2h with h = ``step`` (float64 results)."""
+    u = jnp.asarray(u)
+    r = np.asarray(fun(u), np.float64)
+    cols = []
+    for k in range(u.shape[0]):
+        e = jnp.zeros_like(u).at[k].set(step)
+        cols.append((np.asarray(fun(u + e), np.float64) - np.asarray(fun(u - e), np.float64)) / (2 * step))
+    return np.stack(cols, axis=1), r
+
+
 def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir, resume, progress, uncertainty,
-            stop_after, tol: Tolerance) -> FitResult:
+            stop_after, tol: Tolerance, fd_step: float | None = None) -> FitResult:
     space = problem.space
     rfun = problem.jitted("residuals")
-    jfun = compiled_on(problem, "jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (problem.residuals(uu),) * 2,
-                                                                  has_aux=True)))
+    if fd_step is None:
+        jfun = compiled_on(problem, "jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (problem.residuals(uu),) * 2,
+                                                                      has_aux=True)))
+    else:
+        def jfun(uu):
+            return fd_jacobian(rfun, uu, fd_step)
     out = Path(out_dir) if out_dir else None
     hist_path = out / "history.jsonl" if out else None
     ckpt = out / "checkpoint.npz" if out else None
@@ -861,7 +894,7 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
         r = np.asarray(rfun(u), np.float64)
         final_loss = float(r @ r)
     converged, reason = finish(tol, history, it, final_loss if math.isfinite(final_loss) else None, stop, interrupted)
-    return _result(problem, u, final_loss, it, history, uncertainty and not interrupted, converged, reason)
+    return _result(problem, u, final_loss, it, history, uncertainty and not interrupted, converged, reason, fd_step)
 
 
 def compiled_on(problem: FitProblem, name: str, make):
@@ -901,10 +934,11 @@ def _multi_start(value_and_grad, opt, space, u0, starts, probe_iterations, sprea
     return best if best is not None else jnp.asarray(u0)
 
 
-def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarray]:
+def gauss_newton_std(problem: FitProblem, u, fd_step: float | None = None) -> tuple[dict[str, float], np.ndarray]:
     """Laplace / Gauss–Newton standard deviations of the fitted values and their correlation.
 
-    Residuals r = S(u) − T per pixel (for the statistics losses, :meth:`FitProblem.residuals`); J = ∂r/∂u (forward mode, one pass per parameter);
+    Residuals r = S(u) − T per pixel (for the statistics losses, :meth:`FitProblem.residuals`); J = ∂r/∂u (forward mode, one pass per parameter;
+    with ``fd_step``, central differences at ±fd_step in u: :func:`fd_jacobian`);
     s² = |r|²/(n − p); Cov_u = s² (JᵀJ)⁻¹; std(v_k) = v_k · (dlog v/du)_k · √Cov_u[kk]. A parameter
     whose column of J is zero gets std = inf (undetermined) and NaN correlations.
     """
@@ -916,8 +950,11 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
             return problem.residuals(uu)  # statistics: the loss's own residual vector
         return (problem.compared(uu) - target).ravel()
 
-    J, r = compiled_on(problem, "gn_jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (residual(uu),) * 2,
-                                                                     has_aux=True)))(u)
+    if fd_step is None:
+        J, r = compiled_on(problem, "gn_jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (residual(uu),) * 2,
+                                                                         has_aux=True)))(u)
+    else:
+        J, r = fd_jacobian(compiled_on(problem, "gn_residual", lambda: jax.jit(residual)), u, fd_step)
     n, p = J.shape
     s2 = float(jnp.sum(r * r)) / max(n - p, 1)
     if not (math.isfinite(s2) and bool(jnp.all(jnp.isfinite(J)))):
@@ -943,7 +980,7 @@ def gauss_newton_std(problem: FitProblem, u) -> tuple[dict[str, float], np.ndarr
     return dict(zip(problem.space.keys, map(float, std))), corr
 
 
-__all__ = ["ParamSpace", "FitProblem", "FitResult", "run_fit", "gauss_newton_std", "differentiable", "adam",
+__all__ = ["ParamSpace", "FitProblem", "FitResult", "run_fit", "gauss_newton_std", "fd_jacobian", "JACOBIANS", "differentiable", "adam",
            "adam_step", "iteration_record", "observe_state", "overflowed", "PARAMS", "StabilityLimit",
            "StabilityLimitWarning", "AtBoundWarning", "AT_BOUND", "stability_limits", "guarded_space", "bound_notes",
            "report_bounds", "with_viscosity", "Tolerance", "TOLERANCE_KEYS", "NotConvergedWarning", "finish"]

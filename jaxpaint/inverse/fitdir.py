@@ -30,6 +30,8 @@
     #                       # that has not reached film_seconds by then gives a NaN image (rejected)
     loss = { l2 = 1.0 }     # optional: l2, sinkhorn, mass, spectrum, edge weights (see below)
     method = "adam"         # optional: "adam" | "lm" (Levenberg–Marquardt; sum-of-squares losses)
+    jacobian = "ad"         # optional, lm: "ad" (forward mode) | "fd" (central differences, for rough images)
+    fd_step = 0.1           # optional, jacobian = "fd": the step in the fit coordinates u
     [fit.init]              # optional start values (default: the preset's)
     "solvent.capillary_radius" = 5e-6
     [fit.bounds]            # optional [lower, upper] (default: start / 100 .. start * 100)
@@ -97,7 +99,8 @@ FILM_SCENE_KEYS = {"preset", "from_target", "options", "deposit"}  # a scene tha
 VISCOSITY_SOLVERS = ("implicit", "explicit")  # [scene] viscosity; a fit's default is the first
 TARGET_EXTRA = {"pixels", "images"}  # images: a joint film fit (joint_fit.py)
 FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying",
-            "tolerance", "film_seconds", "film_tries", "held_out", "held_out_own", "held_out_iterations"}
+            "tolerance", "film_seconds", "film_tries", "held_out", "held_out_own", "held_out_iterations",
+            "jacobian", "fd_step"}
 STAT_LOSSES = {"spectrum", "edge"}
 TOP_KEYS = {"scene", "target", "fit"}
 
@@ -247,7 +250,7 @@ def _check_fit(fit: dict, materials: tuple[str, ...], latent: tuple[str, ...] = 
     """[fit]: every key and value; ``params`` first, so that a misspelling there is named as such
     and not as an unknown [fit.init] or [fit.bounds] entry."""
     from ..film.drying import Drying
-    from .fit import LAYERS
+    from .fit import JACOBIANS, LAYERS
     from .losses import LOSSES
 
     params = _check_params(fit.get("params"), materials, latent)
@@ -266,6 +269,15 @@ def _check_fit(fit: dict, materials: tuple[str, ...], latent: tuple[str, ...] = 
         _number(wgt, f"[fit] loss: weight of {name!r}", strict=False)
     if fit.get("method", "adam") not in ("adam", "lm"):
         raise ValueError(f"fit.toml [fit]: method must be 'adam' or 'lm', got {fit.get('method')!r}")
+    if fit.get("jacobian", "ad") not in JACOBIANS:
+        raise ValueError(f"fit.toml [fit]: jacobian must be one of {', '.join(map(repr, JACOBIANS))}, "
+                         f"got {fit['jacobian']!r}")
+    if fit.get("jacobian", "ad") == "fd" and fit.get("method", "adam") != "lm":
+        raise ValueError('fit.toml [fit]: jacobian = "fd" needs method = "lm" (Adam takes the reverse-mode gradient)')
+    if "fd_step" in fit:
+        if fit.get("jacobian") != "fd":
+            raise ValueError('fit.toml [fit]: fd_step needs jacobian = "fd"')
+        _number(fit["fd_step"], "[fit] fd_step")
     if fit.get("layer", "total") not in LAYERS:
         raise ValueError(f"fit.toml [fit]: layer must be one of {', '.join(LAYERS)}, got {fit.get('layer')!r}")
     for key in ("film_seconds", "film_tries"):
@@ -569,7 +581,8 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     ft = cfg["fit"]
     res = run_fit(problem, start, int(ft.get("iterations", 30)), lr=float(ft.get("lr", 0.1)),
                   clip=float(ft.get("clip", 1.0)), out_dir=out_dir, resume=resume, starts=int(ft.get("starts", 1)),
-                  progress=progress, method=ft.get("method", "adam"), tolerance=Tolerance.create(ft.get("tolerance")))
+                  progress=progress, method=ft.get("method", "adam"), tolerance=Tolerance.create(ft.get("tolerance")),
+                  jacobian=ft.get("jacobian", "ad"), fd_step=float(ft.get("fd_step", 0.1)))
     extra = {}
     if "held_out" in ft:  # scans not fitted, predicted from their own footprints (joint_fit.py)
         from .joint_fit import build_members, held_out_lines, held_out_losses
