@@ -419,7 +419,10 @@ def _check_film_start(args) -> tuple[float, dict[str, dict], str | None]:
     """Every argument of a film-start scene checked before anything is built: (the film's
     seconds, the settings by group, the pigment); a flag of an SPH run, a missing --film or a bad
     --set is a ValueError naming it."""
-    used = [flag for attr, flag in _SPH_ONLY.items() if getattr(args, attr, None) not in (None, False, [], ())]
+    def given(value):  # (0 is a value given: --relief 0, --steps 0)
+        return value is not None and value is not False and not (isinstance(value, (list, tuple)) and not value)
+
+    used = [flag for attr, flag in _SPH_ONLY.items() if given(getattr(args, attr, None))]
     if args.drying != "auto":
         used.append(f"--drying {args.drying}")
     if args.dim == 2:

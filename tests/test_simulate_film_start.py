@@ -14,7 +14,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from jaxpaint.cli import STROKE_MARGIN, _film_start_grid, build_parser, main
+from jaxpaint.cli import (
+    STROKE_MARGIN,
+    _check_film_start,
+    _film_start_grid,
+    build_parser,
+    main,
+)
 from jaxpaint.film import deposit as dep
 
 # a 20 x 6 mm band of 50 µm of paint at 40 kg/m³ on a 0.15 mm paper, dried over 10 minutes
@@ -154,6 +160,8 @@ def test_a_bad_setting_is_named_before_anything_runs(scene, item, named, tmp_pat
     (["--film", "60", "--export", "vtk"], "--export"),
     (["--film", "60", "--dim", "2"], "--dim 2"),
     (["--film", "60", "--drying", "off"], "--drying off"),
+    (["--film", "60", "--relief", "0"], "--relief"),
+    (["--film", "60", "--animation", "mp4"], "DIR/film.gif"),
 ])
 def test_a_missing_duration_or_a_flag_of_an_sph_run_is_named(extra, named, tmp_path, capsys):
     out = tmp_path / "never"
@@ -166,3 +174,9 @@ def test_simulate_help_names_the_film_start_scenes():
     sub = next(a for a in build_parser()._subparsers._group_actions[0].choices.values() if a.prog.endswith("simulate"))
     text = " ".join(sub.format_help().split())
     assert "film_stroke" in text and "film_wash" in text and "--film SECONDS" in text
+
+
+def test_time_is_a_synonym_of_film_for_a_film_start_scene():
+    args = build_parser().parse_args(["simulate", "film_wash", "--time", "90", "--set", "seed=4"])
+    seconds, groups, pigment = _check_film_start(args)
+    assert seconds == 90.0 and groups["deposit"]["seed"] == 4.0 and pigment is None
