@@ -69,3 +69,14 @@ def test_fd_jacobian_is_only_for_levenberg_marquardt_and_needs_a_positive_step()
         run_fit(problem, TRUTH, 1, method="lm", jacobian="fd", fd_step=0.0)
     with pytest.raises(ValueError, match="jacobian must be one of"):
         run_fit(problem, TRUTH, 1, method="lm", jacobian="secant")
+
+
+def test_a_latent_deposit_parameter_on_its_bound_is_named_with_its_unit():
+    from jaxpaint.inverse.fit import bound_notes
+
+    space = ParamSpace.create(("paint.viscosity", "deposit.thickness", "deposit.level"),
+                              bounds={"deposit.thickness": (1e-5, 1e-3), "deposit.level": (0.2, 0.8)},
+                              around={"paint.viscosity": 0.05})
+    notes = bound_notes(space, {"paint.viscosity": 0.05, "deposit.thickness": 1e-3, "deposit.level": 0.2})
+    assert notes == {"paint.viscosity": None, "deposit.thickness": "at the upper search bound 0.001 m",
+                     "deposit.level": "at the lower search bound 0.2"}

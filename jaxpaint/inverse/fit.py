@@ -53,6 +53,15 @@ from .losses import image_loss, residuals
 
 
 JACOBIANS = ("ad", "fd")  # how Levenberg–Marquardt takes J: forward mode, or central differences
+# units of a film fit's latent deposit geometry (``deposit.NAME``, film_fit.LATENT; shares have none)
+LATENT_UNITS = {"thickness": "m", "length": "m", "width": "m", "level": "", "load": "", "streaks": ""}
+
+
+def unit_of(key: str) -> str:
+    """The SI unit of a fitted ``MATERIAL.PARAM`` (or ``deposit.NAME``) key, for messages."""
+    if key.startswith("deposit."):
+        return LATENT_UNITS.get(key.split(".", 1)[1], "")
+    return PARAMS[split_key(key)[1]].unit
 
 
 @dataclass(frozen=True)
@@ -315,7 +324,7 @@ def guarded_space(scene: Scene, space: ParamSpace) -> tuple[ParamSpace, dict[str
     lower, upper = list(space.lower), list(space.upper)
     for k, lims in limits.items():
         i = space.keys.index(k)
-        unit = PARAMS[split_key(k)[1]].unit
+        unit = unit_of(k)
         for lim in lims:
             old = (lower[i], upper[i])
             if lim.side == "upper":
@@ -347,15 +356,15 @@ def bound_notes(space: ParamSpace, values: dict[str, float],
     out: dict[str, str | None] = {}
     for k, lo, hi in zip(space.keys, space.lower, space.upper):
         v = float(values[k])
-        unit = PARAMS[split_key(k)[1]].unit
+        unit = unit_of(k)
         near_hi, near_lo = v >= hi * (1 - rel), v <= lo * (1 + rel)
         on = [lim for lim in limits.get(k, ()) if (near_hi if lim.side == "upper" else near_lo)]
         if on:
             out[k] = f"at the {on[0].name} {on[0].value:.3g} {unit} (Δt = {on[0].dt * 1e3:.3g} ms)"
         elif near_hi:
-            out[k] = f"at the upper search bound {hi:.3g} {unit}"
+            out[k] = f"at the upper search bound {hi:.3g}{' ' * bool(unit)}{unit}"
         elif near_lo:
-            out[k] = f"at the lower search bound {lo:.3g} {unit}"
+            out[k] = f"at the lower search bound {lo:.3g}{' ' * bool(unit)}{unit}"
         else:
             out[k] = None
     return out
