@@ -295,6 +295,32 @@ def test_a_film_stroke_fit_refines_the_deposit_thickness_and_contour_with_the_pa
     thick = u.copy()
     thick[problem.space.keys.index("deposit.thickness")] = problem.space.coords(
         [start["paint.viscosity"], 2e-4, 0.5])[1]
-    h0, h1 = (np.asarray(problem.deposit_at(x).height) - problem.grid.precursor for x in (u, thick))
-    np.testing.assert_allclose(h0, np.asarray(problem.deposit.height) - problem.grid.precursor, atol=1e-9)
+    import jax
+
+    laid = jax.jit(problem.deposit_at)  # the traced path a fit takes
+    h0, h1 = (np.asarray(laid(x).height) - problem.grid.precursor for x in (u, thick))
+    np.testing.assert_allclose(h0, np.asarray(problem.deposit.height) - problem.grid.precursor, rtol=1e-5,
+                               atol=1e-6 * h0.max())
     assert h1.sum() == pytest.approx(2 * h0.sum(), rel=1e-4)  # twice the film, the same footprint
+    # a start given in [fit.init] is the deposit the problem holds and reports
+    d2 = _case(tmp_path, FILM_FIT.replace('"paint.viscosity", "paint.capillary_radius"',
+                                          '"paint.viscosity", "deposit.thickness"') + '[fit.init]\n"deposit.thickness" = 3e-4\n')
+    p2, start2, _ = build_problem(d2, read_fit_toml(d2))
+    assert p2.about["deposit"]["thickness"] == 3e-4 == start2["deposit.thickness"]
+    assert float(np.max(np.asarray(p2.deposit.height))) == pytest.approx(3e-4 + p2.grid.precursor, rel=1e-3)
+
+
+def test_a_full_band_can_refine_its_load_from_one_and_a_bad_value_beside_a_traced_one_is_still_named():
+    import jax
+    import jax.numpy as jnp
+
+    full = deposit.brush_stroke(GRID, length=24e-3, width=6e-3)
+    # the dry-brush cut at ℓ = 1 is the stroke's own end: traced and concrete ℓ = 1 give one stroke
+    traced = jax.jit(lambda ld: deposit.brush_stroke(GRID, length=24e-3, width=6e-3, load=ld).height)(jnp.float32(1.0))
+    np.testing.assert_allclose(np.asarray(traced), np.asarray(full.height), rtol=1e-5, atol=1e-12)
+    with pytest.raises(ValueError, match="edge > 0"):
+        jax.jit(lambda w: deposit.brush_stroke(GRID, length=24e-3, width=w, edge=-1e-3).height)(jnp.float32(6e-3))
+    with pytest.raises(ValueError, match="concentration"):
+        jax.jit(lambda h: deposit.brush_stroke(GRID, thickness=h, concentration=-5.0).height)(jnp.float32(1e-4))
+    streaky = jax.jit(lambda a: deposit.brush_stroke(GRID, streaks=a).suspended)(jnp.float32(1.5))
+    assert float(jnp.min(streaky)) >= 0.0  # a traced amplitude past 1 is held below it: no negative pigment

@@ -50,6 +50,17 @@ def test_central_differences_give_the_jacobian_of_a_smooth_function_to_second_or
         assert np.max(np.abs(J - exact)) < h ** 2
 
 
+def test_where_one_side_is_not_finite_the_difference_is_one_sided():
+    def f(u):  # undefined (a film that does not dry) beyond u0 = 1
+        return jnp.where(u[0] > 1.0, jnp.nan, jnp.stack([3.0 * u[0], u[1] ** 2]))
+
+    J, _ = fd_jacobian(f, jnp.asarray([0.95, 0.5]), 0.1)
+    np.testing.assert_allclose(J[:, 0], [3.0, 0.0], rtol=1e-5)  # backward difference of the linear column
+    np.testing.assert_allclose(J[:, 1], [0.0, 1.0], rtol=1e-4)
+    J, _ = fd_jacobian(lambda u: jnp.full(2, jnp.nan) * u[0], jnp.asarray([0.5, 0.5]), 0.1)
+    assert np.all(np.isnan(J))
+
+
 @pytest.mark.parametrize("jacobian, recovers", [("fd", True), ("ad", False)])
 def test_a_rough_loss_is_fitted_by_the_trend_of_central_differences_not_by_its_local_slope(jacobian, recovers):
     problem = RoughProblem(ripple=0.02)  # slope of the ripples 6× that of the bowl

@@ -126,8 +126,8 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
     paint (issue 15 item 4), each started 1.5× off (×1.5 for the thickness, ÷1.5 for the rest)."""
     import warnings
 
-    from ..inverse.film_fit import FilmFitProblem, film_space
-    from ..inverse.fit import run_fit
+    from ..inverse.film_fit import LATENT_RANGE, FilmFitProblem, film_space
+    from ..inverse.fit import ParamSpace, run_fit
     from ..inverse.identifiability import verdicts
     from ..inverse.synthetic import blur_and_noise
 
@@ -139,11 +139,17 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
         truth[f"deposit.{name}"] = DEPOSIT[name]
         start[f"deposit.{name}"] = DEPOSIT[name] * (1.5 if name == "thickness" else 1 / 1.5)
     paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in STROKE.items()})
-    space = film_space(truth)
-    deposit = stroke_deposit(grid)
+    paint_space = film_space({k: v for k, v in truth.items() if k.startswith("paint.")})
+    ranges = {}
+    for name in latent:  # the deposit's geometry within the search ranges a film_stroke fit uses
+        kind, span = LATENT_RANGE[name] if name in LATENT_RANGE else ("factor", 10.0)
+        ranges[f"deposit.{name}"] = (DEPOSIT[name] / span, DEPOSIT[name] * span) if kind == "factor" else span
+    space = ParamSpace.create(tuple(truth), bounds={**dict(zip(paint_space.keys, zip(paint_space.lower,
+                                                                                      paint_space.upper))), **ranges})
     geometry = {"geometry": (lambda **kw: stroke_deposit(grid, **kw)), "geometry_keys": tuple(latent)}
-    clean_problem = FilmFitProblem(deposit, grid, paint, space, np.zeros(grid.shape), film_seconds=t_end,
-                                   film_tries=max_steps, **geometry)
+    clean_problem = FilmFitProblem(stroke_deposit(grid), grid, paint, space, np.zeros(grid.shape),
+                                   film_seconds=t_end, film_tries=max_steps, **geometry)
+    deposit = stroke_deposit(grid, **{k.split(".")[1]: v for k, v in start.items() if k.startswith("deposit.")})
     u_true = jnp.asarray(space.coords([truth[k] for k in space.keys]), jnp.float32)
     clean = np.asarray(clean_problem.jitted("observe")(u_true), np.float64)
     target = blur_and_noise(clean, noise=noise, blur=blur, seed=seed)
@@ -220,7 +226,7 @@ def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterat
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m jaxpaint.bench.film", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="80 × 60 cells at 0.5 mm")
-    ap.add_argument("--t-end", type=float, default=600.0)
+    ap.add_argument("--t-end", type=float, default=None, help="simulated seconds (default 600; --wash 900)")
     ap.add_argument("--max-steps", type=int, default=400)
     ap.add_argument("--json", help="write the record to this file")
     ap.add_argument("--recover", action="store_true", help="also fit (ω_D, μ, r_c) from starts 2× off")
@@ -235,20 +241,31 @@ def main(argv=None) -> int:
     ap.add_argument("--other-wash", action="store_true",
                     help="--wash: the target is another wash of the same paint, not the same deposit")
     args = ap.parse_args(argv)
+    # every argument checked before anything runs
     if not 0.0 <= args.noise < 1.0:
         ap.error(f"--noise is a share of the image's maximum in [0, 1), got {args.noise!r}")
+    if args.t_end is not None and not args.t_end > 0:
+        ap.error(f"--t-end must be > 0 s, got {args.t_end!r}")
+    latent = tuple(k for k in args.latent.split(",") if k)
+    unknown = [k for k in latent if k not in DEPOSIT or k in ("streak_period", "edge", "concentration")]
+    if unknown:
+        ap.error(f"--latent: {', '.join(unknown)} not among the deposit's fitted geometry "
+                 f"(thickness, length, width, streaks)")
+    if latent and not args.recover:
+        ap.error("--latent is for --recover")
+    if args.wash and (args.recover or args.quick):
+        ap.error("--wash runs on its own 48 mm square: not with --recover or --quick")
+    if not args.wash and (args.jacobian != "ad" or args.other_wash):
+        ap.error("--jacobian and --other-wash are for --wash")
     if args.wash:
         rec = {"wash_recovery": wash_recovery(args.noise, args.blur, max_steps=args.max_steps,
-                                              other_wash=args.other_wash, jacobian=args.jacobian)}
+                                              t_end=args.t_end or 900.0, other_wash=args.other_wash,
+                                              jacobian=args.jacobian)}
     else:
-        rec = measure(args.quick, args.t_end, args.max_steps)
-    if args.recover and not args.wash:
-        latent = tuple(k for k in args.latent.split(",") if k)
-        unknown = [k for k in latent if k not in DEPOSIT]
-        if unknown:
-            ap.error(f"--latent: {', '.join(unknown)} not among the deposit's keys {', '.join(DEPOSIT)}")
-        rec["recovery"] = recovery(args.quick, args.noise, args.blur, t_end=args.t_end, max_steps=args.max_steps,
-                                   latent=latent)
+        rec = measure(args.quick, args.t_end or 600.0, args.max_steps)
+    if args.recover:
+        rec["recovery"] = recovery(args.quick, args.noise, args.blur, t_end=args.t_end or 600.0,
+                                   max_steps=args.max_steps, latent=latent)
     print(json.dumps(rec, indent=2))
     if args.json:
         with open(args.json, "w") as fh:

@@ -21,8 +21,8 @@ above a few millimetres (:func:`load_map`, Eq. 42e), with a film of uniform thic
 (:func:`painted`): what is finer — soft or dark edges, a halo, the streaks' contrast — is left
 to the physics the fit measures.
 
-A wet-in-wet wash (:func:`wash`, Eq. 42f) is a clear film over the whole paper into which the
-brush drops discs of pigmented paint (seeded): flow, dispersion, uptake and drying turn them
+A wet-in-wet wash (:func:`wash`, Eq. 42f) is a film over the whole paper (clear water, or
+carrying a share of the pigment) into which the brush drops discs of pigmented paint (seeded): flow, dispersion, uptake and drying turn them
 into the mottled wash whose statistics a fit compares with a scan.
 
 :data:`WATERCOLOUR_FILM` holds the film paint of a watercolour on cold-pressed paper that the
@@ -57,9 +57,14 @@ def _xp(*values):
     return jnp if any(isinstance(v, jax.core.Tracer) for v in values) else np
 
 
-def _checked(*values) -> bool:
-    """Whether ``values`` are concrete (their ranges can be checked here)."""
-    return _xp(*values) is np
+def _bad(value, ok) -> bool:
+    """Whether ``value`` is concrete and fails ``ok`` (a traced value is not checked here: a fit
+    keeps it inside its search range)."""
+    return not isinstance(value, jax.core.Tracer) and not ok(value)
+
+
+def _positive(v) -> bool:
+    return v > 0
 
 
 def _soft(distance_past_edge, edge, xp=np):
@@ -76,9 +81,9 @@ def stroke_profile(grid: phase.FilmGrid, length: float, width: float, angle: flo
     Differentiable in ``length``, ``width``, ``angle``, ``bend`` and ``load`` (jax arrays in,
     jax arrays out; their ranges are then not checked)."""
     xp = _xp(length, width, angle, bend, load)
-    if _checked(length, width, edge) and not (length > 0 and width > 0 and edge > 0):
+    if _bad(length, _positive) or _bad(width, _positive) or _bad(edge, _positive):
         raise ValueError(f"a brush stroke needs length, width and edge > 0 (m), got {length!r}, {width!r}, {edge!r}")
-    if _checked(load) and not 0.0 < load <= 1.0:
+    if _bad(load, lambda v: 0.0 < v <= 1.0):
         raise ValueError(f"load is the painted share of the stroke's length in (0, 1], got {load!r}")
     h, w = grid.shape
     x0, x1, y0, y1 = grid.extent
@@ -89,11 +94,10 @@ def stroke_profile(grid: phase.FilmGrid, length: float, width: float, angle: flo
     c, s = xp.cos(angle), xp.sin(angle)
     along, across = X * c + Y * s, -X * s + Y * c
     across = across - bend * width * (xp.cos(np.pi * xp.clip(along / length, -0.5, 0.5)) - 2.0 / np.pi)
-    cover = _soft(xp.abs(along) - 0.5 * length, edge, xp)
+    # from the start edge at −L/2 to where the brush ran dry, (ℓ − ½) L (the end, L/2, for ℓ = 1)
+    cover = _soft(-along - 0.5 * length, edge, xp) * _soft(along - (load - 0.5) * length, edge, xp)
     if h > 1:
         cover = cover * _soft(xp.abs(across) - 0.5 * width, edge, xp)
-    if not _checked(load) or load < 1.0:
-        cover = cover * _soft(along - (load - 0.5) * length, edge, xp)
     return cover, across
 
 
@@ -107,12 +111,14 @@ def brush_stroke(grid: phase.FilmGrid, length: float = 30e-3, width: float = 8e-
     ``streak_period`` (m) across it; nothing absorbed, deposited or evaporated; time 0.
     Differentiable in the geometry (:func:`stroke_profile`), ``thickness``, ``concentration``,
     ``streaks`` and ``streak_period``."""
-    if _checked(thickness, concentration, streaks, streak_period) and not (
-            thickness > 0 and concentration >= 0 and 0.0 <= streaks < 1.0 and streak_period > 0):
+    if (_bad(thickness, _positive) or _bad(concentration, lambda v: v >= 0) or _bad(streaks, lambda v: 0.0 <= v < 1.0)
+            or _bad(streak_period, _positive)):
         raise ValueError(f"a brush stroke needs thickness > 0 (m), concentration ≥ 0 (kg/m³), streaks in [0, 1) and "
                          f"streak_period > 0 (m); got {thickness!r}, {concentration!r}, {streaks!r}, {streak_period!r}")
     cover, across = stroke_profile(grid, length, width, angle, bend, load, centre, edge)
     xp = _xp(cover, streaks, streak_period)
+    if isinstance(streaks, jax.core.Tracer):  # never a negative pigment load
+        streaks = jnp.clip(streaks, 0.0, 0.999)
     film = thickness * cover
     bristles = 1.0 + streaks * xp.sin(2 * np.pi * across / streak_period) if grid.shape[0] > 1 else 1.0
     return _state(grid, film, concentration * film * bristles, pigments, dtype)
@@ -217,7 +223,7 @@ def painted(grid: phase.FilmGrid, cover: np.ndarray, thickness: float = 1e-4, co
     cover = xp.asarray(cover, np.float64 if xp is np else None)
     if cover.shape != tuple(grid.shape):
         raise ValueError(f"the coverage is {cover.shape}, the grid {tuple(grid.shape)}")
-    if _checked(thickness, concentration) and not (thickness > 0 and concentration >= 0):
+    if _bad(thickness, _positive) or _bad(concentration, lambda v: v >= 0):
         raise ValueError(f"a deposit needs thickness > 0 (m) and concentration ≥ 0 (kg/m³), got {thickness!r}, "
                          f"{concentration!r}")
     film = thickness * cover

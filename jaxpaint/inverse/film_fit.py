@@ -207,8 +207,10 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
     ``options``. The paper (:data:`~jaxpaint.film.deposit.PAPER`: thickness, porosity, filtered
     share) and the paint's fixed values (:data:`~jaxpaint.film.deposit.WATERCOLOUR_FILM`) too.
     ``params`` are ``paint.NAME`` keys of :data:`FILM_KEYS`, started at ``init`` (default the
-    paint's value) within ``bounds`` (default start/100 … start·100). A photo's density (kind
-    other than "density") is compared as a shape (``normalise``)."""
+    paint's value) within ``bounds`` (default start/100 … start·100), and ``deposit.NAME`` keys
+    of the deposit's latent geometry :data:`LATENT` (default start the deposit's value, range
+    :data:`LATENT_RANGE`; the problem's ``deposit`` and ``about`` are the deposit at the start).
+    A photo's density (kind other than "density") is compared as a shape (``normalise``)."""
     from .targets import stroke_geometry
 
     if deposit not in DEPOSITS:
@@ -248,9 +250,11 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
 
         def laid(**latent):
             return brush_stroke(grid, **{**band, **latent})
-    state = laid()
     latent = {k: geometry[k.split(".")[1]] for k in params if k.startswith("deposit.")}
     paint, start, space, fixed = _paint_and_space(opts, params, init, bounds, latent)
+    at_start = {k.split(".")[1]: start[k] for k in latent}  # the deposit the fit starts from
+    geometry.update(at_start)
+    state = laid(**at_start)
     about = {"grid": [h, w], "cell_m": grid.dx, "film_seconds": film_seconds,
              "deposit": {k: (list(v) if isinstance(v, tuple) else v) for k, v in geometry.items()},
              "paper": {k: getattr(grid, k) for k in PAPER}, "paint_fixed": _unfitted(fixed, params)}
@@ -339,7 +343,7 @@ def _paint_and_space(opts: dict, params, init: dict | None, bounds: dict | None,
         kind, span = LATENT_RANGE[k.split(".")[1]]
         if k not in bounds:
             bounds[k] = (start[k] / span, start[k] * span) if kind == "factor" else span
-        if not bounds[k][0] < start[k] < bounds[k][1]:
+        if not bounds[k][0] <= start[k] <= bounds[k][1]:  # (a start on a bound is held just inside it)
             raise ValueError(f"{k}: the start {start[k]:g} is outside its search range {bounds[k]}; give "
                              f"[fit.init] or [fit.bounds]")
     space = ParamSpace.create(tuple(params), bounds=bounds, around=start)

@@ -712,7 +712,8 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
     ±``fd_step`` in each coordinate u (2p + 1 forward runs, no reverse or forward-mode pass),
     for images that are rough in a parameter on scales below the step (a film's adaptive steps,
     a particle crossing a cell), where the derivative at a point measures the roughness and not
-    the trend; the Laplace std then uses the same Jacobian.
+    the trend; the Laplace std then takes its Jacobian (of the pixel residual S − T, or of the
+    statistics' residuals) by central differences too.
     """
     space = problem.space
     missing = [k for k in space.keys if k not in init]
@@ -725,8 +726,9 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
         raise ValueError(f"jacobian must be one of {', '.join(JACOBIANS)}, got {jacobian!r}")
     if jacobian == "fd" and method != "lm":
         raise ValueError('jacobian = "fd" is for method = "lm" (Adam takes the reverse-mode gradient)')
-    if not (isinstance(fd_step, (int, float)) and fd_step > 0):
-        raise ValueError(f"fd_step must be > 0 (a step in the fit coordinates u), got {fd_step!r}")
+    if isinstance(fd_step, bool) or not (isinstance(fd_step, (int, float, np.floating)) and float(fd_step) > 0):
+        raise ValueError(f"fd_step must be a number > 0 (a step in the fit coordinates u), got {fd_step!r}")
+    fd_step = float(fd_step)
     if method == "lm":
         return _run_lm(problem, init, iterations, damping=damping, max_step=max_step, out_dir=out_dir, resume=resume,
                        progress=progress, uncertainty=uncertainty, stop_after=stop_after, tol=tol,
@@ -811,13 +813,22 @@ def _result(problem: FitProblem, u, final_loss: float, it: int, history: list, u
 
 def fd_jacobian(fun, u, step: float) -> tuple[np.ndarray, np.ndarray]:
     """(J, r(u)): the Jacobian of the vector function ``fun`` at ``u`` [p] by central differences,
-    J[:, k] = (r(u + h e_k) − r(u − h e_k)) / 2h with h = ``step`` (float64 results)."""
+    J[:, k] = (r(u + h e_k) − r(u − h e_k)) / 2h with h = ``step`` (float64 results); where one
+    side is not finite (a film that does not dry there, a list overflow) the one-sided difference
+    of the other side, and NaN where neither is finite."""
     u = jnp.asarray(u)
     r = np.asarray(fun(u), np.float64)
     cols = []
     for k in range(u.shape[0]):
         e = jnp.zeros_like(u).at[k].set(step)
-        cols.append((np.asarray(fun(u + e), np.float64) - np.asarray(fun(u - e), np.float64)) / (2 * step))
+        hi, lo = np.asarray(fun(u + e), np.float64), np.asarray(fun(u - e), np.float64)
+        ok_hi, ok_lo = bool(np.all(np.isfinite(hi))), bool(np.all(np.isfinite(lo)))
+        if ok_hi and ok_lo:
+            cols.append((hi - lo) / (2 * step))
+        elif ok_hi or ok_lo:
+            cols.append((hi - r) / step if ok_hi else (r - lo) / step)
+        else:
+            cols.append(np.full_like(r, np.nan))
     return np.stack(cols, axis=1), r
 
 
@@ -963,7 +974,9 @@ def gauss_newton_std(problem: FitProblem, u, fd_step: float | None = None) -> tu
         J, r = compiled_on(problem, "gn_jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (residual(uu),) * 2,
                                                                          has_aux=True)))(u)
     else:
-        J, r = fd_jacobian(compiled_on(problem, "gn_residual", lambda: jax.jit(residual)), u, fd_step)
+        rfun = problem.jitted("residuals") if stats else compiled_on(problem, "gn_residual",
+                                                                      lambda: jax.jit(residual))
+        J, r = fd_jacobian(rfun, u, fd_step)
     n, p = J.shape
     s2 = float(jnp.sum(r * r)) / max(n - p, 1)
     if not (math.isfinite(s2) and bool(jnp.all(jnp.isfinite(J)))):

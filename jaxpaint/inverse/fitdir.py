@@ -595,7 +595,8 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
 
             own = held_out_own_fits(held, start, int(ft.get("held_out_iterations", ft.get("iterations", 30))),
                                     method=ft.get("method", "adam"), tolerance=Tolerance.create(ft.get("tolerance")),
-                                    lr=float(ft.get("lr", 0.1)), clip=float(ft.get("clip", 1.0)))
+                                    lr=float(ft.get("lr", 0.1)), clip=float(ft.get("clip", 1.0)),
+                                    jacobian=ft.get("jacobian", "ad"), fd_step=float(ft.get("fd_step", 0.1)))
             for f, v in own.items():
                 extra["held_out"][f].update(v)
         print("\n".join(held_out_lines(extra["held_out"])), flush=True)

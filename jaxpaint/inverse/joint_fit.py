@@ -165,12 +165,12 @@ def held_out_losses(problem, held: dict[str, FilmFitProblem], u_fit, start: dict
 
 def held_out_own_fits(held: dict[str, FilmFitProblem], start: dict[str, float], iterations: int, *,
                       method: str = "lm", tolerance=None, lr: float = 0.1, clip: float = 1.0,
-                      say=print) -> dict[str, dict]:
+                      jacobian: str = "ad", fd_step: float = 0.1, say=print) -> dict[str, dict]:
     """``{name: {"own_fit_loss", "own_fit_values", "own_fit_iterations", "own_fit_converged",
     "own_fit_stop_reason", "own_fit_bound"}}``: each held-out scan fitted on its own
     (:func:`~jaxpaint.inverse.fit.run_fit` on its own problem, the single-scan case of Eq. 43)
-    from the start paint ``start`` (values) with the fit's ``method``, ``tolerance``, ``lr`` and
-    ``clip`` and at most ``iterations`` iterations, without the Laplace std. ``own_fit_loss`` is
+    from the start paint ``start`` (values) with the fit's ``method``, ``tolerance``, ``lr``,
+    ``clip``, ``jacobian`` and ``fd_step`` and at most ``iterations`` iterations, without the Laplace std. ``own_fit_loss`` is
     its final loss (:meth:`FilmFitProblem.loss`, dimensionless; None when not finite),
     ``own_fit_values`` its parameter values (SI units of each key), ``own_fit_bound`` the search
     bound or stability limit a value ends on (None per key where none). ``say`` gets one line per
@@ -180,7 +180,8 @@ def held_out_own_fits(held: dict[str, FilmFitProblem], start: dict[str, float], 
     out = {}
     for name, h in held.items():
         res = fit_module.run_fit(h, {k: start[k] for k in h.space.keys}, int(iterations), method=method,
-                                 tolerance=tolerance, lr=lr, clip=clip, uncertainty=False, progress=False)
+                                 tolerance=tolerance, lr=lr, clip=clip, jacobian=jacobian, fd_step=fd_step,
+                                 uncertainty=False, progress=False)
         out[name] = {"own_fit_loss": _finite(res.loss),
                      "own_fit_values": {k: float(res.values[k]) for k in h.space.keys},
                      "own_fit_iterations": int(res.iterations), "own_fit_converged": bool(res.converged),
