@@ -145,12 +145,14 @@ def test_a_band_deposit_takes_its_geometry_from_the_target_and_an_unknown_option
 
 
 def test_a_film_stroke_fit_runs_from_the_cli_and_reports_its_deposit_paper_and_verdicts(tmp_path):
-    d = _case(tmp_path, FILM_FIT)
+    # with the deposit's contour refined too: its key goes through the verdicts and bound notes
+    d = _case(tmp_path, FILM_FIT.replace('"paint.capillary_radius"]', '"paint.capillary_radius", "deposit.level"]'))
     assert main(["fit", str(d), "--quiet"]) == 0
     out = json.loads((d / "results" / "params.json").read_text())
     assert out["film"]["deposit"]["kind"] == "footprint" and out["film"]["grid"] == [16, 24]
     assert out["film"]["paper"]["paper_thickness"] == pytest.approx(1e-4)
-    for k in ("paint.viscosity", "paint.capillary_radius"):
+    assert out["deposit.level"]["bounds"] == [0.2, 0.8] and 0.2 <= out["deposit.level"]["value"] <= 0.8
+    for k in ("paint.viscosity", "paint.capillary_radius", "deposit.level"):
         assert out[k]["verdict"] in ("determined", "weakly determined", "not determined")
         assert math.isfinite(out[k]["value"]) and out[k]["value"] > 0
     assert math.isfinite(out["loss"]) and (d / "results" / "compare.png").exists()
