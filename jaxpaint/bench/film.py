@@ -120,10 +120,11 @@ def measure(quick: bool = False, t_end: float = 600.0, max_steps: int = 400, dty
 
 
 def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed: int = 3, iterations: int = 15,
-             t_end: float = 600.0, max_steps: int = 400, latent: tuple[str, ...] = ()) -> dict:
+             t_end: float = 600.0, max_steps: int = 400, latent: tuple[str, ...] = (), jacobian: str = "ad") -> dict:
     """The fit from starts 2× off of the module docstring; returns its record. ``latent``:
     the deposit's geometry (:data:`DEPOSIT` keys, e.g. "thickness", "width") fitted with the
-    paint (issue 15 item 4), each started 1.5× off (×1.5 for the thickness, ÷1.5 for the rest)."""
+    paint (issue 15 item 4), each started 1.5× off (×1.5 for the thickness, ÷1.5 for the rest);
+    ``jacobian``: Levenberg–Marquardt's ("fd": central differences at ±0.1 in u)."""
     import warnings
 
     from ..inverse.film_fit import LATENT_RANGE, FilmFitProblem, film_space
@@ -157,10 +158,11 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = run_fit(problem, start, iterations, method="lm", tolerance={"loss": 1e-6, "step": 1e-3})
+        res = run_fit(problem, start, iterations, method="lm", tolerance={"loss": 1e-6, "step": 1e-3},
+                      jacobian=jacobian)
         found = verdicts(problem, jnp.asarray(res.u, jnp.float32), res.std, res.bound)
     wall = time.perf_counter() - t0
-    return {"noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
+    return {"jacobian": jacobian, "noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
             "stop_reason": res.stop_reason, "loss": res.loss, "wall_s": wall, "latent": list(latent),
             "recovered_over_truth": {k: res.values[k] / truth[k] for k in truth},
             "std_over_truth": {k: res.std[k] / truth[k] for k in truth},
@@ -237,7 +239,7 @@ def main(argv=None) -> int:
     ap.add_argument("--latent", default="", help="--recover: deposit geometry fitted with the paint, "
                     "comma-separated DEPOSIT keys (e.g. thickness,width)")
     ap.add_argument("--jacobian", choices=("ad", "fd"), default="ad",
-                    help="--wash: Levenberg-Marquardt's Jacobian (fd: central differences)")
+                    help="--wash, --recover: Levenberg-Marquardt's Jacobian (fd: central differences)")
     ap.add_argument("--other-wash", action="store_true",
                     help="--wash: the target is another wash of the same paint, not the same deposit")
     args = ap.parse_args(argv)
@@ -255,8 +257,10 @@ def main(argv=None) -> int:
         ap.error("--latent is for --recover")
     if args.wash and (args.recover or args.quick):
         ap.error("--wash runs on its own 48 mm square: not with --recover or --quick")
-    if not args.wash and (args.jacobian != "ad" or args.other_wash):
-        ap.error("--jacobian and --other-wash are for --wash")
+    if not args.wash and args.other_wash:
+        ap.error("--other-wash is for --wash")
+    if not (args.wash or args.recover) and args.jacobian != "ad":
+        ap.error("--jacobian is for --wash or --recover")
     if args.wash:
         rec = {"wash_recovery": wash_recovery(args.noise, args.blur, max_steps=args.max_steps,
                                               t_end=args.t_end or 900.0, other_wash=args.other_wash,
@@ -265,7 +269,7 @@ def main(argv=None) -> int:
         rec = measure(args.quick, args.t_end or 600.0, args.max_steps)
     if args.recover:
         rec["recovery"] = recovery(args.quick, args.noise, args.blur, t_end=args.t_end or 600.0,
-                                   max_steps=args.max_steps, latent=latent)
+                                   max_steps=args.max_steps, latent=latent, jacobian=args.jacobian)
     print(json.dumps(rec, indent=2))
     if args.json:
         with open(args.json, "w") as fh:
