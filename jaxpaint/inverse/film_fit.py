@@ -27,7 +27,7 @@ from ..film import phase
 from ..film.deposit import (PAPER, WATERCOLOUR_FILM, brush_stroke, cover_at, density_share, load_map, painted,
                             wash)
 from .fit import ParamSpace, compiled_on
-from .losses import image_loss, residuals
+from .losses import PIXEL_LOSSES, image_loss, residuals
 
 # fitted key (MATERIAL.PARAM's PARAM) → FilmPaint field
 FILM_KEYS = {"diffusivity_weight": "diffusivity", "viscosity": "viscosity", "capillary_radius": "capillary_radius",
@@ -67,7 +67,7 @@ class FilmFitProblem:
 
     def __post_init__(self):
         t = np.asarray(self.target)
-        pixels = [k for k in ("l2", "sinkhorn", "mass") if self.loss_weights.get(k, 0.0)]
+        pixels = [k for k in PIXEL_LOSSES if self.loss_weights.get(k, 0.0)]
         if t.ndim != 2 or (t.shape != tuple(self.grid.shape) and pixels) or not np.all(np.isfinite(t)):
             raise ValueError(f"target must be a finite density image of the grid's shape {tuple(self.grid.shape)} "
                              f"(or, for a loss of statistics only, spectrum/edge, any image at the grid's pixel "
@@ -282,7 +282,7 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     over its tiles. ``params``, ``init``, ``bounds`` as :func:`stroke_problem`."""
     opts = _film_options("film_wash", options, WASH_OPTIONS, params)
     weights = dict(loss_weights or {"spectrum": 1.0, "edge": 1.0})
-    pixel_terms = sorted(k for k in ("l2", "sinkhorn", "mass") if weights.get(k, 0.0))
+    pixel_terms = sorted(k for k in PIXEL_LOSSES if weights.get(k, 0.0))
     if pixel_terms:
         raise ValueError(f"film_wash compares statistics (a scanned wash has no pixel that corresponds to a "
                          f"simulated one): loss terms spectrum and edge only, got {', '.join(pixel_terms)}")
@@ -294,12 +294,10 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     grid = phase.FilmGrid(extent=(-0.5 * size, 0.5 * size, -0.5 * size, 0.5 * size), shape=(w, w),
                           **{k: float(opts.pop(k, v)) for k, v in PAPER.items()})
     state = wash(grid, **deposit)
-    tx0, tx1, ty0, ty1 = map(float, target.extent)
-    shape_t = (max(1, int(round((ty1 - ty0) / grid.dx))), max(1, int(round((tx1 - tx0) / grid.dx))))
-    image = np.asarray(target.resampled(target.extent, shape_t).density)
+    image = np.asarray(target.at_pixel_size(grid.dx).density)
     paint, start, space, fixed = _paint_and_space(opts, params, init, bounds)
     about = {"grid": [w, w], "cell_m": grid.dx, "film_seconds": film_seconds,
-             "deposit": {"kind": "wash", "size": size, **deposit}, "target_pixels": list(shape_t),
+             "deposit": {"kind": "wash", "size": size, **deposit}, "target_pixels": list(image.shape),
              "paper": {k: getattr(grid, k) for k in PAPER}, "paint_fixed": _unfitted(fixed, params)}
     problem = FilmFitProblem(state, grid, paint, space, image, film_seconds=film_seconds, film_tries=film_tries,
                              loss_weights=weights, about=about)

@@ -559,9 +559,7 @@ def _statistics_problem(sc: dict, ft: dict, target, pixels: int, kw: dict, dim: 
     w = int(pixels)
     px = (x1 - x0) / w
     h = max(2, int(round((y1 - y0) / px)))
-    tx0, tx1, ty0, ty1 = target.extent
-    shape_t = (max(1, int(round((ty1 - ty0) / px))), max(1, int(round((tx1 - tx0) / px))))
-    big = target.resampled(target.extent, shape_t).density
+    big = target.at_pixel_size(px).density
     start, space = _start_and_space(scene, ft)
     problem = FitProblem(scene=scene, space=space, steps=int(sc.get("steps", 40)), target=np.asarray(big),
                          extent=(x0, x0 + w * px, y0, y0 + h * px), loss_weights=weights,

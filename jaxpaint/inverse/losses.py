@@ -38,6 +38,7 @@ from jaxtyping import Array, Float
 import numpy as np
 
 LOSSES = ("l2", "sinkhorn", "mass", "spectrum", "edge")
+PIXEL_LOSSES = ("l2", "sinkhorn", "mass")  # the terms that compare pixels: a target on the image's grid
 PIXEL_LOSSES = ("l2", "sinkhorn")  # need the target on the simulated image's grid
 
 
@@ -252,7 +253,7 @@ def image_loss(sim: Float[Array, "h w"], target: Float[Array, "h w"], pixel_size
     if unknown:
         raise ValueError(f"unknown loss term(s) {sorted(unknown)}; choose from {LOSSES}")
     if tuple(np.shape(target)) != tuple(sim.shape):
-        pixel = [k for k in ("l2", "sinkhorn", "mass") if weights.get(k, 0.0)]
+        pixel = [k for k in PIXEL_LOSSES if weights.get(k, 0.0)]
         if pixel:
             raise ValueError(f"loss term(s) {pixel} compare pixels and need the target on the simulated "
                              f"image's grid {tuple(sim.shape)}, got {tuple(np.shape(target))}; "

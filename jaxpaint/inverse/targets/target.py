@@ -84,6 +84,13 @@ class Target:
         lay = None if self.layers is None else self.layers[y0:y1, x0:x1]
         return replace(self, density=self.density[y0:y1, x0:x1].copy(), extent=ext, layers=lay)
 
+    def at_pixel_size(self, pixel_size: float) -> "Target":
+        """This whole target resampled to square pixels of ``pixel_size`` (m): what statistics
+        losses compare with a simulated image of that pixel size."""
+        x0, x1, y0, y1 = self.extent
+        shape = (max(1, int(round((y1 - y0) / pixel_size))), max(1, int(round((x1 - x0) / pixel_size))))
+        return self.resampled(self.extent, shape)
+
     def resampled(self, extent: Sequence[float], shape: Sequence[int]) -> "Target":
         """This target on another grid (:func:`resample`)."""
         ext = check_extent(extent)
