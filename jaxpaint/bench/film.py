@@ -170,7 +170,8 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
 
 
 def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterations: int = 20,
-                  t_end: float = 900.0, max_steps: int = 400, other_wash: bool = False, jacobian: str = "ad") -> dict:
+                  t_end: float = 900.0, max_steps: int = 400, other_wash: bool = False, jacobian: str = "ad",
+                  members: int = 1, observe: bool = False) -> dict:
     """A wash fitted on statistics (issue 15's synthetic wash): the fit is
     :func:`jaxpaint.inverse.film_fit.wash_problem`'s 48 mm square (48 × 48 cells of 1 mm, seed 0)
     from starts 2× off (ω_D ×2, μ ×½, r_c ×2) at the true paint :data:`STROKE`, comparing the
@@ -180,8 +181,12 @@ def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterat
     square (96 × 96 cells, 28 discs: the same density of discs, another seed) whose statistics
     are averaged over its tiles, so that no pixel and no disc of the fit corresponds to one of the
     target. ``jacobian``: Levenberg–Marquardt's (:func:`jaxpaint.inverse.fit.run_fit`; "fd":
-    central differences at ±0.1 in u). Returns the record (as :func:`recovery`'s, with the loss
-    at the truth)."""
+    central differences at ±0.1 in u). ``members``: the fit's ensemble of washes (seeds 0, 1, ...;
+    Eq. 44a); ``observe``: the scan's blur and noise fitted with the paint (``observation.blur``,
+    ``observation.noise``, Eqs. 44b–c; an isotropic Gaussian PSF and noise relative to the mean,
+    where the target's blur is along rows and its noise relative to the maximum: the fit does not
+    know the scan's true model). Returns the record (as :func:`recovery`'s, with the loss at the
+    truth: the true paint with the observation fitted alone where ``observe``)."""
     import warnings
 
     from ..film.deposit import wash
@@ -206,23 +211,36 @@ def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterat
                     pixel_size=big.dx, kind="density", source="synthetic wash")
     fixed = {k: v for k, v in STROKE.items() if k not in ("diffusivity", "viscosity", "capillary_radius")}
     start = {k: v * (0.5 if k == "paint.viscosity" else 2.0) for k, v in truth.items()}
-    problem, _ = wash_problem(target, tuple(truth), fixed, pixels=48, film_seconds=t_end, init=start,
-                              bounds={k: (v / 10, v * 10) for k, v in truth.items()}, film_tries=max_steps)
-    u_true = jnp.asarray(problem.space.coords([truth[k] for k in problem.space.keys]), jnp.float32)
-    at_truth = float(problem.jitted("loss")(u_true))
-    t0 = time.perf_counter()
+    seen = ("observation.noise", "observation.blur") if observe else ()
+    problem, obs_start = wash_problem(target, tuple(truth) + seen, fixed, pixels=48, film_seconds=t_end,
+                                      init=start, bounds={k: (v / 10, v * 10) for k, v in truth.items()},
+                                      film_tries=max_steps, members=members)
+    start = {**obs_start, **start}
+    tol = {"loss": 1e-6, "step": 1e-3}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = run_fit(problem, start, iterations, method="lm", tolerance={"loss": 1e-6, "step": 1e-3},
-                      jacobian=jacobian)
+        if observe:  # the loss at the truth: the true paint, the scan's observation fitted alone
+            alone, _ = wash_problem(target, seen, {**fixed, **{FILM[k]: v for k, v in truth.items()}}, pixels=48,
+                                    film_seconds=t_end, film_tries=max_steps, members=members)
+            at_truth = float(run_fit(alone, obs_start, 10, method="lm", tolerance=tol, jacobian="fd").loss)
+        else:
+            u_true = jnp.asarray(problem.space.coords([truth[k] for k in problem.space.keys]), jnp.float32)
+            at_truth = float(problem.jitted("loss")(u_true))
+        t0 = time.perf_counter()
+        res = run_fit(problem, start, iterations, method="lm", tolerance=tol, jacobian=jacobian)
         found = verdicts(problem, jnp.asarray(res.u, jnp.float32), res.std, res.bound, correlation=res.correlation)
     wall = time.perf_counter() - t0
     return {"jacobian": jacobian, "target": "another wash (96 mm, 28 discs, seed 1)" if other_wash else "the same wash",
-            "noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
+            "members": members, "observe": observe,
+            "observation": {k: res.values[k] for k in seen}, "noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
             "stop_reason": res.stop_reason, "loss": res.loss, "loss_at_truth": at_truth, "wall_s": wall,
             "recovered_over_truth": {k: res.values[k] / truth[k] for k in truth},
             "std_over_truth": {k: res.std[k] / truth[k] for k in truth},
             "verdicts": {k: v.as_dict() for k, v in found.items()}}
+
+
+FILM = {"paint.diffusivity_weight": "diffusivity", "paint.viscosity": "viscosity",
+        "paint.capillary_radius": "capillary_radius"}  # a fitted key's FilmPaint field
 
 
 def main(argv=None) -> int:
@@ -242,6 +260,10 @@ def main(argv=None) -> int:
                     help="--wash, --recover: Levenberg-Marquardt's Jacobian (fd: central differences)")
     ap.add_argument("--other-wash", action="store_true",
                     help="--wash: the target is another wash of the same paint, not the same deposit")
+    ap.add_argument("--members", type=int, default=1,
+                    help="--wash: the fit's ensemble of washes of the same kind (seeds 0, 1, ...)")
+    ap.add_argument("--observe", action="store_true",
+                    help="--wash: fit the scan's blur and noise with the paint (observation.blur, .noise)")
     args = ap.parse_args(argv)
     # every argument checked before anything runs
     if not 0.0 <= args.noise < 1.0:
@@ -257,14 +279,17 @@ def main(argv=None) -> int:
         ap.error("--latent is for --recover")
     if args.wash and (args.recover or args.quick):
         ap.error("--wash runs on its own 48 mm square: not with --recover or --quick")
-    if not args.wash and args.other_wash:
-        ap.error("--other-wash is for --wash")
+    if not args.wash and (args.other_wash or args.observe or args.members != 1):
+        ap.error("--other-wash, --observe and --members are for --wash")
+    if args.members < 1:
+        ap.error(f"--members must be >= 1, got {args.members}")
     if not (args.wash or args.recover) and args.jacobian != "ad":
         ap.error("--jacobian is for --wash or --recover")
     if args.wash:
         rec = {"wash_recovery": wash_recovery(args.noise, args.blur, max_steps=args.max_steps,
                                               t_end=args.t_end or 900.0, other_wash=args.other_wash,
-                                              jacobian=args.jacobian)}
+                                              jacobian=args.jacobian, members=args.members,
+                                              observe=args.observe)}
     else:
         rec = measure(args.quick, args.t_end or 600.0, args.max_steps)
     if args.recover:

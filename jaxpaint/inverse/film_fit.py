@@ -27,7 +27,8 @@ from ..film import phase
 from ..film.deposit import (PAPER, WATERCOLOUR_FILM, brush_stroke, cover_at, density_share, load_map, painted,
                             wash)
 from .fit import ParamSpace, compiled_on
-from .losses import PIXEL_LOSSES, image_loss, residuals
+from .losses import PIXEL_LOSSES, STATISTICS, image_loss, is_zero, residuals, with_noise
+from .observation import OBSERVATION, observation_bounds, observation_start, psf_blur
 
 # fitted key (MATERIAL.PARAM's PARAM) → FilmPaint field
 FILM_KEYS = {"diffusivity_weight": "diffusivity", "viscosity": "viscosity", "capillary_radius": "capillary_radius",
@@ -42,7 +43,14 @@ class FilmFitProblem:
     (s) on with ``paint`` (:class:`~jaxpaint.film.phase.FilmPaint`) except the fitted keys of
     ``space``; ``target`` is a density image [H, W] (kg/m²) on the grid's cells. A film that
     does not reach ``film_seconds`` within ``film_tries`` tries gives a NaN image (a fit rejects
-    the step)."""
+    the step).
+
+    ``members`` > 1: ``deposit`` is a stack of that many deposits of one kind (a leading axis on
+    every field; e.g. washes of several seeds), each dried, and the images [K, H, W] compared by
+    their mean statistics (docs/model.md Eq. 44a; statistics losses only). ``observation``: the
+    scan's blur (m) and noise (share of the mean density) the images are compared through
+    (:mod:`jaxpaint.inverse.observation`, Eqs. 44b–c), each fixed here or fitted as an
+    ``observation.NAME`` key of ``space``."""
 
     deposit: phase.FilmState
     grid: phase.FilmGrid
@@ -58,6 +66,8 @@ class FilmFitProblem:
     # issue 15 item 4): ``geometry(**{NAME: value})`` → FilmState; None: ``deposit`` is fixed
     geometry: object = None
     geometry_keys: tuple = ()
+    members: int = 1
+    observation: dict = field(default_factory=lambda: dict(OBSERVATION))
     # what FitProblem's callers read: a film fit compares densities on its own grid, no bounds
     # other than the search range, no stability limits
     normalise: bool = False  # compare shapes only: the image scaled to the target's total (a photo)
@@ -75,18 +85,35 @@ class FilmFitProblem:
         if not (self.film_seconds > 0 and self.film_tries >= 1):
             raise ValueError(f"film_seconds > 0 and film_tries >= 1 are required, got {self.film_seconds!r}, "
                              f"{self.film_tries!r}")
+        used = {k for k, v in self.loss_weights.items() if v}
+        if int(self.members) < 1 or (self.members > 1 and not used <= set(STATISTICS)):
+            raise ValueError(f"an ensemble of {self.members!r} deposits is compared by its statistics (spectrum, "
+                             f"edge) only, got loss terms {sorted(used)}")
+        unknown = sorted(set(self.observation) - set(OBSERVATION))
+        if unknown or not all(float(v) >= 0 for v in self.observation.values()):
+            raise ValueError(f"observation takes {', '.join(OBSERVATION)} (each >= 0), got {self.observation!r}")
+        self.observation = {**OBSERVATION, **{k: float(v) for k, v in self.observation.items()}}
+        noisy = self.observation["noise"] > 0 or "observation.noise" in self.space.keys
+        if noisy and not used <= set(STATISTICS):
+            raise ValueError(f"a scan's noise enters the statistics (spectrum, edge) only; loss terms {sorted(used)} "
+                             "compare pixels (where noise is what the residual is)")
         for k in self.space.keys:
             mat, name = k.split(".")
             if mat == "deposit" and self.geometry is not None and name in self.geometry_keys:
+                continue
+            if mat == "observation" and name in OBSERVATION:
                 continue
             if mat != "paint" or name not in FILM_KEYS:
                 latent = (f", or deposit.NAME with NAME one of {', '.join(self.geometry_keys)}"
                           if self.geometry is not None else "")
                 raise ValueError(f"a film fit's parameters are paint.NAME with NAME one of {', '.join(FILM_KEYS)}"
                                  f"{latent}; got {k!r}")
-        if tuple(self.deposit.height.shape) != tuple(self.grid.shape):
-            raise ValueError(f"the deposit's fields are {tuple(self.deposit.height.shape)}, the grid is "
-                             f"{tuple(self.grid.shape)}")
+        laid = tuple(self.grid.shape) if self.members == 1 else (int(self.members),) + tuple(self.grid.shape)
+        if tuple(self.deposit.height.shape) != laid:
+            raise ValueError(f"the deposit's fields are {tuple(self.deposit.height.shape)}, the grid with "
+                             f"{self.members} member(s) needs {laid}")
+        if self.members > 1 and self.geometry is not None:
+            raise ValueError("an ensemble of deposits has no latent geometry (deposit.NAME) to fit")
 
     @property
     def steps(self) -> int:  # (the key of compiled functions: the film's tries)
@@ -118,24 +145,47 @@ class FilmFitProblem:
         latent = self._fitted(u, "deposit")
         return self.geometry(**latent) if latent else self.deposit
 
+    def observation_at(self, u) -> dict:
+        """The scan's ``blur`` (m) and ``noise`` at ``u``: fitted (``observation.NAME``) or fixed."""
+        return {**self.observation, **self._fitted(u, "observation")}
+
     def dried_state(self, u) -> tuple[phase.FilmState, phase.RunStats]:
-        """The film at ``film_seconds`` from the deposit, with the paint at ``u``."""
+        """The film at ``film_seconds`` from the deposit, with the paint at ``u`` (one member)."""
         return phase.run(self.deposit_at(u), self.film_seconds, self.paint_at(u), self.grid,
                          max_steps=self.film_tries)
 
-    def observe(self, u) -> Float[Array, "h w"]:
-        """The dried image [H, W] (kg/m², summed over pigments; NaN if the film did not finish)."""
-        return phase.dried_density(*self.dried_state(u), self.grid)
+    def observe(self, u) -> Float[Array, "*k h w"]:
+        """The dried image [H, W] (kg/m², summed over pigments; NaN if the film did not finish);
+        with ``members`` > 1 one per member [K, H, W] (dried one after another: ``lax.map``)."""
+        if self.members == 1:
+            return phase.dried_density(*self.dried_state(u), self.grid)
+        paint = self.paint_at(u)
+
+        def dry(deposit):
+            return phase.dried_density(*phase.run(deposit, self.film_seconds, paint, self.grid,
+                                                  max_steps=self.film_tries), self.grid)
+
+        return jax.lax.map(dry, self.deposit)
+
+    def observed(self, u, target=None):
+        """(the dried image(s) through the scan's blur, with ``normalise`` scaled to the target's
+        total pigment — a photo's optical density is proportional to pigment, not equal —
+        S·ΣT/ΣS; the scan's noise, relative to the mean): what the losses compare."""
+        sim = self.observe(u)
+        seen = self.observation_at(u)
+        if not is_zero(seen["blur"]):
+            sim = psf_blur(sim, seen["blur"], self.pixel_size)
+        if self.normalise:
+            t = self._target(target)
+            total = float(np.sum(t)) if isinstance(t, np.ndarray) else jnp.sum(t)
+            sim = sim * (total / (jnp.sum(sim) + 1e-30))
+        return sim, seen["noise"]
 
     def compared(self, u, target=None):
-        """The dried image as compared with ``target``: with ``normalise`` scaled to its total
-        pigment (a photo's optical density is proportional to pigment, not equal), S·ΣT/ΣS."""
-        sim = self.observe(u)
-        if not self.normalise:
-            return sim
-        t = self._target(target)
-        total = float(np.sum(t)) if isinstance(t, np.ndarray) else jnp.sum(t)
-        return sim * (total / (jnp.sum(sim) + 1e-30))
+        """The image(s) a scan of the dried film would record (Eqs. 44b–c: :meth:`observed` with
+        its noise drawn, :func:`~jaxpaint.inverse.losses.with_noise`)."""
+        sim, noise = self.observed(u, target)
+        return sim if is_zero(noise) else with_noise(sim, noise)
 
     def compare(self, u, target=None):
         return self.compared(u, target), None
@@ -146,12 +196,14 @@ class FilmFitProblem:
     def loss(self, u, target=None):
         """The image loss of :func:`jaxpaint.inverse.losses.image_loss` against ``target``."""
         t = self._target(target)
-        return image_loss(self.compared(u, t), t, self.pixel_size, self.loss_weights, self.levels)
+        sim, noise = self.observed(u, t)
+        return image_loss(sim, t, self.pixel_size, self.loss_weights, self.levels, noise=noise)
 
     def residuals(self, u, target=None):
         """Residual vector r(u) with |r|² = :meth:`loss`."""
         t = self._target(target)
-        return residuals(self.compared(u, t), t, self.pixel_size, self.loss_weights, self.levels)
+        sim, noise = self.observed(u, t)
+        return residuals(sim, t, self.pixel_size, self.loss_weights, self.levels, noise=noise)
 
     def jitted(self, name: str):
         """The compiled ``"loss"``, ``"value_and_grad"``, ``"residuals"`` or ``"observe"``."""
@@ -191,8 +243,8 @@ WASH_OPTIONS = tuple(WASH_DEFAULTS) + tuple(PAPER) + PAINT_OPTIONS
 
 def stroke_problem(target, params, options: dict | None = None, pixels: int = 120, from_target: bool = True,
                    deposit: str = "footprint", film_seconds: float = 600.0, init: dict | None = None,
-                   bounds: dict | None = None, loss_weights: dict | None = None, film_tries: int = 400
-                   ) -> tuple[FilmFitProblem, dict]:
+                   bounds: dict | None = None, loss_weights: dict | None = None, film_tries: int = 400,
+                   observation: dict | None = None) -> tuple[FilmFitProblem, dict]:
     """(the fit of a stroke that starts as a brush deposit, its start values): ``fit.toml``'s
     ``[scene] preset = "film_stroke"``.
 
@@ -210,7 +262,8 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
     paint's value) within ``bounds`` (default start/100 … start·100), and ``deposit.NAME`` keys
     of the deposit's latent geometry :data:`LATENT` (default start the deposit's value, range
     :data:`LATENT_RANGE`; the problem's ``deposit`` and ``about`` are the deposit at the start).
-    A photo's density (kind other than "density") is compared as a shape (``normalise``)."""
+    A photo's density (kind other than "density") is compared as a shape (``normalise``), through
+    the scan's ``observation`` (its ``blur``, m: Eq. 44c; fitted as ``observation.blur``)."""
     from .targets import stroke_geometry
 
     if deposit not in DEPOSITS:
@@ -251,7 +304,8 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
         def laid(**latent):
             return brush_stroke(grid, **{**band, **latent})
     latent = {k: geometry[k.split(".")[1]] for k in params if k.startswith("deposit.")}
-    paint, start, space, fixed = _paint_and_space(opts, params, init, bounds, latent)
+    seen = _observation(observation, grid.dx)
+    paint, start, space, fixed = _paint_and_space(opts, params, init, bounds, latent, seen, grid.dx)
     at_start = {k.split(".")[1]: start[k] for k in latent}  # the deposit the fit starts from
     geometry.update(at_start)
     state = laid(**at_start)
@@ -261,13 +315,14 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
     problem = FilmFitProblem(state, grid, paint, space, image,
                              film_seconds=film_seconds, film_tries=film_tries,
                              loss_weights=dict(loss_weights or {"l2": 1.0}), normalise=target.kind != "density",
-                             about=about, geometry=laid, geometry_keys=LATENT[deposit])
+                             about=about, geometry=laid, geometry_keys=LATENT[deposit], observation=seen)
     return problem, start
 
 
 def wash_problem(target, params, options: dict | None = None, pixels: int = 48, film_seconds: float = 900.0,
                  init: dict | None = None, bounds: dict | None = None, loss_weights: dict | None = None,
-                 film_tries: int = 400) -> tuple[FilmFitProblem, dict]:
+                 film_tries: int = 400, members: int = 1, observation: dict | None = None
+                 ) -> tuple[FilmFitProblem, dict]:
     """(the fit of a wet-in-wet wash on statistics, its start values): ``fit.toml``'s
     ``[scene] preset = "film_wash"``.
 
@@ -279,8 +334,16 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     fixed values :data:`~jaxpaint.film.deposit.WATERCOLOUR_FILM`), is carried ``film_seconds``
     wet to dry, and its statistics are compared with the whole ``target`` (a
     :class:`~jaxpaint.inverse.targets.Target`) resampled to the same pixel size and averaged
-    over its tiles. ``params``, ``init``, ``bounds`` as :func:`stroke_problem`."""
+    over its tiles. ``members`` > 1: that many washes of the same kind (seeds ``seed``,
+    ``seed`` + 1, ...), their statistics averaged (Eq. 44a: the expectation one scan scatters
+    about, not one realisation's discs). ``observation``: the scan's fixed ``blur`` (m) and
+    ``noise`` (Eqs. 44b–c). ``params``, ``init``, ``bounds`` as :func:`stroke_problem`, and
+    ``observation.NAME`` keys (fitted with the paint; default start the fixed value if any, else
+    :data:`~jaxpaint.inverse.observation.OBSERVATION_START`)."""
     opts = _film_options("film_wash", options, WASH_OPTIONS, params)
+    if not (float(members) == int(members) and int(members) >= 1):
+        raise ValueError(f"film_wash: members must be a whole number >= 1 (washes of the same kind), got {members!r}")
+    members = int(members)
     weights = dict(loss_weights or {"spectrum": 1.0, "edge": 1.0})
     pixel_terms = sorted(k for k in PIXEL_LOSSES if weights.get(k, 0.0))
     if pixel_terms:
@@ -293,15 +356,32 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     w = int(pixels)
     grid = phase.FilmGrid(extent=(-0.5 * size, 0.5 * size, -0.5 * size, 0.5 * size), shape=(w, w),
                           **{k: float(opts.pop(k, v)) for k, v in PAPER.items()})
-    state = wash(grid, **deposit)
+    seed = deposit.pop("seed")
+    washes = [wash(grid, seed=int(seed) + i, **deposit) for i in range(members)]
+    state = washes[0] if members == 1 else jax.tree.map(lambda *f: jnp.stack(f), *washes)
     image = np.asarray(target.at_pixel_size(grid.dx).density)
-    paint, start, space, fixed = _paint_and_space(opts, params, init, bounds)
+    seen = _observation(observation, grid.dx)
+    paint, start, space, fixed = _paint_and_space(opts, params, init, bounds, observation=seen, pixel_size=grid.dx)
     about = {"grid": [w, w], "cell_m": grid.dx, "film_seconds": film_seconds,
-             "deposit": {"kind": "wash", "size": size, **deposit}, "target_pixels": list(image.shape),
+             "deposit": {"kind": "wash", "size": size, "seed": seed, **deposit}, "members": members,
+             "observation": seen, "target_pixels": list(image.shape),
              "paper": {k: getattr(grid, k) for k in PAPER}, "paint_fixed": _unfitted(fixed, params)}
     problem = FilmFitProblem(state, grid, paint, space, image, film_seconds=film_seconds, film_tries=film_tries,
-                             loss_weights=weights, about=about)
+                             loss_weights=weights, about=about, members=members, observation=seen)
     return problem, start
+
+
+def _observation(observation: dict | None, pixel_size: float) -> dict:
+    """The scan's fixed observation (:data:`~jaxpaint.inverse.observation.OBSERVATION`), checked."""
+    seen = dict(observation or {})
+    unknown = sorted(set(seen) - set(OBSERVATION))
+    if unknown:
+        raise ValueError(f"observation: unknown {', '.join(map(repr, unknown))}; known: {', '.join(OBSERVATION)} "
+                         "(blur in m, noise as a share of the mean density)")
+    for k, v in seen.items():
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) and v >= 0):
+            raise ValueError(f"observation {k} must be a number >= 0, got {v!r}")
+    return {**OBSERVATION, **{k: float(v) for k, v in seen.items()}}
 
 
 def _film_options(scene: str, options: dict | None, known: tuple, params, latent: tuple = ()) -> dict:
@@ -316,28 +396,43 @@ def _film_options(scene: str, options: dict | None, known: tuple, params, latent
             raise ValueError(f"{scene} option {k!r} must be a number, got {v!r}")
     for k in params:
         mat, _, name = k.partition(".")
-        if mat == "deposit" and name in latent:
+        if (mat == "deposit" and name in latent) or (mat == "observation" and name in OBSERVATION):
             continue
         if mat != "paint" or name not in FILM_KEYS:
-            also = f", or deposit.NAME with NAME one of {', '.join(latent)}" if latent else ""
-            raise ValueError(f"{scene} fits paint.NAME with NAME one of {', '.join(FILM_KEYS)}{also}; got {k!r}")
+            also = f", deposit.NAME with NAME one of {', '.join(latent)}" if latent else ""
+            raise ValueError(f"{scene} fits paint.NAME with NAME one of {', '.join(FILM_KEYS)}{also}, or "
+                             f"observation.NAME with NAME one of {', '.join(OBSERVATION)}; got {k!r}")
     return opts
 
 
-def _paint_and_space(opts: dict, params, init: dict | None, bounds: dict | None, latent: dict | None = None):
+def _paint_and_space(opts: dict, params, init: dict | None, bounds: dict | None, latent: dict | None = None,
+                     observation: dict | None = None, pixel_size: float = 1.0):
     """(the film paint: :data:`WATERCOLOUR_FILM` with the remaining ``opts``, the start values
     of ``params`` (``init``, else the paint's or, for ``deposit.NAME``, the deposit's ``latent``
-    value), their :class:`ParamSpace` (``bounds``, else start/100 … start·100, the deposit's
-    :data:`LATENT_RANGE`), the fixed values)."""
+    value, for ``observation.NAME`` the fixed ``observation`` value if positive, else
+    :func:`~jaxpaint.inverse.observation.observation_start`), their :class:`ParamSpace`
+    (``bounds``, else start/100 … start·100, the deposit's :data:`LATENT_RANGE`, the
+    observation's :func:`~jaxpaint.inverse.observation.observation_bounds`), the fixed values)."""
     fixed = {**WATERCOLOUR_FILM, **{k: float(v) for k, v in opts.items()}}
     paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in fixed.items()})
     init, latent, bounds = dict(init or {}), dict(latent or {}), {k: tuple(v) for k, v in (bounds or {}).items()}
+    seen = dict(observation or OBSERVATION)
+    for k in params:
+        mat, _, name = k.partition(".")
+        if mat == "observation":
+            latent[k] = seen[name] if seen.get(name, 0.0) > 0 else observation_start(name, pixel_size)
+            bounds.setdefault(k, observation_bounds(name, pixel_size))
     start = {k: float(init.get(k, latent[k] if k in latent else fixed[FILM_KEYS[k.split(".")[1]]])) for k in params}
     for k, v in start.items():
         if not v > 0:
             raise ValueError(f"{k}: the start value is {v}; give a positive start in [fit.init] "
                              "(parameters are fitted in log space)")
     for k in latent:
+        if k.startswith("observation."):
+            if not bounds[k][0] <= start[k] <= bounds[k][1]:
+                raise ValueError(f"{k}: the start {start[k]:g} is outside its search range {bounds[k]}; give "
+                                 f"[fit.init] or [fit.bounds]")
+            continue
         kind, span = LATENT_RANGE[k.split(".")[1]]
         if k not in bounds:
             bounds[k] = (start[k] / span, start[k] * span) if kind == "factor" else span
@@ -348,7 +443,7 @@ def _paint_and_space(opts: dict, params, init: dict | None, bounds: dict | None,
     return paint, start, space, fixed
 
 
-def _unfitted(fixed: dict, params) -> dict:
+def _unfitted(fixed: dict, params) -> dict:  # (the paint's values not fitted)
     fitted = {FILM_KEYS[p.split(".")[1]] for p in params if p.startswith("paint.")}
     return {k: v for k, v in fixed.items() if k not in fitted}
 

@@ -57,10 +57,19 @@ JACOBIANS = ("ad", "fd")  # how Levenberg–Marquardt takes J: forward mode, or 
 LATENT_UNITS = {"thickness": "m", "length": "m", "width": "m", "level": "", "load": "", "streaks": ""}
 
 
+# prefixes of a film fit's keys that are not a material's parameter: the deposit's latent
+# geometry (film_fit.LATENT) and the scan's observation (observation.py: blur, noise)
+NON_MATERIAL = ("deposit.", "observation.")
+
+
 def unit_of(key: str) -> str:
-    """The SI unit of a fitted ``MATERIAL.PARAM`` (or ``deposit.NAME``) key, for messages."""
-    if key.startswith("deposit."):
-        return LATENT_UNITS.get(key.split(".", 1)[1], "")
+    """The SI unit of a fitted ``MATERIAL.PARAM`` (or ``deposit.NAME``, ``observation.NAME``) key."""
+    if key.startswith("deposit."):  # (a joint fit's per-scan key: deposit.NAME@LABEL, joint_fit.SCAN)
+        return LATENT_UNITS.get(key.split(".", 1)[1].split("@", 1)[0], "")
+    if key.startswith("observation."):
+        from .observation import OBSERVATION_UNITS
+
+        return OBSERVATION_UNITS.get(key.split(".", 1)[1], "")
     return PARAMS[split_key(key)[1]].unit
 
 
@@ -82,7 +91,7 @@ class ParamSpace:
             raise ValueError("a fit needs at least one parameter")
         lo, hi = [], []
         for k in keys:
-            if not k.startswith("deposit."):  # (a film fit's latent deposit geometry: film_fit.LATENT)
+            if not k.startswith(NON_MATERIAL):  # (a film fit's deposit geometry or scan observation)
                 split_key(k)
             if k in bounds:
                 a, b = bounds[k]
@@ -840,8 +849,10 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
         jfun = compiled_on(problem, "jacobian", lambda: jax.jit(jax.jacfwd(lambda uu: (problem.residuals(uu),) * 2,
                                                                       has_aux=True)))
     else:
+        blocked = getattr(problem, "fd_jacobian", None)  # a joint fit's, scan by scan (joint_fit.py)
+
         def jfun(uu):
-            return fd_jacobian(rfun, uu, fd_step)
+            return blocked(uu, fd_step) if blocked is not None else fd_jacobian(rfun, uu, fd_step)
     out = Path(out_dir) if out_dir else None
     hist_path = out / "history.jsonl" if out else None
     ckpt = out / "checkpoint.npz" if out else None

@@ -49,14 +49,22 @@ Scenes that start in the film phase (a brush deposit on the paper, no SPH run;
 :mod:`jaxpaint.inverse.film_fit`, docs/model.md §12.3): ``preset = "film_stroke"`` (the
 target's footprint, or ``deposit = "band"``; pixel losses) and ``preset = "film_wash"`` (a
 wet-in-wet wash of its own, compared by statistics only). Their ``[fit] params`` are
-``paint.NAME`` film parameters and, for a film_stroke fitted to one scan, ``deposit.NAME``: the
-deposit's geometry refined with the paint (footprint: ``thickness``, ``level`` of its contour;
-band: ``thickness``, ``length``, ``width``, ``load``, ``streaks``)::
+``paint.NAME`` film parameters and, for a film_stroke, ``deposit.NAME``: the deposit's
+geometry refined with the paint (footprint: ``thickness``, ``level`` of its contour; band:
+``thickness``, ``length``, ``width``, ``load``, ``streaks``)::
 
     [scene]
     preset = "film_stroke"
     [fit]
     params = ["paint.viscosity", "paint.capillary_radius", "deposit.thickness", "deposit.level"]
+
+With several scans (``[target] images = ["stroke01.png", "stroke02.png"]``, a joint fit:
+:mod:`jaxpaint.inverse.joint_fit`) the paint is shared and each scan refines its own geometry:
+params.json, the console and the verdicts carry ``deposit.thickness@stroke01``,
+``deposit.thickness@stroke02``, … (LABEL: the file name without its suffix; [fit.init] and
+[fit.bounds] of ``deposit.NAME`` apply to every scan). Held-out scans (``[fit] held_out``) then
+also have their own geometry refined with the paint fixed at the fitted and at the start
+values (``held_out_iterations``, default ``iterations``).
 
 :func:`read_fit_toml` checks every key and value before anything is read or built: an unknown
 key or name is reported with the closest valid one, the fitted ``params`` against the parameter
@@ -95,9 +103,10 @@ from pathlib import Path
 import numpy as np
 
 SCENE_KEYS = {"preset", "dim", "steps", "spacing", "dt", "from_target", "options", "viscosity"}
-FILM_SCENE_KEYS = {"preset", "from_target", "options", "deposit"}  # a scene that starts in the film phase
+FILM_SCENE_KEYS = {"preset", "from_target", "options", "deposit", "members"}  # a scene that starts in the film phase
 VISCOSITY_SOLVERS = ("implicit", "explicit")  # [scene] viscosity; a fit's default is the first
 TARGET_EXTRA = {"pixels", "images"}  # images: a joint film fit (joint_fit.py)
+OBSERVATION_KEYS = ("blur", "noise")  # [target]: how the scan recorded the image (observation.py; film fits)
 FIT_KEYS = {"params", "iterations", "lr", "starts", "layer", "loss", "init", "bounds", "clip", "method", "drying",
             "tolerance", "film_seconds", "film_tries", "held_out", "held_out_own", "held_out_iterations",
             "jacobian", "fd_step"}
@@ -161,7 +170,7 @@ def _check_scene(sc: dict) -> tuple[str, ...]:
         raise ValueError("fit.toml [scene]: 'preset' is required")
     materials = scene_materials(sc["preset"])
     if sc["preset"] == "film_wash":  # a wet-in-wet wash dried by the film phase (film_fit.wash_problem)
-        takes = FILM_SCENE_KEYS - {"from_target", "deposit"}
+        takes = FILM_SCENE_KEYS - {"from_target", "deposit"}  # members: washes of several seeds (Eq. 44a)
         other = sorted(set(sc) - takes)
         if other:
             raise ValueError(f"fit.toml [scene]: film_wash starts in the film phase from a wash of its own (no SPH "
@@ -170,7 +179,11 @@ def _check_scene(sc: dict) -> tuple[str, ...]:
         _check_keys(_table(sc, "options", "[scene]"), set(WASH_OPTIONS), "[scene] options (film_wash)")
         for k, v in sc.get("options", {}).items():
             _number(v, f"[scene] options {k}", minimum=None)
+        _number(sc.get("members", 1), "[scene] members", integer=True)
         return materials
+    if "members" in sc:
+        raise ValueError(f"fit.toml [scene] members: an ensemble of deposits is for film_wash (compared by "
+                         f"statistics); {sc['preset']} is compared pixel by pixel with one deposit")
     if sc["preset"] in FILM_SCENES:  # a brush deposit dried by the film phase: no SPH settings
         sph = sorted(set(sc) - FILM_SCENE_KEYS)
         if sph:
@@ -207,7 +220,10 @@ def _check_target(tg: dict, fit_dir: Path):
     values) and ``pixels``; the image file must exist."""
     from .targets import TARGET_KEYS
 
-    _check_keys(tg, set(TARGET_KEYS) | TARGET_EXTRA, "[target]")
+    _check_keys(tg, set(TARGET_KEYS) | TARGET_EXTRA | set(OBSERVATION_KEYS), "[target]")
+    for k in OBSERVATION_KEYS:
+        if k in tg:
+            _number(tg[k], f"[target] {k}", strict=False)
     if "images" in tg:  # a joint fit: checked by joint_fit.check_joint
         return
     if "image" not in tg:
@@ -221,16 +237,19 @@ def _check_target(tg: dict, fit_dir: Path):
         _number(tg["pixels"], "[target] pixels", integer=True)
 
 
-def _check_params(names, materials: tuple[str, ...], latent: tuple[str, ...] = ()) -> list[str]:
+def _check_params(names, materials: tuple[str, ...], latent: tuple[str, ...] = (),
+                  observation: bool = False) -> list[str]:
     """[fit] params: distinct ``MATERIAL.PARAM`` names of the parameter table
     (:data:`jaxpaint.params.PARAMS`) and the scene's ``materials``, or ``deposit.NAME`` of the
-    deposit's ``latent`` geometry (a film_stroke); a misspelt one is named with the closest valid
+    deposit's ``latent`` geometry (a film_stroke), or (a film fit: ``observation``)
+    ``observation.blur`` / ``observation.noise``; a misspelt one is named with the closest valid
     name."""
     from ..params import PARAMS
 
     if not isinstance(names, list) or not names:
         raise ValueError("fit.toml [fit]: 'params' must list at least one MATERIAL.PARAM")
-    valid = [f"{m}.{p}" for m in materials for p in PARAMS] + [f"deposit.{n}" for n in latent]
+    valid = ([f"{m}.{p}" for m in materials for p in PARAMS] + [f"deposit.{n}" for n in latent]
+             + [f"observation.{n}" for n in (OBSERVATION_KEYS if observation else ())])
     for key in names:
         if key in valid:
             continue
@@ -246,14 +265,14 @@ def _check_params(names, materials: tuple[str, ...], latent: tuple[str, ...] = (
     return names
 
 
-def _check_fit(fit: dict, materials: tuple[str, ...], latent: tuple[str, ...] = ()):
+def _check_fit(fit: dict, materials: tuple[str, ...], latent: tuple[str, ...] = (), observation: bool = False):
     """[fit]: every key and value; ``params`` first, so that a misspelling there is named as such
     and not as an unknown [fit.init] or [fit.bounds] entry."""
     from ..film.drying import Drying
     from .fit import JACOBIANS, LAYERS
     from .losses import LOSSES
 
-    params = _check_params(fit.get("params"), materials, latent)
+    params = _check_params(fit.get("params"), materials, latent, observation)
     _number(fit.get("iterations", 30), "[fit] iterations", integer=True)
     _number(fit.get("starts", 1), "[fit] starts", integer=True)
     for key in ("lr", "clip"):
@@ -342,7 +361,7 @@ def read_fit_toml(fit_dir: Path) -> dict:
     _check_target(cfg["target"], Path(fit_dir))
     if _film_start(cfg["scene"]):
         cfg["fit"].setdefault("layer", "film")
-    _check_fit(cfg["fit"], materials, _latent(cfg["scene"]))
+    _check_fit(cfg["fit"], materials, _latent(cfg["scene"]), observation=_film_start(cfg["scene"]))
     _check_film_start(cfg)
     if _statistics_only(cfg["fit"]) and cfg["scene"].get("dim", 3) != 3:
         raise ValueError("fit.toml: a fit on statistics (spectrum/edge) needs a 3D scene (an image)")
@@ -370,6 +389,10 @@ def _check_film_start(cfg: dict):
 
     sc, ft = cfg["scene"], cfg["fit"]
     if not _film_start(sc):
+        given = sorted(set(OBSERVATION_KEYS) & set(cfg["target"]))
+        if given:
+            raise ValueError(f"fit.toml [target] {', '.join(given)}: the scan's observation model is for the scenes "
+                             f"that start in the film phase (film_stroke, film_wash), not {sc['preset']}")
         return
     name = sc["preset"]
     if ft.get("layer", "film") != "film":
@@ -387,11 +410,15 @@ def _check_film_start(cfg: dict):
                 raise ValueError(f"fit.toml: film_wash fits the statistics of one scan: {key} is for film_stroke")
     elif _statistics_only(ft):
         raise ValueError(f"fit.toml [fit]: {name} compares images pixel by pixel: give a loss with l2")
-    if ("images" in cfg["target"] or "held_out" in ft) and any(k.startswith("deposit.") for k in ft["params"]):
-        raise ValueError("fit.toml [fit] params: a joint fit or held-out scans share the paint, not the deposit: "
-                         "the deposit's geometry (deposit.NAME) is per scan and not fitted with several scans yet")
+    noisy = "noise" in cfg["target"] or "observation.noise" in ft["params"]
+    if noisy and name != "film_wash":
+        raise ValueError(f"fit.toml: a scan's noise ([target] noise, observation.noise) enters the statistics of a "
+                         f"film_wash; {name} compares pixels (the noise is what the residual is): give blur only")
+    if "images" in cfg["target"] and ({"blur", "noise"} & set(cfg["target"])
+                                      or any(k.startswith("observation.") for k in ft["params"])):
+        raise ValueError("fit.toml: the scan's observation (blur, noise) is for fits of one scan, not joint fits yet")
     for k in ft["params"]:
-        if k.startswith("deposit."):
+        if k.startswith(("deposit.", "observation.")):
             continue
         if k.split(".")[1] not in FILM_KEYS:
             raise ValueError(f"fit.toml [fit] params: {k!r} is not a film parameter; {name} fits paint.NAME with "
@@ -410,6 +437,8 @@ def build_problem(fit_dir: Path, cfg: dict):
 
     sc, tg, ft = cfg["scene"], dict(cfg["target"]), cfg["fit"]
     pixels = int(tg.pop("pixels", 48))
+    for k in OBSERVATION_KEYS:  # the scan's observation: the film fits' (_observation)
+        tg.pop(k, None)
     kw = dict(sc.get("options", {}))
     dim = int(sc.get("dim", 3))
     weights = {k: float(v) for k, v in ft.get("loss", {"l2": 1.0}).items()}
@@ -454,8 +483,14 @@ def _film_stroke(cfg: dict, target):
     problem, start = stroke_problem(target, ft["params"], dict(sc.get("options", {})),
                                     pixels=int(cfg["target"].get("pixels", 48)),
                                     from_target=sc.get("from_target", True), deposit=sc.get("deposit", "footprint"),
-                                    init=ft.get("init"), bounds=ft.get("bounds"), loss_weights=weights, **_film(ft))
+                                    init=ft.get("init"), bounds=ft.get("bounds"), loss_weights=weights,
+                                    observation=_observation(cfg), **_film(ft))
     return problem, start, target
+
+
+def _observation(cfg: dict) -> dict:
+    """[target] blur (m) and noise (share of the mean density): the scan's fixed observation."""
+    return {k: float(cfg["target"][k]) for k in OBSERVATION_KEYS if k in cfg["target"]}
 
 
 def _film_wash(cfg: dict, target):
@@ -466,8 +501,8 @@ def _film_wash(cfg: dict, target):
     weights = {k: float(v) for k, v in ft.get("loss", {"spectrum": 1.0, "edge": 1.0}).items()}
     problem, start = wash_problem(target, ft["params"], dict(sc.get("options", {})),
                                   pixels=int(cfg["target"].get("pixels", 48)), init=ft.get("init"),
-                                  bounds=ft.get("bounds"), loss_weights=weights,
-                                  **{"film_seconds": 900.0, **_film(ft)})
+                                  bounds=ft.get("bounds"), loss_weights=weights, members=int(sc.get("members", 1)),
+                                  observation=_observation(cfg), **{"film_seconds": 900.0, **_film(ft)})
     return problem, start, target
 
 
@@ -585,16 +620,20 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     if "held_out" in ft:  # scans not fitted, predicted from their own footprints (joint_fit.py)
         from .joint_fit import build_members, held_out_lines, held_out_losses
 
-        held = {f: p for f, (p, _, _) in build_members(fit_dir, cfg, ft["held_out"],
-                                                       lambda t: _film_stroke(cfg, t)).items()}
-        extra["held_out"] = held_out_losses(problem, held, res.u, start)
+        built = build_members(fit_dir, cfg, ft["held_out"], lambda t: _film_stroke(cfg, t))
+        held = {f: p for f, (p, _, _) in built.items()}
+        starts = {f: s for f, (_, s, _) in built.items()}  # each held-out scan's own start geometry
+        how = {"method": ft.get("method", "adam"), "tolerance": Tolerance.create(ft.get("tolerance")),
+               "lr": float(ft.get("lr", 0.1)), "clip": float(ft.get("clip", 1.0)),
+               "jacobian": ft.get("jacobian", "ad"), "fd_step": float(ft.get("fd_step", 0.1))}
+        held_iterations = int(ft.get("held_out_iterations", ft.get("iterations", 30)))
+        # with deposit.NAME fitted: each held-out scan's geometry refined under the fitted and the start paint
+        extra["held_out"] = held_out_losses(problem, held, res.u, start, starts=starts, iterations=held_iterations,
+                                            **how)
         if ft.get("held_out_own"):  # each held-out scan fitted on its own, for scale
             from .joint_fit import held_out_own_fits
 
-            own = held_out_own_fits(held, start, int(ft.get("held_out_iterations", ft.get("iterations", 30))),
-                                    method=ft.get("method", "adam"), tolerance=Tolerance.create(ft.get("tolerance")),
-                                    lr=float(ft.get("lr", 0.1)), clip=float(ft.get("clip", 1.0)),
-                                    jacobian=ft.get("jacobian", "ad"), fd_step=float(ft.get("fd_step", 0.1)))
+            own = held_out_own_fits(held, start, held_iterations, starts=starts, **how)
             for f, v in own.items():
                 extra["held_out"][f].update(v)
         print("\n".join(held_out_lines(extra["held_out"])), flush=True)
@@ -620,6 +659,10 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float,
                "bounds": [space.lower[i], space.upper[i]], "bound": notes.get(k)} for i, k in enumerate(keys)}
     # what this image determines (issue 15): each parameter's verdict and why, beside its value
     found = verdicts(problem, res.u, res.std, notes, correlation=res.correlation)
+    if hasattr(problem, "members"):  # a joint fit: a scan's own geometry is judged on its own image
+        from .joint_fit import scan_verdicts
+
+        found = scan_verdicts(problem, found, res.u, correlation=res.correlation)
     for k, v in found.items():
         out[k].update({"verdict": v.verdict, "reason": v.reason, "sensitivity_fd": v.as_dict()["sensitivity_fd"],
                        "sensitivity_ad": v.as_dict()["sensitivity_ad"]})
@@ -719,27 +762,40 @@ def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.nd
     """compare.png for a fit on statistics: a target tile, the fit, and the two statistics."""
     from ..figures import subplots
 
-    from .losses import edge_bins, edge_profile, radial_spectrum, spectrum_bins, target_statistic, tiles
+    import jax.numpy as jnp
+
+    from .losses import (edge_bins, edge_profile, radial_spectrum, simulated_statistic, spectrum_bins,
+                         target_statistic, tiles)
 
     px = problem.pixel_size
-    edges = spectrum_bins(sim.shape, px)
+    shape = sim.shape[-2:]  # (an ensemble's images [K, H, W]: its mean statistics, the first shown)
+    noise = 0.0
+    if hasattr(problem, "observed"):  # a film fit: the statistics as its loss compares them (Eq. 44)
+        clean, noise = problem.observed(jnp.asarray(res.u))
+        noise = float(noise)
+        ps, es = (np.asarray(simulated_statistic(k, clean, px, noise)) for k in ("spectrum", "edge"))
+    else:
+        ps = np.asarray(radial_spectrum(sim, px, spectrum_bins(shape, px)))
+        es = np.asarray(edge_profile(sim, px, edge_bins(px)))
+    edges = spectrum_bins(shape, px)
     fc = np.sqrt(edges[:-1] * edges[1:])
-    ps = np.asarray(radial_spectrum(sim, px, edges))
-    pt = np.asarray(target_statistic("spectrum", tgt, sim.shape, px))
+    pt = np.asarray(target_statistic("spectrum", tgt, shape, px))
     e_edges = edge_bins(px)
     ec = 0.5 * (e_edges[:-1] + e_edges[1:]) * 1e3
-    es = np.asarray(edge_profile(sim, px, e_edges))
-    et = np.asarray(target_statistic("edge", tgt, sim.shape, px))
+    et = np.asarray(target_statistic("edge", tgt, shape, px))
+    members = sim.shape[0] if sim.ndim == 3 else 1
+    sim = sim[0] if sim.ndim == 3 else sim
     fig, axs = subplots(1, 4, figsize=(16, 3.8))
     ext = [v * 1e3 for v in problem.extent]
-    tile = tiles(tgt, sim.shape)[0]
-    for ax, img, title in zip(axs[:2], [tile, sim], ["target (one tile)", "fit"]):
+    tile = tiles(tgt, shape)[0]
+    fit_title = "fit" + (f" (1 of {members} washes)" if members > 1 else "") + (f", noise {noise:.3g}" if noise else "")
+    for ax, img, title in zip(axs[:2], [tile, sim], ["target (one tile)", fit_title]):
         im = ax.imshow(img / img.mean(), extent=ext, cmap="magma_r", origin="lower")
         fig.colorbar(im, ax=ax, shrink=0.8, label="density / mean")
         ax.set_title(title)
         ax.set_xlabel("x (mm)")
     axs[2].loglog(fc, pt, "o-", label="target (tile mean)")
-    axs[2].loglog(fc, ps, "s-", label="fit")
+    axs[2].loglog(fc, ps, "s-", label="fit" + (f" (mean of {members})" if members > 1 else ""))
     axs[2].set_xlabel("frequency (cycles/m)")
     axs[2].set_title("radial power spectrum of d/mean − 1")
     axs[2].legend()

@@ -63,7 +63,10 @@ class Verdict:
 def sensitivities(problem, u, step: float = STEP) -> dict[str, tuple[float, float]]:
     """``{key: (s_FD, s_AD)}`` at coordinates ``u``: relative image change per unit ln p by
     central differences of ±``step`` in ln p, and by forward-mode AD."""
-    observe = problem.jitted("observe") if not problem.normalise else _compared(problem)
+    # (what the fit compares: the image as normalised to a photo's total, or as the scan records
+    # it where the fit models the scan's blur and noise, observation.NAME)
+    seen = problem.normalise or any(k.startswith("observation.") for k in problem.space.keys)
+    observe = _compared(problem) if seen else problem.jitted("observe")
     u = jnp.asarray(u)
     base = np.asarray(observe(u), np.float64)
     norm = float(np.linalg.norm(base)) or 1.0

@@ -38,8 +38,9 @@ from jaxtyping import Array, Float
 import numpy as np
 
 LOSSES = ("l2", "sinkhorn", "mass", "spectrum", "edge")
-PIXEL_LOSSES = ("l2", "sinkhorn", "mass")  # the terms that compare pixels: a target on the image's grid
-PIXEL_LOSSES = ("l2", "sinkhorn")  # need the target on the simulated image's grid
+PIXEL_LOSSES = ("l2", "sinkhorn")  # the terms that compare pixels: the target on the simulated image's grid
+STATISTICS = ("spectrum", "edge")  # the terms that compare statistics: any target at the same pixel size
+NOISE_SEED = 20261217  # the fixed draws of a simulated scan's noise (common random numbers: Eq. 44b)
 
 
 def _pool(img: Float[Array, "h w"]) -> Float[Array, "h2 w2"]:
@@ -186,12 +187,80 @@ def target_statistic(kind: str, target, shape: tuple[int, int], pixel_size: floa
     return _STAT_CACHE[key]
 
 
-def spectrum_loss(sim: Float[Array, "h w"], target, pixel_size: float, floor: float = 1e-8) -> Float[Array, ""]:
+def _members(sim) -> Array:
+    """``sim`` as a stack [K, H, W] of simulated images (one image: K = 1)."""
+    sim = jnp.asarray(sim)
+    return sim[None] if sim.ndim == 2 else sim
+
+
+def is_zero(noise) -> bool:
+    """Whether ``noise`` is the Python number 0 (no draws to add; a traced value is not)."""
+    return isinstance(noise, (int, float)) and noise == 0.0
+
+
+def with_noise(sim: Float[Array, "*k h w"], noise) -> Float[Array, "*k h w"]:
+    """``sim`` as a scan with pixel noise records it (Eq. 44b): each image plus ``noise`` × its
+    mean times a fixed standard Gaussian draw per pixel (seed :data:`NOISE_SEED`, the same draws
+    at every call: common random numbers, so the result is smooth in ``noise``)."""
+    sim = jnp.asarray(sim)
+    draws = jnp.asarray(np.random.default_rng(NOISE_SEED).standard_normal(sim.shape), sim.dtype)
+    return sim + jnp.asarray(noise, sim.dtype) * jnp.mean(sim, axis=(-2, -1), keepdims=True) * draws
+
+
+def noise_spectrum(shape: tuple[int, int], pixel_size: float, edges) -> np.ndarray:
+    """The expected :func:`radial_spectrum` of white noise of unit relative variance on an image
+    of ``shape`` (Eq. 44b), per bin of ``edges``: 1 − |W(f)|²/(N Σw²) at each frequency, W the
+    Hann window's transform and N the pixel count — the noise's own mean is removed with the
+    image's (d/mean − 1), which takes power from the frequencies the window leaks DC into."""
+    h, w = shape
+    hann = [0.5 - 0.5 * np.cos(2 * np.pi * (np.arange(n) + 0.5) / n) for n in (h, w)]  # as _hann
+    win = np.outer(*hann)
+    leak = np.abs(np.fft.fft2(win)) ** 2 / (h * w * np.sum(win * win))
+    fy, fx = np.fft.fftfreq(h, d=pixel_size), np.fft.fftfreq(w, d=pixel_size)
+    fr = np.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)
+    idx = np.digitize(fr, np.asarray(edges)) - 1
+    per = 1.0 - leak
+    return np.array([per[idx == b].mean() if np.any(idx == b) else 1.0 for b in range(len(edges) - 1)])
+
+
+def simulated_statistic(kind: str, sim: Float[Array, "*k h w"], pixel_size: float, noise=0.0) -> Float[Array, " b"]:
+    """The ``kind`` ("spectrum" | "edge") statistic of the simulated image ``sim`` [H, W], or of
+    an ensemble of them [K, H, W] (washes from K deposits of one kind: their mean statistic, the
+    expectation a single scan's statistic scatters about; docs/model.md Eq. 44a), as a scan with
+    pixel noise of standard deviation ``noise`` × the image's mean would record it (Eq. 44b):
+    the spectrum is the members' mean :func:`radial_spectrum` plus noise² times
+    :func:`noise_spectrum` (the expected power of white noise of that relative variance under
+    the Hann window, less what removing its mean takes near zero frequency); the edge
+    profile is the members' mean :func:`edge_profile`, each member with its own fixed Gaussian
+    draw (seed :data:`NOISE_SEED`) scaled by ``noise`` (so the contour moves with the noise as a
+    scan's does, and the statistic is smooth in ``noise``). ``noise`` may be traced (a fitted
+    ``observation.noise``); 0 (a Python number) skips the draws."""
+    sims = _members(sim)
+    shape = sims.shape[1:]
+    noisy = not is_zero(noise)
+    if kind == "spectrum":
+        edges = spectrum_bins(shape, pixel_size)
+        power = jnp.mean(jnp.stack([radial_spectrum(s, pixel_size, edges) for s in sims]), axis=0)
+        if not noisy:
+            return power
+        return power + jnp.asarray(noise, power.dtype) ** 2 * jnp.asarray(noise_spectrum(shape, pixel_size, edges),
+                                                                           power.dtype)
+    if kind != "edge":
+        raise ValueError(f"no statistic {kind!r}; choose from {', '.join(STATISTICS)}")
+    edges = edge_bins(pixel_size)
+    if noisy:
+        sims = with_noise(sims, noise)
+    return jnp.mean(jnp.stack([edge_profile(s, pixel_size, edges) for s in sims]), axis=0)
+
+
+def spectrum_loss(sim: Float[Array, "*k h w"], target, pixel_size: float, floor: float = 1e-8,
+                  noise=0.0) -> Float[Array, ""]:
     """mean over frequency bins of (log(P_sim + floor) − log(P_target + floor))², P the
-    :func:`radial_spectrum` of each image (the target's averaged over tiles, see module)."""
-    edges = spectrum_bins(sim.shape, pixel_size)
-    ps = radial_spectrum(sim, pixel_size, edges)
-    pt = jnp.asarray(target_statistic("spectrum", target, sim.shape, pixel_size), ps.dtype)
+    :func:`radial_spectrum` of each image (the target's averaged over tiles, see module; the
+    simulated one as :func:`simulated_statistic` with ``noise``, of one image or an ensemble)."""
+    sims = _members(sim)
+    ps = simulated_statistic("spectrum", sims, pixel_size, noise)
+    pt = jnp.asarray(target_statistic("spectrum", target, sims.shape[1:], pixel_size), ps.dtype)
     return jnp.mean((jnp.log(ps + floor) - jnp.log(pt + floor)) ** 2)
 
 
@@ -231,33 +300,48 @@ def edge_bins(pixel_size: float, reach: int = 6) -> np.ndarray:
     return (np.arange(-reach, reach + 1) * pixel_size).astype(np.float64)
 
 
-def edge_loss(sim: Float[Array, "h w"], target, pixel_size: float) -> Float[Array, ""]:
+def edge_loss(sim: Float[Array, "*k h w"], target, pixel_size: float, noise=0.0) -> Float[Array, ""]:
     """mean over bins of (profile_sim − profile_target)², :func:`edge_profile` of each (the
-    target's averaged over tiles)."""
-    edges = edge_bins(pixel_size)
-    ps = edge_profile(sim, pixel_size, edges)
-    pt = jnp.asarray(target_statistic("edge", target, sim.shape, pixel_size), ps.dtype)
+    target's averaged over tiles; the simulated one as :func:`simulated_statistic`)."""
+    sims = _members(sim)
+    ps = simulated_statistic("edge", sims, pixel_size, noise)
+    pt = jnp.asarray(target_statistic("edge", target, sims.shape[1:], pixel_size), ps.dtype)
     return jnp.mean((ps - pt) ** 2)
 
 
-def image_loss(sim: Float[Array, "h w"], target: Float[Array, "h w"], pixel_size: float,
-               weights: dict[str, float] | None = None, levels: int = 3) -> Float[Array, ""]:
+def _check_terms(sim, target, weights: dict, noise) -> None:
+    """Loss term names known; the pixel terms (and ``mass``) only for one image on the target's
+    grid; ``noise`` only with statistics."""
+    unknown = set(weights) - set(LOSSES)
+    if unknown:
+        raise ValueError(f"unknown loss term(s) {sorted(unknown)}; choose from {LOSSES}")
+    used = {k for k, v in weights.items() if v}
+    if jnp.ndim(sim) == 3 and used - set(STATISTICS):
+        raise ValueError(f"an ensemble of simulated images ({jnp.shape(sim)[0]} members) is compared by its "
+                         f"statistics (spectrum, edge) only, got {sorted(used - set(STATISTICS))}")
+    if not is_zero(noise) and used - set(STATISTICS):
+        raise ValueError(f"a scan's noise enters the statistics (spectrum, edge) only; loss term(s) "
+                         f"{sorted(used - set(STATISTICS))} compare pixels")
+    if tuple(np.shape(target)) != tuple(jnp.shape(sim)[-2:]):
+        pixel = [k for k in PIXEL_LOSSES if weights.get(k, 0.0)]
+        if pixel:
+            raise ValueError(f"loss term(s) {pixel} compare pixels and need the target on the simulated "
+                             f"image's grid {tuple(jnp.shape(sim)[-2:])}, got {tuple(np.shape(target))}; "
+                             "use the statistics 'spectrum' and 'edge'")
+
+
+def image_loss(sim: Float[Array, "*k h w"], target: Float[Array, "h w"], pixel_size: float,
+               weights: dict[str, float] | None = None, levels: int = 3, noise=0.0) -> Float[Array, ""]:
     """Weighted sum of the losses above; ``weights`` keys from ``LOSSES`` (default l2 only).
 
     The Sinkhorn term is divided by the image area so that it is dimensionless like the others.
     ``spectrum`` and ``edge`` accept a target larger than ``sim`` (same pixel size; statistics
-    averaged over tiles); the pixel terms (``l2``, ``sinkhorn``) and ``mass`` need equal shapes.
+    averaged over tiles), an ensemble ``sim`` [K, H, W] and a scan's ``noise`` (relative to the
+    mean density: :func:`simulated_statistic`); the pixel terms (``l2``, ``sinkhorn``) and
+    ``mass`` need one image of the target's shape.
     """
     weights = {"l2": 1.0} if weights is None else dict(weights)
-    unknown = set(weights) - set(LOSSES)
-    if unknown:
-        raise ValueError(f"unknown loss term(s) {sorted(unknown)}; choose from {LOSSES}")
-    if tuple(np.shape(target)) != tuple(sim.shape):
-        pixel = [k for k in PIXEL_LOSSES if weights.get(k, 0.0)]
-        if pixel:
-            raise ValueError(f"loss term(s) {pixel} compare pixels and need the target on the simulated "
-                             f"image's grid {tuple(sim.shape)}, got {tuple(np.shape(target))}; "
-                             "use the statistics 'spectrum' and 'edge'")
+    _check_terms(sim, target, weights, noise)
     total = 0.0
     if weights.get("l2", 0.0):
         total = total + weights["l2"] * multiscale_l2(sim, target, levels)
@@ -267,21 +351,21 @@ def image_loss(sim: Float[Array, "h w"], target: Float[Array, "h w"], pixel_size
     if weights.get("mass", 0.0):
         total = total + weights["mass"] * mass_mismatch(sim, target)
     if weights.get("spectrum", 0.0):
-        total = total + weights["spectrum"] * spectrum_loss(sim, target, pixel_size)
+        total = total + weights["spectrum"] * spectrum_loss(sim, target, pixel_size, noise=noise)
     if weights.get("edge", 0.0):
-        total = total + weights["edge"] * edge_loss(sim, target, pixel_size)
+        total = total + weights["edge"] * edge_loss(sim, target, pixel_size, noise=noise)
     return total
 
 
-def residuals(sim: Float[Array, "h w"], target, pixel_size: float, weights: dict[str, float] | None = None,
-              levels: int = 3) -> Float[Array, " r"]:
+def residuals(sim: Float[Array, "*k h w"], target, pixel_size: float, weights: dict[str, float] | None = None,
+              levels: int = 3, noise=0.0) -> Float[Array, " r"]:
     """A residual vector r with |r|² = :func:`image_loss` for the sum-of-squares terms (``l2``,
     ``mass``, ``spectrum``, ``edge``), for Gauss–Newton / Levenberg–Marquardt steps and the
     Laplace uncertainty. ``sinkhorn`` is not a sum of squares: a ``ValueError``."""
     weights = {"l2": 1.0} if weights is None else dict(weights)
     if weights.get("sinkhorn", 0.0):
         raise ValueError("the 'sinkhorn' loss is not a sum of squares: no residual vector (use Adam)")
-    image_loss(sim, target, pixel_size, {k: 0.0 for k in weights}, levels)  # validates names and shapes
+    _check_terms(sim, target, weights, noise)
     parts = []
     if weights.get("l2", 0.0):
         s, t = sim, jnp.asarray(target)
@@ -292,14 +376,13 @@ def residuals(sim: Float[Array, "h w"], target, pixel_size: float, weights: dict
     if weights.get("mass", 0.0):
         st = jnp.sum(jnp.asarray(target))
         parts.append(jnp.sqrt(weights["mass"]) * ((jnp.sum(sim) - st) / (st + 1e-30))[None])
+    shape = tuple(jnp.shape(sim)[-2:])
     if weights.get("spectrum", 0.0):
-        edges = spectrum_bins(sim.shape, pixel_size)
-        ps = radial_spectrum(sim, pixel_size, edges)
-        pt = jnp.asarray(target_statistic("spectrum", target, sim.shape, pixel_size), ps.dtype)
+        ps = simulated_statistic("spectrum", sim, pixel_size, noise)
+        pt = jnp.asarray(target_statistic("spectrum", target, shape, pixel_size), ps.dtype)
         parts.append(jnp.sqrt(weights["spectrum"] / ps.size) * (jnp.log(ps + 1e-8) - jnp.log(pt + 1e-8)))
     if weights.get("edge", 0.0):
-        edges = edge_bins(pixel_size)
-        ps = edge_profile(sim, pixel_size, edges)
-        pt = jnp.asarray(target_statistic("edge", target, sim.shape, pixel_size), ps.dtype)
+        ps = simulated_statistic("edge", sim, pixel_size, noise)
+        pt = jnp.asarray(target_statistic("edge", target, shape, pixel_size), ps.dtype)
         parts.append(jnp.sqrt(weights["edge"] / ps.size) * (ps - pt))
     return jnp.concatenate(parts)
