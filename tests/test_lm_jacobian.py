@@ -91,3 +91,15 @@ def test_a_latent_deposit_parameter_on_its_bound_is_named_with_its_unit():
     notes = bound_notes(space, {"paint.viscosity": 0.05, "deposit.thickness": 1e-3, "deposit.level": 0.2})
     assert notes == {"paint.viscosity": None, "deposit.thickness": "at the upper search bound 0.001 m",
                      "deposit.level": "at the lower search bound 0.2"}
+
+
+def test_a_checkpoint_resumes_only_the_fit_that_made_it(tmp_path):
+    problem = RoughProblem(0.0)
+    start = {k: 2.0 * v for k, v in TRUTH.items()}
+    kw = dict(method="lm", uncertainty=False, progress=False, out_dir=tmp_path)
+    run_fit(problem, start, 2, jacobian="fd", fd_step=0.1, **kw)
+    for other, fragment in ((dict(jacobian="ad"), "forward-mode"), (dict(jacobian="fd", fd_step=0.2), "fd_step 0.2")):
+        with pytest.raises(ValueError, match=f"checkpoint is of a fit by lm with central differences .*{fragment}"):
+            run_fit(problem, start, 4, **{**kw, **other}, resume=True)
+    resumed = run_fit(problem, start, 4, jacobian="fd", fd_step=0.1, resume=True, **kw)
+    assert resumed.iterations > 2  # the same fit goes on from its checkpoint

@@ -660,15 +660,26 @@ def iteration_record(iteration: int, keys: Sequence[str], values, loss, grad_nor
     return rec
 
 
-def _save_checkpoint(path: Path, it: int, u, opt_state, lr: float):
+def _save_checkpoint(path: Path, it: int, u, opt_state, lr: float, how: str, keys):
+    """Write the iteration, coordinates, optimiser state, step size (Adam's rate or LM's damping)
+    and what made them: ``how`` (the method and Jacobian) and the fitted ``keys``."""
     leaves = jax.tree.leaves(opt_state)
     tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, iteration=it, u=np.asarray(u), lr=lr, **{f"s{i}": np.asarray(x) for i, x in enumerate(leaves)})
+    np.savez(tmp, iteration=it, u=np.asarray(u), lr=lr, how=np.asarray(how), keys=np.asarray(list(keys)),
+             **{f"s{i}": np.asarray(x) for i, x in enumerate(leaves)})
     tmp.replace(path)
 
 
-def _load_checkpoint(path: Path, opt_state):
+def _load_checkpoint(path: Path, opt_state, how: str, keys):
+    """A checkpoint's (iteration, u, lr, optimiser state); a checkpoint made by another method or
+    Jacobian, or of other keys, is a named error (resuming it would continue another fit)."""
     data = np.load(path)
+    saved_how = str(data["how"]) if "how" in data else how  # (checkpoints before 2026-12-17 did not say)
+    saved_keys = tuple(str(k) for k in data["keys"]) if "keys" in data else tuple(keys)
+    if saved_how != how or saved_keys != tuple(keys):
+        raise ValueError(f"{path}: this checkpoint is of a fit by {saved_how} of {', '.join(saved_keys)}; resuming "
+                         f"it as a fit by {how} of {', '.join(keys)} would continue another fit: run without "
+                         "--resume, or with the method, jacobian and params it was made with")
     leaves, treedef = jax.tree.flatten(opt_state)
     restored = [jnp.asarray(data[f"s{i}"], dtype=jnp.asarray(x).dtype) for i, x in enumerate(leaves)]
     return int(data["iteration"]), np.asarray(data["u"]), float(data["lr"]), jax.tree.unflatten(treedef, restored)
@@ -754,7 +765,7 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
     start_it = 0
     state = opt.init(jnp.asarray(u0))
     if resume and ckpt is not None and ckpt.exists():
-        start_it, u_np, lr_now, state = _load_checkpoint(ckpt, state)
+        start_it, u_np, lr_now, state = _load_checkpoint(ckpt, state, "adam", space.keys)
         u = jnp.asarray(u_np)
         history = [json.loads(line) for line in hist_path.read_text().splitlines() if line.strip()][:start_it]
     else:
@@ -794,7 +805,7 @@ def run_fit(problem: FitProblem, init: dict[str, float], iterations: int, *, lr:
         it += 1
         done_here += 1
         _log_iteration(rec, history, hist_path, bar,
-                       lambda: _save_checkpoint(ckpt, it, u, state, cur_lr))
+                       lambda: _save_checkpoint(ckpt, it, u, state, cur_lr, "adam", space.keys))
     if bar is not None:
         bar.close()
     final_grad = None
@@ -856,6 +867,7 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
     out = Path(out_dir) if out_dir else None
     hist_path = out / "history.jsonl" if out else None
     ckpt = out / "checkpoint.npz" if out else None
+    how = "lm with a forward-mode Jacobian" if fd_step is None else f"lm with central differences (fd_step {fd_step:g})"
     if out:
         out.mkdir(parents=True, exist_ok=True)
     u = jnp.asarray(space.coords([init[k] for k in space.keys]))
@@ -863,7 +875,7 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
     history: list[dict] = []
     it = 0
     if resume and ckpt is not None and ckpt.exists():
-        it, u_np, lam, _ = _load_checkpoint(ckpt, ())
+        it, u_np, lam, _ = _load_checkpoint(ckpt, (), how, space.keys)
         u = jnp.asarray(u_np)
         history = [json.loads(line) for line in hist_path.read_text().splitlines() if line.strip()][:it]
     elif hist_path is not None:
@@ -918,7 +930,7 @@ def _run_lm(problem: FitProblem, init, iterations, *, damping, max_step, out_dir
         u = u_next
         it += 1
         done_here += 1
-        _log_iteration(rec, history, hist_path, bar, lambda: _save_checkpoint(ckpt, it, u, (), lam))
+        _log_iteration(rec, history, hist_path, bar, lambda: _save_checkpoint(ckpt, it, u, (), lam, how, space.keys))
     if bar is not None:
         bar.close()
     if final_loss is None:
