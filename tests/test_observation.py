@@ -103,7 +103,9 @@ def test_a_scans_blur_and_noise_are_recovered_from_its_statistics_with_the_paint
             + noise * clean_wash.mean() * np.random.default_rng(5).standard_normal(clean_wash.shape))
     keys = ("observation.noise", "observation.blur")
     problem, start = wash_problem(_target(scan), keys, SMALL_WASH, pixels=24, film_seconds=300.0, film_tries=100)
-    assert start == {"observation.noise": 0.02, "observation.blur": 0.5e-3}  # the defaults: 2 %, half a pixel
+    assert start["observation.blur"] == 0.5e-3  # the default: half a pixel
+    # the noise starts at the scan's own high-frequency floor (an upper bound: the wash's texture adds)
+    assert noise <= start["observation.noise"] <= 1.5 * noise
     from jaxpaint.inverse.fit import run_fit
 
     with warnings.catch_warnings():
@@ -189,6 +191,7 @@ def _case(tmp_path: Path, toml: str) -> Path:
     img = (200 + 40 * rng.random((48, 48, 3))).astype(np.uint8)
     img[10:30, 5:25] -= 120
     Image.fromarray(img).save(d / "target.png", dpi=(40, 40))  # 0.635 mm pixels
+    Image.fromarray(img[::-1, :40]).save(d / "other.png", dpi=(40, 40))  # another wash, 40 × 48 px
     return d
 
 
@@ -197,9 +200,20 @@ def test_a_film_wash_fit_toml_takes_an_ensemble_and_the_scans_observation(tmp_pa
     problem, start, _ = build_problem(d, read_fit_toml(d))
     assert problem.members == 2 and tuple(problem.deposit.height.shape) == (2, 16, 16)
     assert problem.observation == {"blur": 2e-4, "noise": 0.0}  # blur fixed, noise fitted
-    assert start["observation.noise"] == 0.02
     i = problem.space.keys.index("observation.noise")
     assert (problem.space.lower[i], problem.space.upper[i]) == (1e-3, 0.5)
+
+
+def test_a_film_wash_predicts_other_washes_from_their_own_statistics(tmp_path):
+    from jaxpaint.inverse.fitdir import _film_wash
+    from jaxpaint.inverse.joint_fit import build_members
+
+    d = _case(tmp_path, WASH_TOML.replace("film_tries = 100", 'film_tries = 100\nheld_out = ["other.png"]'))
+    cfg = read_fit_toml(d)
+    (held, start, target), = build_members(d, cfg, cfg["fit"]["held_out"], lambda t: _film_wash(cfg, t)).values()
+    assert target.density.shape == (48, 40) and held.target.shape == (20, 17)  # its own scan at 1.5 mm pixels
+    assert held.members == 2 and held.observation["blur"] == 2e-4  # the fit's ensemble and scan
+    assert held.space.keys == ("paint.viscosity", "observation.noise")
 
 
 @pytest.mark.parametrize("toml, change, fragment", [

@@ -28,7 +28,7 @@ from ..film.deposit import (PAPER, WATERCOLOUR_FILM, brush_stroke, cover_at, den
                             wash)
 from .fit import ParamSpace, compiled_on
 from .losses import PIXEL_LOSSES, STATISTICS, image_loss, is_zero, residuals, with_noise
-from .observation import OBSERVATION, observation_bounds, observation_start, psf_blur
+from .observation import OBSERVATION, noise_start, observation_bounds, observation_start, psf_blur
 
 # fitted key (MATERIAL.PARAM's PARAM) → FilmPaint field
 FILM_KEYS = {"diffusivity_weight": "diffusivity", "viscosity": "viscosity", "capillary_radius": "capillary_radius",
@@ -339,6 +339,8 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     about, not one realisation's discs). ``observation``: the scan's fixed ``blur`` (m) and
     ``noise`` (Eqs. 44b–c). ``params``, ``init``, ``bounds`` as :func:`stroke_problem`, and
     ``observation.NAME`` keys (fitted with the paint; default start the fixed value if any, else
+    for the noise the scan's own high-frequency floor,
+    :func:`~jaxpaint.inverse.observation.noise_start`, and for the blur
     :data:`~jaxpaint.inverse.observation.OBSERVATION_START`)."""
     opts = _film_options("film_wash", options, WASH_OPTIONS, params)
     if not (float(members) == int(members) and int(members) >= 1):
@@ -361,6 +363,9 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     state = washes[0] if members == 1 else jax.tree.map(lambda *f: jnp.stack(f), *washes)
     image = np.asarray(target.at_pixel_size(grid.dx).density)
     seen = _observation(observation, grid.dx)
+    init = dict(init or {})
+    if "observation.noise" in params and "observation.noise" not in init and not seen["noise"] > 0:
+        init["observation.noise"] = noise_start(image, grid.shape, grid.dx)  # the scan's own noise floor
     paint, start, space, fixed = _paint_and_space(opts, params, init, bounds, observation=seen, pixel_size=grid.dx)
     about = {"grid": [w, w], "cell_m": grid.dx, "film_seconds": film_seconds,
              "deposit": {"kind": "wash", "size": size, "seed": seed, **deposit}, "members": members,

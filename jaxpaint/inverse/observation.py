@@ -57,5 +57,19 @@ def observation_start(name: str, pixel_size: float) -> float:
     return OBSERVATION_START[name] * (pixel_size if name == "blur" else 1.0)
 
 
+def noise_start(target, shape: tuple[int, int], pixel_size: float) -> float:
+    """A start for a fitted ``observation.noise`` read off the scan itself: the σ_n whose white
+    floor (Eq. 44b) equals the target's power spectrum in its two highest-frequency bins (an
+    upper bound: the paint's own fine texture adds to that power), held inside the search range."""
+    from .losses import noise_spectrum, spectrum_bins, target_statistic
+
+    edges = spectrum_bins(shape, pixel_size)
+    power = np.asarray(target_statistic("spectrum", target, shape, pixel_size), np.float64)
+    floor = noise_spectrum(shape, pixel_size, edges)
+    sigma = float(np.sqrt(np.mean(power[-2:] / floor[-2:])))
+    lo, hi = OBSERVATION_RANGE["noise"]
+    return float(np.clip(sigma, 1.01 * lo, 0.99 * hi)) if np.isfinite(sigma) else OBSERVATION_START["noise"]
+
+
 __all__ = ["OBSERVATION", "OBSERVATION_RANGE", "OBSERVATION_START", "OBSERVATION_UNITS", "observation_bounds",
-           "observation_start", "psf_blur"]
+           "observation_start", "noise_start", "psf_blur"]
