@@ -120,8 +120,11 @@ def measure(quick: bool = False, t_end: float = 600.0, max_steps: int = 400, dty
 
 
 def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed: int = 3, iterations: int = 15,
-             t_end: float = 600.0, max_steps: int = 400, latent: tuple[str, ...] = (), jacobian: str = "ad") -> dict:
-    """The fit from starts 2× off of the module docstring; returns its record. ``latent``:
+             t_end: float = 600.0, max_steps: int = 400, latent: tuple[str, ...] = (), jacobian: str = "ad",
+             observe: bool = False) -> dict:
+    """The fit from starts 2× off of the module docstring; returns its record. ``observe``: the
+    scan's blur fitted with the paint (``observation.blur``, a Gaussian PSF, Eq. 44c, started at
+    half a cell; the target's blur is [¼, ½, ¼] along rows, σ ≈ 0.71 cells in x only). ``latent``:
     the deposit's geometry (:data:`DEPOSIT` keys, e.g. "thickness", "width") fitted with the
     paint (issue 15 item 4), each started 1.5× off (×1.5 for the thickness, ÷1.5 for the rest);
     ``jacobian``: Levenberg–Marquardt's ("fd": central differences at ±0.1 in u)."""
@@ -145,13 +148,19 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
     for name in latent:  # the deposit's geometry within the search ranges a film_stroke fit uses
         kind, span = LATENT_RANGE[name] if name in LATENT_RANGE else ("factor", 10.0)
         ranges[f"deposit.{name}"] = (DEPOSIT[name] / span, DEPOSIT[name] * span) if kind == "factor" else span
-    space = ParamSpace.create(tuple(truth), bounds={**dict(zip(paint_space.keys, zip(paint_space.lower,
-                                                                                      paint_space.upper))), **ranges})
+    if observe:
+        from ..inverse.observation import observation_bounds, observation_start
+
+        ranges["observation.blur"] = observation_bounds("blur", grid.dx)
+        start["observation.blur"] = observation_start("blur", grid.dx)
+    keys = tuple(truth) + (("observation.blur",) if observe else ())
+    space = ParamSpace.create(keys, bounds={**dict(zip(paint_space.keys, zip(paint_space.lower,
+                                                                              paint_space.upper))), **ranges})
     geometry = {"geometry": (lambda **kw: stroke_deposit(grid, **kw)), "geometry_keys": tuple(latent)}
     clean_problem = FilmFitProblem(stroke_deposit(grid), grid, paint, space, np.zeros(grid.shape),
                                    film_seconds=t_end, film_tries=max_steps, **geometry)
     deposit = stroke_deposit(grid, **{k.split(".")[1]: v for k, v in start.items() if k.startswith("deposit.")})
-    u_true = jnp.asarray(space.coords([truth[k] for k in space.keys]), jnp.float32)
+    u_true = jnp.asarray(space.coords([truth.get(k, 1e-9 * grid.dx) for k in space.keys]), jnp.float32)
     clean = np.asarray(clean_problem.jitted("observe")(u_true), np.float64)
     target = blur_and_noise(clean, noise=noise, blur=blur, seed=seed)
     problem = FilmFitProblem(deposit, grid, paint, space, target, film_seconds=t_end, film_tries=max_steps, **geometry)
@@ -164,6 +173,7 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
     wall = time.perf_counter() - t0
     return {"jacobian": jacobian, "noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
             "stop_reason": res.stop_reason, "loss": res.loss, "wall_s": wall, "latent": list(latent),
+            "observation": {k: res.values[k] for k in space.keys if k.startswith("observation.")},
             "recovered_over_truth": {k: res.values[k] / truth[k] for k in truth},
             "std_over_truth": {k: res.std[k] / truth[k] for k in truth},
             "verdicts": {k: v.as_dict() for k, v in found.items()}}
@@ -263,7 +273,8 @@ def main(argv=None) -> int:
     ap.add_argument("--members", type=int, default=1,
                     help="--wash: the fit's ensemble of washes of the same kind (seeds 0, 1, ...)")
     ap.add_argument("--observe", action="store_true",
-                    help="--wash: fit the scan's blur and noise with the paint (observation.blur, .noise)")
+                    help="--wash: fit the scan's blur and noise with the paint (observation.blur, .noise); "
+                    "--recover: its blur")
     args = ap.parse_args(argv)
     # every argument checked before anything runs
     if not 0.0 <= args.noise < 1.0:
@@ -279,8 +290,10 @@ def main(argv=None) -> int:
         ap.error("--latent is for --recover")
     if args.wash and (args.recover or args.quick):
         ap.error("--wash runs on its own 48 mm square: not with --recover or --quick")
-    if not args.wash and (args.other_wash or args.observe or args.members != 1):
-        ap.error("--other-wash, --observe and --members are for --wash")
+    if not args.wash and (args.other_wash or args.members != 1):
+        ap.error("--other-wash and --members are for --wash")
+    if args.observe and not (args.wash or args.recover):
+        ap.error("--observe is for --wash or --recover")
     if args.members < 1:
         ap.error(f"--members must be >= 1, got {args.members}")
     if not (args.wash or args.recover) and args.jacobian != "ad":
@@ -294,7 +307,8 @@ def main(argv=None) -> int:
         rec = measure(args.quick, args.t_end or 600.0, args.max_steps)
     if args.recover:
         rec["recovery"] = recovery(args.quick, args.noise, args.blur, t_end=args.t_end or 600.0,
-                                   max_steps=args.max_steps, latent=latent, jacobian=args.jacobian)
+                                   max_steps=args.max_steps, latent=latent, jacobian=args.jacobian,
+                                   observe=args.observe)
     print(json.dumps(rec, indent=2))
     if args.json:
         with open(args.json, "w") as fh:
