@@ -17,6 +17,7 @@ import pytest
 from PIL import Image
 
 from jaxpaint.inverse.fitdir import build_problem, read_fit_toml, run_fit_dir
+from jaxpaint.inverse.joint_fit import JointFilmProblem
 
 pytestmark = pytest.mark.filterwarnings("ignore:photo .* reports 100 dpi")  # the synthetic scans' scale
 
@@ -64,7 +65,7 @@ def _alone(d: Path, image: str):
         one = FIT.replace('images = ["a.png", "b.png"]', f'image = "{image}"').replace('held_out = ["c.png"]\n', "")
         case = _write(d / f"alone_{image[0]}", one)
         problem, start, _ = build_problem(case, read_fit_toml(case))
-        assert not hasattr(problem, "members")
+        assert not isinstance(problem, JointFilmProblem)
         _ALONE[image] = problem, start
     return _ALONE[image]
 
@@ -157,7 +158,7 @@ def test_held_out_scans_are_reported_with_the_fitted_and_the_start_paint_by_the_
     assert saved["held_out"] == out["held_out"] and set(out["held_out"]) == {"b.png"}
     # the own fit: b's problem alone, from the start paint, with the fit's method and held_out_iterations,
     # its end values and loss reported as they came
-    assert len(calls) == 2 and not hasattr(calls[1][0], "members")
+    assert len(calls) == 2 and not isinstance(calls[1][0], JointFilmProblem)
     assert calls[0][1] == calls[1][1] and calls[1][2:] == (3, "lm")
     # each fitted scan's own loss at the joint optimum, beside the joint total
     assert set(saved["member_losses"]) == {"a.png"} and math.isfinite(saved["member_losses"]["a.png"])
@@ -220,3 +221,139 @@ def test_a_joint_fit_with_a_held_out_scan_runs_from_the_cli(case):
     u = jnp.asarray(pa.space.coords(values), jnp.float32)
     assert out["loss"] == pytest.approx(float(pa.loss(u)) + float(pb.loss(u)), rel=1e-4)
     assert out["held_out"]["c.png"]["fitted_paint_loss"] == pytest.approx(float(pc.loss(u)), rel=1e-4)
+
+
+# ---- per-scan geometry (issue 15 item 5): the paint shared, each scan's deposit.NAME its own ----
+
+GEO = FIT.replace('params = ["paint.viscosity", "paint.capillary_radius"]',
+                  'params = ["paint.viscosity", "paint.capillary_radius", "deposit.thickness", "deposit.level"]')
+PAINT = ("paint.viscosity", "paint.capillary_radius")
+# the joint space: the paint once, then scan a's and scan b's own geometry (LABEL: the file's stem)
+GEO_KEYS = PAINT + ("deposit.thickness@a", "deposit.level@a", "deposit.thickness@b", "deposit.level@b")
+
+
+@pytest.fixture(scope="module")
+def geo_case(case):
+    return _write(case.parent / "geo", GEO)
+
+
+def test_a_joint_fit_of_the_geometry_has_one_key_per_scan_and_no_scans_residuals_read_anothers(geo_case):
+    joint, start, _ = build_problem(geo_case, read_fit_toml(geo_case))
+    assert joint.space.keys == GEO_KEYS
+    # each scan starts from the footprint's defaults (docs/model.md §12.3): h0 = 0.1 mm within
+    # h0/10 … 10 h0, the contour level 0.5 within [0.2, 0.8]
+    for s in "ab":
+        assert start[f"deposit.thickness@{s}"] == pytest.approx(1e-4)
+        assert start[f"deposit.level@{s}"] == 0.5
+        i = joint.space.keys.index(f"deposit.thickness@{s}")
+        assert (joint.space.lower[i], joint.space.upper[i]) == pytest.approx((1e-5, 1e-3))
+        i = joint.space.keys.index(f"deposit.level@{s}")
+        assert (joint.space.lower[i], joint.space.upper[i]) == pytest.approx((0.2, 0.8))
+    u = jnp.asarray(joint.space.coords([start[k] for k in joint.space.keys]), jnp.float32)
+    # the whole joint residual by central differences: scan a's rows in scan b's geometry (and
+    # b's in a's) do not move at all, while each scan's rows move with the paint and its own geometry
+    from jaxpaint.inverse.fit import fd_jacobian
+
+    J, r = fd_jacobian(joint.jitted("residuals"), u, 0.1)
+    # (scan a's residual vector: its own compiled residuals, shared with the scan-by-scan Jacobian below)
+    na = int(np.asarray(joint.members[0].jitted("residuals")(joint.member_u(0, u))).size)
+    col = {k: i for i, k in enumerate(GEO_KEYS)}
+    a_geo, b_geo = [col["deposit.thickness@a"], col["deposit.level@a"]], [col["deposit.thickness@b"],
+                                                                          col["deposit.level@b"]]
+    assert np.all(J[:na][:, b_geo] == 0.0) and np.all(J[na:][:, a_geo] == 0.0)
+    for rows, own in ((slice(None, na), a_geo), (slice(na, None), b_geo)):
+        for c in own + [col[k] for k in PAINT]:
+            assert np.linalg.norm(J[rows, c]) > 1e-3 * np.linalg.norm(J)
+    # LM's jacobian = "fd" takes it scan by scan (each in its own coordinates): the same matrix
+    Jb, rb = joint.fd_jacobian(u, 0.1)
+    assert Jb.shape == J.shape and np.all(Jb[:na][:, b_geo] == 0.0) and np.all(Jb[na:][:, a_geo] == 0.0)
+    np.testing.assert_allclose(Jb, J, rtol=1e-3, atol=1e-4 * float(np.abs(J).max()))
+    # (its residuals from each scan's own compiled function: equal to float32 rounding of the film)
+    assert float(rb @ rb) == pytest.approx(float(r @ r), rel=1e-5)
+
+
+@pytest.mark.parametrize("change, fragment", [
+    (('"deposit.thickness", "deposit.level"]', '"deposit.thickness@a"]'), r"list the deposit's geometry once"),
+    (('"deposit.thickness", "deposit.level"]', '"deposit.width"]'), r"deposit\.width"),  # not a footprint's
+    (('images = ["a.png", "b.png"]', 'images = ["a.png", "sub/a.png"]'), r"two scans give the label 'a'"),
+    (('images = ["a.png", "b.png"]', 'images = ["a.png", "b.c.png"]'), r"label 'b\.c'.*rename the file"),
+    (('held_out = ["c.png"]', '[fit.init]\n"deposit.thickness@a" = 2e-4'), r"not among the fitted params"),
+])
+def test_bad_per_scan_geometry_is_named_before_anything_runs(tmp_path, change, fragment):
+    toml = GEO.replace(*change)
+    assert toml != GEO
+    d = _write(tmp_path / "bad", toml)
+    (d / "sub").mkdir()
+    for name in ("sub/a.png", "b.c.png"):
+        Image.open(d / "b.png").save(d / name, dpi=(100, 100))
+    with pytest.raises(ValueError, match=fragment):
+        read_fit_toml(d)
+
+
+@pytest.mark.filterwarnings("ignore:fit did not converge")  # 2 iterations: the budget, not the tolerance
+def test_a_geometry_joint_fit_reports_per_scan_keys_and_refines_a_held_out_scans_geometry_under_each_paint(
+        geo_case, monkeypatch):
+    # the joint fit is replaced by one that ends at a known point (the viscosity ×2, scan a thicker,
+    # scan b's level lower) and its verdicts and figures are skipped; the held-out scan's geometry
+    # refits under the fixed paints run for real (2 LM iterations each, on central differences)
+    from jaxpaint.inverse import fit, fitdir
+    from jaxpaint.inverse import identifiability as ident
+    from jaxpaint.inverse.joint_fit import FixedPaintProblem
+
+    real_fit = fit.run_fit
+    fixed = []  # (paint, init, the held-out scan's own problem) of each refit with the paint fixed
+
+    def stub_fit(problem, init, iterations, **kw):
+        if isinstance(problem, FixedPaintProblem):
+            fixed.append((dict(problem.paint), dict(init), problem.base))
+            return real_fit(problem, init, iterations, **kw)
+        values = {**init, "paint.viscosity": 2 * init["paint.viscosity"],
+                  "deposit.thickness@a": 2 * init["deposit.thickness@a"], "deposit.level@b": 0.4}
+        u = np.asarray(problem.space.coords([values[k] for k in problem.space.keys]), np.float32)
+        p = len(values)
+        return fit.FitResult(values=values, std=dict.fromkeys(values, math.nan), correlation=np.full((p, p), np.nan),
+                             loss=1.0, iterations=1, history=[], u=u, converged=False, stop_reason="budget: stub")
+
+    monkeypatch.setattr(fit, "run_fit", stub_fit)
+    monkeypatch.setattr(ident, "verdicts", lambda *a, **k: {})
+    monkeypatch.setattr(fitdir, "_figures", lambda *a, **k: None)
+    d = _write(geo_case.parent / "geo_held", GEO.replace('held_out = ["c.png"]', 'held_out = ["c.png"]\n'
+                                                         'held_out_iterations = 2\njacobian = "fd"'))
+    out = run_fit_dir(d, out=str(d / "stub_results"), progress=False)
+    saved = json.loads((d / "stub_results" / "params.json").read_text())
+    for k in GEO_KEYS:
+        assert set(saved[k]) >= {"value", "std", "start", "bounds", "bound"}
+    assert saved["deposit.thickness@a"]["value"] == pytest.approx(2e-4, rel=1e-5)
+    assert saved["deposit.level@b"]["value"] == pytest.approx(0.4, rel=1e-5)
+    assert saved["deposit.thickness@b"]["value"] == pytest.approx(1e-4, rel=1e-5)
+    assert saved["correlation"]["params"] == list(GEO_KEYS)
+    assert set(saved["member_losses"]) == {"a.png", "b.png"}
+    # the held-out scan: its geometry refined twice from its own start, under the fitted paint
+    # (viscosity ×2) and under the start paint, each with the paint held where it was given
+    got = saved["held_out"]["c.png"]
+    assert got == json.loads(json.dumps(out["held_out"]["c.png"]))
+    start = {"paint.viscosity": saved["paint.viscosity"]["start"],
+             "paint.capillary_radius": saved["paint.capillary_radius"]["start"]}
+    assert [f[1] for f in fixed] == [{"deposit.thickness": pytest.approx(1e-4), "deposit.level": 0.5}] * 2
+    assert fixed[0][0] == pytest.approx({**start, "paint.viscosity": 2 * start["paint.viscosity"]}, rel=1e-5)
+    assert fixed[1][0] == pytest.approx(start, rel=1e-6)
+    hc = fixed[0][2]  # the held-out scan's own problem (c's footprint and target)
+    assert fixed[1][2] is hc and not isinstance(hc, JointFilmProblem) and hc.space.keys == PAINT + (
+        "deposit.thickness", "deposit.level")
+    loss = hc.jitted("loss")  # its loss, compiled for the predictions; the refits ran their residuals
+    for which, paint in (("fitted", fixed[0][0]), ("default", fixed[1][0])):
+        geo = got[f"{which}_paint_geometry"]
+        assert set(geo["values"]) == {"deposit.thickness", "deposit.level"} and 1 <= geo["iterations"] <= 2
+        assert geo["values"] != pytest.approx({"deposit.thickness": 1e-4, "deposit.level": 0.5})  # it moved
+        # LM accepts only steps that lower the loss: below the loss at the start geometry, and the
+        # loss it reports is the held-out scan's own loss at the paint and the geometry it reports
+        assert got[f"{which}_paint_geometry_loss"] < got[f"{which}_paint_loss"]
+        at = {**paint, **geo["values"]}
+        u = jnp.asarray(hc.space.coords([at[k] for k in hc.space.keys]), jnp.float32)
+        assert got[f"{which}_paint_geometry_loss"] == pytest.approx(float(loss(u)), rel=1e-4)
+    # one compilation serves both paints: the paint is an argument of one function kept on the
+    # held-out scan's problem, traced once
+    shared = {k[0]: f for k, f in hc.__dict__["_compiled"].items() if k[0].startswith("fixed_paint_")}
+    assert set(shared) >= {"fixed_paint_residuals"}
+    assert all(f._cache_size() == 1 for name, f in shared.items() if name != "fixed_paint_jacobian")
+

@@ -659,9 +659,9 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float,
                "bounds": [space.lower[i], space.upper[i]], "bound": notes.get(k)} for i, k in enumerate(keys)}
     # what this image determines (issue 15): each parameter's verdict and why, beside its value
     found = verdicts(problem, res.u, res.std, notes, correlation=res.correlation)
-    if hasattr(problem, "members"):  # a joint fit: a scan's own geometry is judged on its own image
-        from .joint_fit import scan_verdicts
+    from .joint_fit import JointFilmProblem, scan_verdicts
 
+    if isinstance(problem, JointFilmProblem):  # a joint fit: a scan's own geometry is judged on its own image
         found = scan_verdicts(problem, found, res.u, correlation=res.correlation)
     for k, v in found.items():
         out[k].update({"verdict": v.verdict, "reason": v.reason, "sensitivity_fd": v.as_dict()["sensitivity_fd"],
@@ -701,9 +701,9 @@ def _figures(problem, res, out_dir: Path, caption: str | None = None):
     import jax.numpy as jnp
     from ..figures import subplots
 
-    if hasattr(problem, "members"):  # a joint fit: one row per scan
-        from .joint_fit import compare_figure
+    from .joint_fit import JointFilmProblem, compare_figure
 
+    if isinstance(problem, JointFilmProblem):  # a joint fit: one row per scan (FilmFitProblem has members too)
         compare_figure(problem, res.u, out_dir / "compare.png", caption)
         return _loss_figure(res, out_dir)
     sim = np.asarray(problem.compared(jnp.asarray(res.u)))
