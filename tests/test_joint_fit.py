@@ -250,26 +250,30 @@ def test_a_joint_fit_of_the_geometry_has_one_key_per_scan_and_no_scans_residuals
         i = joint.space.keys.index(f"deposit.level@{s}")
         assert (joint.space.lower[i], joint.space.upper[i]) == pytest.approx((0.2, 0.8))
     u = jnp.asarray(joint.space.coords([start[k] for k in joint.space.keys]), jnp.float32)
-    # the whole joint residual by central differences: scan a's rows in scan b's geometry (and
-    # b's in a's) do not move at all, while each scan's rows move with the paint and its own geometry
+    # the joint residual (the scans' compiled residuals, each read through the joint coordinates
+    # as JointFilmProblem.residuals reads them: member_u) by central differences in every joint
+    # coordinate: scan a's rows in scan b's geometry (and b's in a's) do not move at all, while
+    # each scan's rows move with the paint and its own geometry
     from jaxpaint.inverse.fit import fd_jacobian
 
-    J, r = fd_jacobian(joint.jitted("residuals"), u, 0.1)
-    # (scan a's residual vector: its own compiled residuals, shared with the scan-by-scan Jacobian below)
-    na = int(np.asarray(joint.members[0].jitted("residuals")(joint.member_u(0, u))).size)
+    own = [m.jitted("residuals") for m in joint.members]
+
+    def residuals(uu):
+        return jnp.concatenate([f(joint.member_u(i, uu)) for i, f in enumerate(own)])
+
+    J, r = fd_jacobian(residuals, u, 0.1)
+    na = int(np.asarray(own[0](joint.member_u(0, u))).size)
     col = {k: i for i, k in enumerate(GEO_KEYS)}
     a_geo, b_geo = [col["deposit.thickness@a"], col["deposit.level@a"]], [col["deposit.thickness@b"],
                                                                           col["deposit.level@b"]]
     assert np.all(J[:na][:, b_geo] == 0.0) and np.all(J[na:][:, a_geo] == 0.0)
-    for rows, own in ((slice(None, na), a_geo), (slice(na, None), b_geo)):
-        for c in own + [col[k] for k in PAINT]:
+    for rows, cols in ((slice(None, na), a_geo), (slice(na, None), b_geo)):
+        for c in cols + [col[k] for k in PAINT]:
             assert np.linalg.norm(J[rows, c]) > 1e-3 * np.linalg.norm(J)
-    # LM's jacobian = "fd" takes it scan by scan (each in its own coordinates): the same matrix
+    # LM's jacobian = "fd" takes it scan by scan, each in its own coordinates: the same matrix
+    # (the same compiled functions at the same points), its zero blocks not computed
     Jb, rb = joint.fd_jacobian(u, 0.1)
-    assert Jb.shape == J.shape and np.all(Jb[:na][:, b_geo] == 0.0) and np.all(Jb[na:][:, a_geo] == 0.0)
-    np.testing.assert_allclose(Jb, J, rtol=1e-3, atol=1e-4 * float(np.abs(J).max()))
-    # (its residuals from each scan's own compiled function: equal to float32 rounding of the film)
-    assert float(rb @ rb) == pytest.approx(float(r @ r), rel=1e-5)
+    assert np.array_equal(Jb, J) and np.array_equal(rb, r)
 
 
 @pytest.mark.parametrize("change, fragment", [
@@ -317,6 +321,11 @@ def test_a_geometry_joint_fit_reports_per_scan_keys_and_refines_a_held_out_scans
     monkeypatch.setattr(fit, "run_fit", stub_fit)
     monkeypatch.setattr(ident, "verdicts", lambda *a, **k: {})
     monkeypatch.setattr(fitdir, "_figures", lambda *a, **k: None)
+    # (each scan's own loss at the end is the members' compiled losses, tested above for the paint
+    # alone; here only that it is asked at the fit's end point: two compilations saved)
+    asked = []
+    monkeypatch.setattr(JointFilmProblem, "member_losses",
+                        lambda self, u: asked.append((self.space, np.asarray(u))) or dict.fromkeys(self.names, 0.5))
     d = _write(geo_case.parent / "geo_held", GEO.replace('held_out = ["c.png"]', 'held_out = ["c.png"]\n'
                                                          'held_out_iterations = 2\njacobian = "fd"'))
     out = run_fit_dir(d, out=str(d / "stub_results"), progress=False)
@@ -327,7 +336,14 @@ def test_a_geometry_joint_fit_reports_per_scan_keys_and_refines_a_held_out_scans
     assert saved["deposit.level@b"]["value"] == pytest.approx(0.4, rel=1e-5)
     assert saved["deposit.thickness@b"]["value"] == pytest.approx(1e-4, rel=1e-5)
     assert saved["correlation"]["params"] == list(GEO_KEYS)
-    assert set(saved["member_losses"]) == {"a.png", "b.png"}
+    assert saved["member_losses"] == {"a.png": 0.5, "b.png": 0.5} and len(asked) == 1
+    end = {"paint.viscosity": 2 * saved["paint.viscosity"]["start"], "paint.capillary_radius":
+           saved["paint.capillary_radius"]["start"], "deposit.thickness@a": 2e-4, "deposit.level@a": 0.5,
+           "deposit.thickness@b": 1e-4, "deposit.level@b": 0.4}
+    space, u_end = asked[0]
+    assert space.keys == GEO_KEYS
+    assert dict(zip(space.keys, np.asarray(space.values(jnp.asarray(u_end)), np.float64))) == pytest.approx(end,
+                                                                                                        rel=1e-5)
     # the held-out scan: its geometry refined twice from its own start, under the fitted paint
     # (viscosity ×2) and under the start paint, each with the paint held where it was given
     got = saved["held_out"]["c.png"]
