@@ -227,7 +227,7 @@ def _wash_case(tmp_path: Path, toml: str) -> Path:
     (('preset = "film_wash"', 'preset = "film_wash"\nfrom_target = true'), "nothing taken from the target"),
     (("blobs = 3", "blob = 3"), "blobs"),
     (("film_seconds = 300", "film_seconds = 300\nloss = { l2 = 1.0 }"), "compares statistics"),
-    (("film_seconds = 300", 'film_seconds = 300\nheld_out = ["other.png"]'), "film_wash fits the statistics"),
+    (('image = "target.png"', 'images = ["target.png", "other.png"]'), "film_wash fits the statistics"),
 ])
 def test_a_bad_film_wash_fit_toml_is_named_before_anything_runs(tmp_path, change, fragment):
     d = _wash_case(tmp_path, WASH_FIT.replace(*change))

@@ -405,9 +405,8 @@ def _check_film_start(cfg: dict):
         if "loss" in ft and not _statistics_only(ft):  # (the default: spectrum and edge, weight 1 each)
             raise ValueError("fit.toml [fit]: film_wash compares statistics (a scanned wash has no pixel that "
                              "corresponds to a simulated one): loss = { spectrum = ..., edge = ... } only")
-        for key, table in (("images", cfg["target"]), ("held_out", ft)):
-            if key in table:
-                raise ValueError(f"fit.toml: film_wash fits the statistics of one scan: {key} is for film_stroke")
+        if "images" in cfg["target"]:  # (held_out: other washes of the paint, predicted on their statistics)
+            raise ValueError("fit.toml: film_wash fits the statistics of one scan: images is for film_stroke")
     elif _statistics_only(ft):
         raise ValueError(f"fit.toml [fit]: {name} compares images pixel by pixel: give a loss with l2")
     noisy = "noise" in cfg["target"] or "observation.noise" in ft["params"]
@@ -620,7 +619,8 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     if "held_out" in ft:  # scans not fitted, predicted from their own footprints (joint_fit.py)
         from .joint_fit import build_members, held_out_lines, held_out_losses
 
-        built = build_members(fit_dir, cfg, ft["held_out"], lambda t: _film_stroke(cfg, t))
+        one = _film_wash if cfg["scene"]["preset"] == "film_wash" else _film_stroke  # (a wash: its statistics)
+        built = build_members(fit_dir, cfg, ft["held_out"], lambda t: one(cfg, t))
         held = {f: p for f, (p, _, _) in built.items()}
         starts = {f: s for f, (_, s, _) in built.items()}  # each held-out scan's own start geometry
         how = {"method": ft.get("method", "adam"), "tolerance": Tolerance.create(ft.get("tolerance")),
