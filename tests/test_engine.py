@@ -209,9 +209,12 @@ def test_gradient_through_fixed_count_pcisph_rollout_is_finite_and_matches_fd():
             s, _ = jp.rollout(scene.cfg, p, scene.state, 30, checkpoint="step")
             return jnp.sum(s.fluid.mass * jnp.sum(s.fluid.v ** 2, -1))
 
-        g = jax.grad(loss)(0.05)
+        # one compiled function for the gradient and the finite differences' losses (its value
+        # is the same forward pass): one compilation of the 30-step rollout, not two
+        value_and_grad = jax.jit(jax.value_and_grad(loss))
+        g = value_and_grad(0.05)[1]
         eps = 1e-5
-        fd = (loss(0.05 + eps) - loss(0.05 - eps)) / (2 * eps)
+        fd = (value_and_grad(0.05 + eps)[0] - value_and_grad(0.05 - eps)[0]) / (2 * eps)
         assert np.isfinite(g) and g != 0.0
         assert g == pytest.approx(float(fd), rel=1e-4)
 
