@@ -38,8 +38,7 @@ files = sorted(here.glob("test_*.py"))
 # start the long ones first, in the order of their wall times in the latest fresh-clone run
 # (2169 s in all, 2 files at a time on the 2-core machine; s: test_presets 848, test_shard 590,
 # test_fit 327, test_engine 326, test_targets 283, test_film_phase 261, test_notebooks 237; the
-# rest shorter). test_presets and test_shard compile less since (shared scenes and programs) but
-# stay the two longest.
+# rest shorter).
 LONG_FIRST = ["test_presets.py", "test_shard.py", "test_fit.py", "test_engine.py", "test_targets.py",
               "test_film_phase.py", "test_notebooks.py", "test_drying.py"]
 files.sort(key=lambda f: (LONG_FIRST.index(f.name) if f.name in LONG_FIRST else len(LONG_FIRST), f.name))
