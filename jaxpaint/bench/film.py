@@ -181,7 +181,7 @@ def recovery(quick: bool = False, noise: float = 0.05, blur: bool = False, seed:
 
 def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterations: int = 20,
                   t_end: float = 900.0, max_steps: int = 400, other_wash: bool = False, jacobian: str = "ad",
-                  members: int = 1, observe: bool = False) -> dict:
+                  members: int = 1, observe: bool = False, target_seed: int = 0) -> dict:
     """A wash fitted on statistics (issue 15's synthetic wash): the fit is
     :func:`jaxpaint.inverse.film_fit.wash_problem`'s 48 mm square (48 × 48 cells of 1 mm, seed 0)
     from starts 2× off (ω_D ×2, μ ×½, r_c ×2) at the true paint :data:`STROKE`, comparing the
@@ -190,7 +190,8 @@ def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterat
     [¼, ½, ¼] blur along rows; with ``other_wash``, another wash of the same paint instead: a 96 mm
     square (96 × 96 cells, 28 discs: the same density of discs, another seed) whose statistics
     are averaged over its tiles, so that no pixel and no disc of the fit corresponds to one of the
-    target. ``jacobian``: Levenberg–Marquardt's (:func:`jaxpaint.inverse.fit.run_fit`; "fd":
+    target; with ``target_seed`` > 0, the 48 mm wash of that seed (another wash of the same kind:
+    its discs drawn as the fit's members' are). ``jacobian``: Levenberg–Marquardt's (:func:`jaxpaint.inverse.fit.run_fit`; "fd":
     central differences at ±0.1 in u). ``members``: the fit's ensemble of washes (seeds 0, 1, ...;
     Eq. 44a); ``observe``: the scan's blur and noise fitted with the paint (``observation.blur``,
     ``observation.noise``, Eqs. 44b–c; an isotropic Gaussian PSF and noise relative to the mean,
@@ -208,7 +209,7 @@ def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterat
 
     truth = {"paint.diffusivity_weight": STROKE["diffusivity"], "paint.viscosity": STROKE["viscosity"],
              "paint.capillary_radius": STROKE["capillary_radius"]}
-    half, cells, blobs, tseed = (48e-3, 96, 28, 1) if other_wash else (24e-3, 48, WASH_DEFAULTS["blobs"], 0)
+    half, cells, blobs, tseed = (48e-3, 96, 28, 1) if other_wash else (24e-3, 48, WASH_DEFAULTS["blobs"], target_seed)
     big = phase.FilmGrid(extent=(-half, half, -half, half), shape=(cells, cells), **PAPER)
     deposit = {k: v for k, v in WASH_DEFAULTS.items() if k not in ("size", "seed", "blobs")}
     paint = phase.FilmPaint(**{k: jnp.asarray(v, jnp.float32) for k, v in STROKE.items()})
@@ -240,7 +241,8 @@ def wash_recovery(noise: float = 0.05, blur: bool = False, seed: int = 3, iterat
         res = run_fit(problem, start, iterations, method="lm", tolerance=tol, jacobian=jacobian)
         found = verdicts(problem, jnp.asarray(res.u, jnp.float32), res.std, res.bound, correlation=res.correlation)
     wall = time.perf_counter() - t0
-    return {"jacobian": jacobian, "target": "another wash (96 mm, 28 discs, seed 1)" if other_wash else "the same wash",
+    what = (f"another wash of the same kind (48 mm, seed {target_seed})" if target_seed else "the same wash")
+    return {"jacobian": jacobian, "target": "another wash (96 mm, 28 discs, seed 1)" if other_wash else what,
             "members": members, "observe": observe,
             "observation": {k: res.values[k] for k in seen}, "noise": noise, "blur": blur, "seed": seed, "iterations": res.iterations, "converged": res.converged,
             "stop_reason": res.stop_reason, "loss": res.loss, "loss_at_truth": at_truth, "wall_s": wall,
@@ -270,6 +272,8 @@ def main(argv=None) -> int:
                     help="--wash, --recover: Levenberg-Marquardt's Jacobian (fd: central differences)")
     ap.add_argument("--other-wash", action="store_true",
                     help="--wash: the target is another wash of the same paint, not the same deposit")
+    ap.add_argument("--target-seed", type=int, default=0,
+                    help="--wash: the target is the 48 mm wash of this seed (0: the fit's own first member)")
     ap.add_argument("--members", type=int, default=1,
                     help="--wash: the fit's ensemble of washes of the same kind (seeds 0, 1, ...)")
     ap.add_argument("--observe", action="store_true",
@@ -302,7 +306,7 @@ def main(argv=None) -> int:
         rec = {"wash_recovery": wash_recovery(args.noise, args.blur, max_steps=args.max_steps,
                                               t_end=args.t_end or 900.0, other_wash=args.other_wash,
                                               jacobian=args.jacobian, members=args.members,
-                                              observe=args.observe)}
+                                              observe=args.observe, target_seed=args.target_seed)}
     else:
         rec = measure(args.quick, args.t_end or 600.0, args.max_steps)
     if args.recover:
