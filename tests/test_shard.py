@@ -161,8 +161,10 @@ def test_bad_batches_are_clear_errors(scene):
     from jaxpaint.inverse.batch import batch_fit
     from jaxpaint.inverse.fit import FitProblem, ParamSpace
 
+    # (size_lists=False: batch_fit checks its inputs before any rollout, so the problem's lists
+    # need no sizing run, which compiled a 1-step rollout for nothing)
     problem = FitProblem(scene=scene, space=ParamSpace.create(FITTED, around={k: 1e-6 for k in FITTED}), steps=1,
-                         target=np.zeros((1, 8)), extent=(0.0, 1.0, -0.5, 0.5))
+                         target=np.zeros((1, 8)), extent=(0.0, 1.0, -0.5, 0.5), size_lists=False)
     with pytest.raises(ValueError, match=r"targets must be \[B, 1, 8\]"):
         batch_fit(problem, np.zeros((2, 3, 8)), {k: 1e-6 for k in FITTED}, 1)
     with pytest.raises(ValueError, match="NaN"):
