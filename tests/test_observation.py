@@ -214,13 +214,30 @@ def test_a_film_wash_predicts_other_washes_from_their_own_statistics(tmp_path):
     assert target.density.shape == (48, 40) and held.target.shape == (20, 17)  # its own scan at 1.5 mm pixels
     assert held.members == 2 and held.observation["blur"] == 2e-4  # the fit's ensemble and scan
     assert held.space.keys == ("paint.viscosity", "observation.noise")
+    # predicted with a paint, the held-out wash is seen through ITS scan's noise (its own start),
+    # not the fitted scan's: the paint is what is carried over
+    from jaxpaint.inverse.joint_fit import held_out_losses
+
+    problem, fit_start, _ = build_problem(d, cfg)
+    assert start["observation.noise"] != fit_start["observation.noise"]  # two scans, two noise floors
+    u_fit = problem.space.coords([0.2, 0.3])  # a "fitted" paint and the fitted scan's noise 0.3
+    found = held_out_losses(problem, {"other.png": held}, u_fit, fit_start, starts={"other.png": start},
+                            iterations=None)["other.png"]
+
+    def loss_at(viscosity, noise):
+        return float(held.jitted("loss")(jnp.asarray(held.space.coords([viscosity, noise]), jnp.float32)))
+
+    assert found["fitted_paint_loss"] == pytest.approx(loss_at(0.2, start["observation.noise"]), rel=1e-6)
+    assert found["default_paint_loss"] == pytest.approx(
+        loss_at(fit_start["paint.viscosity"], start["observation.noise"]), rel=1e-6)
+    assert abs(loss_at(0.2, 0.3) - found["fitted_paint_loss"]) > 1e-3 * found["fitted_paint_loss"]
 
 
 @pytest.mark.parametrize("toml, change, fragment", [
     (WASH_TOML, ('"observation.noise"', '"observation.nois"'), "did you mean 'observation.noise'"),
     (WASH_TOML, ("members = 2", "members = 1.5"), "members must be an integer"),
     (WASH_TOML, ("blur = 2e-4", "blur = -2e-4"), "blur must be a number >= 0"),
-    (STROKE_TOML, ("pixels = 24", "pixels = 24\nnoise = 0.02"), "noise"),
+    (STROKE_TOML, ("pixels = 24", "pixels = 24\nnoise = 0.02"), r"\[target\] noise, observation.noise\) enters"),
     (STROKE_TOML, ('"observation.blur"', '"observation.noise"'), "give blur only"),
     (STROKE_TOML, ('preset = "film_stroke"', 'preset = "film_stroke"\nmembers = 3'), "ensemble of deposits"),
     (SPH_TOML, ("", ""), "observation model is for the scenes that start in the film phase"),

@@ -611,23 +611,28 @@ def run_fit_dir(fit_dir, out: str | None = None, resume: bool = False, progress:
     t0 = time.perf_counter()
     problem, start, target = build_problem(fit_dir, cfg)
     ft = cfg["fit"]
+    built = {}
+    if "held_out" in ft:  # built (no compilation) before the fit: a bad held-out scan is named first
+        from .joint_fit import build_members
+
+        one = _film_wash if cfg["scene"]["preset"] == "film_wash" else _film_stroke  # (a wash: its statistics)
+        built = build_members(fit_dir, cfg, ft["held_out"], lambda t: one(cfg, t))
     res = run_fit(problem, start, int(ft.get("iterations", 30)), lr=float(ft.get("lr", 0.1)),
                   clip=float(ft.get("clip", 1.0)), out_dir=out_dir, resume=resume, starts=int(ft.get("starts", 1)),
                   progress=progress, method=ft.get("method", "adam"), tolerance=Tolerance.create(ft.get("tolerance")),
                   jacobian=ft.get("jacobian", "ad"), fd_step=float(ft.get("fd_step", 0.1)))
     extra = {}
     if "held_out" in ft:  # scans not fitted, predicted from their own footprints (joint_fit.py)
-        from .joint_fit import build_members, held_out_lines, held_out_losses
+        from .joint_fit import held_out_lines, held_out_losses
 
-        one = _film_wash if cfg["scene"]["preset"] == "film_wash" else _film_stroke  # (a wash: its statistics)
-        built = build_members(fit_dir, cfg, ft["held_out"], lambda t: one(cfg, t))
         held = {f: p for f, (p, _, _) in built.items()}
         starts = {f: s for f, (_, s, _) in built.items()}  # each held-out scan's own start geometry
         how = {"method": ft.get("method", "adam"), "tolerance": Tolerance.create(ft.get("tolerance")),
                "lr": float(ft.get("lr", 0.1)), "clip": float(ft.get("clip", 1.0)),
                "jacobian": ft.get("jacobian", "ad"), "fd_step": float(ft.get("fd_step", 0.1))}
         held_iterations = int(ft.get("held_out_iterations", ft.get("iterations", 30)))
-        # with deposit.NAME fitted: each held-out scan's geometry refined under the fitted and the start paint
+        # with deposit.NAME or observation.NAME fitted: each held-out scan's own geometry and scan
+        # refined under the fitted and the start paint
         extra["held_out"] = held_out_losses(problem, held, res.u, start, starts=starts, iterations=held_iterations,
                                             **how)
         if ft.get("held_out_own"):  # each held-out scan fitted on its own, for scale

@@ -65,7 +65,8 @@ def sensitivities(problem, u, step: float = STEP) -> dict[str, tuple[float, floa
     central differences of ±``step`` in ln p, and by forward-mode AD."""
     # (what the fit compares: the image as normalised to a photo's total, or as the scan records
     # it where the fit models the scan's blur and noise, observation.NAME)
-    seen = problem.normalise or any(k.startswith("observation.") for k in problem.space.keys)
+    seen = (problem.normalise or any(k.startswith("observation.") for k in problem.space.keys)
+            or any(float(v) > 0 for v in getattr(problem, "observation", {}).values()))
     observe = _compared(problem) if seen else problem.jitted("observe")
     u = jnp.asarray(u)
     base = np.asarray(observe(u), np.float64)

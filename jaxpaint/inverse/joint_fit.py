@@ -86,6 +86,15 @@ def _latent(keys) -> tuple[str, ...]:
     return tuple(k for k in keys if k.startswith(LATENT_PREFIX))
 
 
+SCAN_OWN = (LATENT_PREFIX, "observation.")  # a held-out scan's own keys: its geometry and its scan's blur/noise
+
+
+def _own(keys) -> tuple[str, ...]:
+    """The keys of ``keys`` that belong to one scan, not to the paint: its deposit geometry and
+    the scan's observation (``observation.blur``/``noise``, Eqs. 44b–c)."""
+    return tuple(k for k in keys if k.startswith(SCAN_OWN))
+
+
 def _sub_space(space: ParamSpace, keys) -> ParamSpace:
     """``space`` restricted to ``keys`` (their bounds as they are)."""
     at = [space.keys.index(k) for k in keys]
@@ -336,14 +345,15 @@ def held_out_losses(problem, held: dict[str, FilmFitProblem], u_fit, start: dict
     from . import fit as fit_module  # looked up at call time (tests replace run_fit)
 
     values = np.asarray(problem.space.values(jnp.asarray(u_fit)), np.float64)
-    latent = tuple(dict.fromkeys(base_key(k) for k in _latent(problem.space.keys)))
-    paint = [k for k in problem.space.keys if not k.startswith(LATENT_PREFIX)]
+    # (a held-out scan's own keys: its geometry and its scan's observation, never the fitted scans')
+    latent = tuple(dict.fromkeys(base_key(k) for k in _own(problem.space.keys)))
+    paint = [k for k in problem.space.keys if not k.startswith(SCAN_OWN)]
     fitted = {k: float(values[problem.space.keys.index(k)]) for k in paint}
     default = {k: float(start[k]) for k in paint}
     out = {}
     for name, h in held.items():
-        if tuple(k for k in h.space.keys if k not in _latent(h.space.keys)) != tuple(paint) \
-                or set(_latent(h.space.keys)) != set(latent):
+        if tuple(k for k in h.space.keys if k not in _own(h.space.keys)) != tuple(paint) \
+                or set(_own(h.space.keys)) != set(latent):
             raise ValueError(f"held-out {name} fits {h.space.keys}, the fit {problem.space.keys}")
         geo = {k: float((starts or {}).get(name, {})[k]) for k in latent} if latent else {}
         loss = h.jitted("loss")
@@ -388,7 +398,9 @@ def held_out_own_fits(held: dict[str, FilmFitProblem], start: dict[str, float], 
 
     out = {}
     for name, h in held.items():
-        init = {k: start[k] if k in start else (starts or {})[name][k] for k in h.space.keys}
+        # (its own geometry and observation from its own start; the paint from the fit's)
+        mine = (starts or {}).get(name, {})
+        init = {k: mine[k] if k in _own(h.space.keys) and k in mine else start[k] for k in h.space.keys}
         res = fit_module.run_fit(h, init, int(iterations), method=method,
                                  tolerance=tolerance, lr=lr, clip=clip, jacobian=jacobian, fd_step=fd_step,
                                  uncertainty=False, progress=False)

@@ -220,7 +220,7 @@ def noise_spectrum(shape: tuple[int, int], pixel_size: float, edges) -> np.ndarr
     fr = np.sqrt(fy[:, None] ** 2 + fx[None, :] ** 2)
     idx = np.digitize(fr, np.asarray(edges)) - 1
     per = 1.0 - leak
-    return np.array([per[idx == b].mean() if np.any(idx == b) else 1.0 for b in range(len(edges) - 1)])
+    return np.array([per[idx == b].mean() if np.any(idx == b) else 0.0 for b in range(len(edges) - 1)])
 
 
 def simulated_statistic(kind: str, sim: Float[Array, "*k h w"], pixel_size: float, noise=0.0) -> Float[Array, " b"]:

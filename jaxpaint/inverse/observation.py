@@ -24,7 +24,7 @@ OBSERVATION = {"blur": 0.0, "noise": 0.0}  # what a fit assumes unless told: a s
 # simulated image (× its pixel size), noise as a share of the mean density
 OBSERVATION_START = {"blur": 0.5, "noise": 0.02}
 OBSERVATION_RANGE = {"blur": (0.05, 3.0), "noise": (1e-3, 0.5)}
-OBSERVATION_UNITS = {"blur": "m", "noise": "1"}
+OBSERVATION_UNITS = {"blur": "m", "noise": ""}  # (noise: a share of the mean density)
 
 
 def psf_blur(image: Float[Array, "*k h w"], sigma, pixel_size: float) -> Float[Array, "*k h w"]:
