@@ -265,7 +265,8 @@ class JointFilmProblem:
 @dataclass
 class FixedPaintProblem:
     """A film problem ``base`` with its ``paint.NAME`` keys held at ``paint`` (values): only its
-    ``deposit.NAME`` keys are fitted (its own geometry under a given paint; the single-scan case
+    ``deposit.NAME`` and ``observation.NAME`` keys are fitted (its own geometry and scan under a
+    given paint; the single-scan case
     of Eq. 43 with θ fixed). Its compiled functions take the paint as an argument and are kept
     on ``base``, so the fitted and the start paint share one compilation."""
 
@@ -274,9 +275,9 @@ class FixedPaintProblem:
 
     def __post_init__(self):
         h = self.base
-        geo = _latent(h.space.keys)
+        geo = _own(h.space.keys)  # (its geometry and its scan's blur/noise)
         if not geo:
-            raise ValueError(f"{h.space.keys}: no deposit.NAME key to fit with the paint fixed")
+            raise ValueError(f"{h.space.keys}: no deposit.NAME or observation.NAME key to fit with the paint fixed")
         missing = [k for k in h.space.keys if k not in geo and k not in self.paint]
         if missing:
             raise ValueError(f"no fixed value for {missing}")
