@@ -89,10 +89,7 @@ class FilmFitProblem:
         if int(self.members) < 1 or (self.members > 1 and not used <= set(STATISTICS)):
             raise ValueError(f"an ensemble of {self.members!r} deposits is compared by its statistics (spectrum, "
                              f"edge) only, got loss terms {sorted(used)}")
-        unknown = sorted(set(self.observation) - set(OBSERVATION))
-        if unknown or not all(float(v) >= 0 for v in self.observation.values()):
-            raise ValueError(f"observation takes {', '.join(OBSERVATION)} (each >= 0), got {self.observation!r}")
-        self.observation = {**OBSERVATION, **{k: float(v) for k, v in self.observation.items()}}
+        self.observation = _observation(self.observation)
         noisy = self.observation["noise"] > 0 or "observation.noise" in self.space.keys
         if noisy and not used <= set(STATISTICS):
             raise ValueError(f"a scan's noise enters the statistics (spectrum, edge) only; loss terms {sorted(used)} "
@@ -151,8 +148,10 @@ class FilmFitProblem:
 
     def dried_state(self, u) -> tuple[phase.FilmState, phase.RunStats]:
         """The film at ``film_seconds`` from the deposit, with the paint at ``u`` (one member)."""
-        return phase.run(self.deposit_at(u), self.film_seconds, self.paint_at(u), self.grid,
-                         max_steps=self.film_tries)
+        return self._run(self.deposit_at(u), self.paint_at(u))
+
+    def _run(self, deposit: phase.FilmState, paint: phase.FilmPaint) -> tuple[phase.FilmState, phase.RunStats]:
+        return phase.run(deposit, self.film_seconds, paint, self.grid, max_steps=self.film_tries)
 
     def observe(self, u) -> Float[Array, "*k h w"]:
         """The dried image [H, W] (kg/m², summed over pigments; NaN if the film did not finish);
@@ -160,12 +159,7 @@ class FilmFitProblem:
         if self.members == 1:
             return phase.dried_density(*self.dried_state(u), self.grid)
         paint = self.paint_at(u)
-
-        def dry(deposit):
-            return phase.dried_density(*phase.run(deposit, self.film_seconds, paint, self.grid,
-                                                  max_steps=self.film_tries), self.grid)
-
-        return jax.lax.map(dry, self.deposit)
+        return jax.lax.map(lambda deposit: phase.dried_density(*self._run(deposit, paint), self.grid), self.deposit)
 
     def observed(self, u, target=None):
         """(the dried image(s) through the scan's blur, with ``normalise`` scaled to the target's
@@ -304,7 +298,7 @@ def stroke_problem(target, params, options: dict | None = None, pixels: int = 12
         def laid(**latent):
             return brush_stroke(grid, **{**band, **latent})
     latent = {k: geometry[k.split(".")[1]] for k in params if k.startswith("deposit.")}
-    seen = _observation(observation, grid.dx)
+    seen = _observation(observation)
     paint, start, space, fixed = _paint_and_space(opts, params, init, bounds, latent, seen, grid.dx)
     at_start = {k.split(".")[1]: start[k] for k in latent}  # the deposit the fit starts from
     geometry.update(at_start)
@@ -362,7 +356,7 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     washes = [wash(grid, seed=int(seed) + i, **deposit) for i in range(members)]
     state = washes[0] if members == 1 else jax.tree.map(lambda *f: jnp.stack(f), *washes)
     image = np.asarray(target.at_pixel_size(grid.dx).density)
-    seen = _observation(observation, grid.dx)
+    seen = _observation(observation)
     init = dict(init or {})
     if "observation.noise" in params and "observation.noise" not in init and not seen["noise"] > 0:
         init["observation.noise"] = noise_start(image, grid.shape, grid.dx)  # the scan's own noise floor
@@ -376,7 +370,7 @@ def wash_problem(target, params, options: dict | None = None, pixels: int = 48, 
     return problem, start
 
 
-def _observation(observation: dict | None, pixel_size: float) -> dict:
+def _observation(observation: dict | None) -> dict:
     """The scan's fixed observation (:data:`~jaxpaint.inverse.observation.OBSERVATION`), checked."""
     seen = dict(observation or {})
     unknown = sorted(set(seen) - set(OBSERVATION))
@@ -433,13 +427,8 @@ def _paint_and_space(opts: dict, params, init: dict | None, bounds: dict | None,
             raise ValueError(f"{k}: the start value is {v}; give a positive start in [fit.init] "
                              "(parameters are fitted in log space)")
     for k in latent:
-        if k.startswith("observation."):
-            if not bounds[k][0] <= start[k] <= bounds[k][1]:
-                raise ValueError(f"{k}: the start {start[k]:g} is outside its search range {bounds[k]}; give "
-                                 f"[fit.init] or [fit.bounds]")
-            continue
-        kind, span = LATENT_RANGE[k.split(".")[1]]
-        if k not in bounds:
+        if k not in bounds:  # (observation.NAME's were set above)
+            kind, span = LATENT_RANGE[k.split(".")[1]]
             bounds[k] = (start[k] / span, start[k] * span) if kind == "factor" else span
         if not bounds[k][0] <= start[k] <= bounds[k][1]:  # (a start on a bound is held just inside it)
             raise ValueError(f"{k}: the start {start[k]:g} is outside its search range {bounds[k]}; give "

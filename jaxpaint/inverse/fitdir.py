@@ -711,10 +711,18 @@ def _figures(problem, res, out_dir: Path, caption: str | None = None):
     if isinstance(problem, JointFilmProblem):  # a joint fit: one row per scan (FilmFitProblem has members too)
         compare_figure(problem, res.u, out_dir / "compare.png", caption)
         return _loss_figure(res, out_dir)
-    sim = np.asarray(problem.compared(jnp.asarray(res.u)))
+    seen = None
+    if hasattr(problem, "observed"):  # a film fit: its image(s) and the scan's noise, run once for both
+        from .losses import is_zero, with_noise
+
+        clean, noise = problem.observed(jnp.asarray(res.u))
+        seen = (clean, float(noise))
+        sim = np.asarray(clean if is_zero(seen[1]) else with_noise(clean, seen[1]))  # as problem.compared
+    else:
+        sim = np.asarray(problem.compared(jnp.asarray(res.u)))
     tgt = np.asarray(problem.target)
     if tgt.shape != sim.shape:
-        return _figures_statistics(problem, res, out_dir, sim, tgt, caption)
+        return _figures_statistics(problem, res, out_dir, sim, tgt, caption, seen)
     ext = [v * 1e3 for v in problem.extent]
     two_d = sim.shape[0] == 1
     fig, axs = subplots(1, 3, figsize=(12, 3.6))
@@ -763,11 +771,11 @@ def _loss_figure(res, out_dir: Path):
     return fig
 
 
-def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.ndarray, caption: str | None = None):
-    """compare.png for a fit on statistics: a target tile, the fit, and the two statistics."""
+def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.ndarray, caption: str | None = None,
+                        seen: tuple | None = None):
+    """compare.png for a fit on statistics: a target tile, the fit, and the two statistics
+    (``seen``: a film fit's images before the noise and the noise, as its loss compares them)."""
     from ..figures import subplots
-
-    import jax.numpy as jnp
 
     from .losses import (edge_bins, edge_profile, radial_spectrum, simulated_statistic, spectrum_bins,
                          target_statistic, tiles)
@@ -775,9 +783,8 @@ def _figures_statistics(problem, res, out_dir: Path, sim: np.ndarray, tgt: np.nd
     px = problem.pixel_size
     shape = sim.shape[-2:]  # (an ensemble's images [K, H, W]: its mean statistics, the first shown)
     noise = 0.0
-    if hasattr(problem, "observed"):  # a film fit: the statistics as its loss compares them (Eq. 44)
-        clean, noise = problem.observed(jnp.asarray(res.u))
-        noise = float(noise)
+    if seen is not None:  # a film fit: the statistics as its loss compares them (Eq. 44)
+        clean, noise = seen
         ps, es = (np.asarray(simulated_statistic(k, clean, px, noise)) for k in ("spectrum", "edge"))
     else:
         ps = np.asarray(radial_spectrum(sim, px, spectrum_bins(shape, px)))
