@@ -1,53 +1,163 @@
-"""Regenerate the README's preset gallery: ``python docs/make_gallery.py`` (a few minutes on 2 cores).
+"""Regenerate the README's preset gallery: ``python docs/make_gallery.py [NAME ...]``.
 
-Each preset runs in 3D at its default size through the same calls ``jaxpaint simulate`` makes,
-and its Kubelka–Munk top view (and, for the falling scenes, a side view) is written to
-``docs/img/gallery_<preset>.png``. The watercolour presets dry after the run as ``simulate``
-does (jaxpaint.film.drying); their picture at the end of the SPH phase, still wet, is
-``gallery_<preset>_wet.png``.
+Every paint preset (and the resting tank) runs in 3D at its default size through ``jaxpaint
+simulate`` itself — the pictures are the ``final.png`` (and, for the watercolour presets, the
+``wet.png``) that command writes, nothing re-rendered — and is copied to
+``docs/img/gallery_<preset>.png`` with its title. For the published model's scenes (the Fig. 5
+comparison, the Pollock pour, the flower and the CASA drops) the picture stands beside a
+description of the paper's figure: what should be seen, so that a reader can judge the run
+against it. Each run's ``summary.json`` stays in ``build/gallery/<preset>/`` with the simulated
+time and the wall time, printed as the gallery goes (tens of minutes in all on 2 cores).
+
+``--out DIR`` writes the pictures elsewhere (default ``docs/img``); ``--runs DIR`` keeps the runs
+elsewhere (default ``build/gallery``); ``--reuse`` takes a run already in ``--runs`` instead of
+simulating it again.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
+import textwrap
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-import jaxpaint as jp
-from jaxpaint import figures, render
-
-OUT = Path(__file__).resolve().parent / "img"
-TOP = ("watercolor_wash", "watercolor_stroke", "flower", "pollock_pour", "logo_drop")
-SIDE = ("viscoelastic_compare", "pollock_pour")
+ROOT = Path(__file__).resolve().parent.parent
 
 
-def main(names=None) -> int:
-    OUT.mkdir(parents=True, exist_ok=True)
-    for name in names or TOP + tuple(n for n in SIDE if n not in TOP):
+@dataclass(frozen=True)
+class Entry:
+    """One gallery picture: the preset, extra ``simulate`` arguments, the title and, for the
+    paper's scenes, the figure it reproduces and what that figure shows."""
+
+    preset: str
+    title: str
+    args: tuple[str, ...] = ()
+    figure: str | None = None
+    shows: str | None = None
+    side: bool = False  # picture the particles from the side, coloured by speed (a scene without pigment)
+
+
+GALLERY = (
+    Entry("watercolor_drop", "watercolour drop on wet paper, dried"),
+    Entry("watercolor_wash", "watercolour wash on dry paper, dried"),
+    Entry("watercolor_stroke", "watercolour stroke on wet paper, dried"),
+    Entry("viscoelastic_compare", "viscoelastic, viscous and plain paint dropped on canvas", ("--relief", "3"),
+          figure="Fig. 5",
+          shows="Three equal blobs of paint dropped side by side onto canvas. The viscoelastic "
+                "paint (red, elasticity 1000 Pa) springs back and keeps a tall rounded heap; the "
+                "viscous paint of the same viscosity without elasticity (blue) slumps into a low "
+                "dome; the plain, thin paint (yellow) spreads into a wide flat puddle. No paint "
+                "leaves the canvas."),
+    Entry("pollock_pour", "Pollock pour on canvas", ("--relief", "3"), figure="Fig. 6",
+          shows="A rope of viscoelastic acrylic poured from a hand moving over the canvas: the rope "
+                "forms as it leaves the can, falls and is laid down along the hand's looping path, "
+                "thick and glossy, with its own colour, lying over the canvas weave. The trail grows "
+                "through the pour rather than landing all at once."),
+    Entry("flower", "flower: petals of paint in solvent on paper", figure="Fig. 7",
+          shows="A flower drawn with drops of paint into a layer of solvent on absorbent paper: "
+                "distinct petals radiating from a centre, in two colours, their edges feathered where "
+                "pigment diffuses into the solvent, the paper showing between and around them."),
+    Entry("logo_drop", "CASA drops falling into a solvent pool", figure="Fig. 8",
+          shows="Drops of viscous paint falling one after another into a shallow solvent pool on "
+                "paper (the paper's CASA logo is made of such drops): each lands as a round spot of "
+                "its own colour, spreading a little and bleeding softly into the wet pool."),
+    Entry("hydrostatic", "water at rest in a tank: particle speeds at the end (side view)", side=True),
+)
+
+
+def run_preset(entry: Entry, runs: Path, reuse: bool) -> tuple[Path, dict]:
+    """Run ``jaxpaint simulate`` for ``entry`` in 3D into ``runs/<preset>`` (or reuse it) and
+    return the run folder and its summary.json."""
+    from jaxpaint.cli import main as jaxpaint
+
+    out = runs / entry.preset
+    if not (reuse and (out / "summary.json").exists()):
+        code = jaxpaint(["simulate", entry.preset, "--dim", "3", "--out", str(out), "--quiet", *entry.args])
+        if code != 0:
+            raise SystemExit(f"jaxpaint simulate {entry.preset} failed with exit code {code}")
+    return out, json.loads((out / "summary.json").read_text())
+
+
+def side_picture(out: Path) -> Path:
+    """``out/side.png``: the final particles of the run in ``out`` seen from the side, coloured
+    by their speed (m/s), the walls in grey."""
+    from jaxpaint.figures import side_view
+
+    st = np.load(out / "state.npz")
+    return side_view(st["x"], out / "side.png", values=np.linalg.norm(st["v"], axis=1),
+                     boundary_x=st["boundary_x"] if "boundary_x" in st else None, value_label="speed (m/s)",
+                     cmap="magma")
+
+
+def _described(ax, entry: Entry, summary: dict) -> None:
+    """The text panel beside a paper scene's picture: the figure, what it shows, and the run."""
+    ax.axis("off")
+    body = textwrap.fill(entry.shows, 44)
+    run = (f"this run: {summary.get('n_fluid', '?')} paint particles, "
+           f"{summary.get('simulated_time', float('nan')):.2f} s simulated")
+    ax.text(0.0, 1.0, f"The paper's {entry.figure} shows:", fontsize=11, weight="bold", va="top",
+            transform=ax.transAxes)
+    ax.text(0.0, 0.9, body, fontsize=9.5, va="top", transform=ax.transAxes, linespacing=1.35)
+    ax.text(0.0, 0.02, textwrap.fill(run, 50), fontsize=8, color="0.35", va="bottom", transform=ax.transAxes)
+
+
+def compose(picture: np.ndarray, entry: Entry, summary: dict, path: Path, title: str) -> Path:
+    """Write ``picture`` (an RGB array) with ``title``; beside the description of the paper's
+    figure when the entry has one."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = picture.shape[:2]
+    side = 4.8
+    wide = entry.shows is not None
+    fig = plt.figure(figsize=(side * (2.0 if wide else 1.0), side * h / w + 0.5), dpi=120)
+    ax = fig.add_axes([0.0, 0.0, 0.5 if wide else 1.0, side * h / w / (side * h / w + 0.5)])
+    ax.imshow(picture, interpolation="lanczos")
+    ax.axis("off")
+    fig.suptitle(title, fontsize=11)
+    if wide:
+        _described(fig.add_axes([0.53, 0.06, 0.45, 0.8]), entry, summary)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", help="presets to render (default: the whole gallery)")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "img")
+    ap.add_argument("--runs", type=Path, default=ROOT / "build" / "gallery")
+    ap.add_argument("--reuse", action="store_true")
+    args = ap.parse_args(argv)
+    from PIL import Image
+
+    known = {e.preset: e for e in GALLERY}
+    unknown = [n for n in args.names if n not in known]
+    if unknown:
+        raise SystemExit(f"not in the gallery: {', '.join(unknown)}; it has {', '.join(known)}")
+    for entry in [known[n] for n in args.names] or GALLERY:
         t = time.perf_counter()
-        scene = jp.make_scene(name, dim=3)
-        res = jp.simulate(scene, scene.default_steps)
-        st = res.state
-        if name in TOP:
-            drying = render.drying_for(scene, params=scene.params)
-            img = render.render_state(st, scene.view.pigments, resolution=8.0 / scene.cfg.spacing,
-                                      rest_density=res.scene.params.rest_density,
-                                      drying=drying and drying[0], volatile=drying and drying[1],
-                                      relief=scene.view.relief, paper=scene.view.paper)
-            figures.colour_figure(img["srgb"], img["extent"], OUT / f"gallery_{name}.png",
-                                  title=f"{name}, dried" if drying else name)
-            if drying:
-                figures.colour_figure(img["before_drying"]["srgb"], img["extent"], OUT / f"gallery_{name}_wet.png",
-                                      title=f"{name}, wet (end of the SPH phase)")
-        if name in SIDE:
-            figures.side_view(st.fluid.x, OUT / f"gallery_{name}_side.png", material=np.asarray(st.fluid.material),
-                              boundary_x=np.asarray(st.boundary.x))
-        print(f"{name}: {scene.n_fluid} particles, {scene.default_steps} steps, {time.perf_counter() - t:.0f} s",
+        out, summary = run_preset(entry, args.runs, args.reuse)
+        final = np.asarray(Image.open(side_picture(out) if entry.side else out / "final.png").convert("RGB"))
+        title = entry.title + (f" ({entry.figure})" if entry.figure else "")
+        compose(final, entry, summary, args.out / f"gallery_{entry.preset}.png", title)
+        if (out / "wet.png").exists():
+            wet = np.asarray(Image.open(out / "wet.png").convert("RGB"))
+            compose(wet, Entry(entry.preset, entry.title), summary, args.out / f"gallery_{entry.preset}_wet.png",
+                    entry.title.replace(", dried", "") + ", wet (end of the SPH phase)")
+        print(f"{entry.preset}: {summary.get('n_fluid', '?')} particles, {summary.get('steps', '?')} steps, "
+              f"{summary.get('simulated_time', float('nan')):.2f} s simulated, {time.perf_counter() - t:.0f} s",
               flush=True)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main(sys.argv[1:] or None))
+    sys.exit(main())
