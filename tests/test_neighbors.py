@@ -338,6 +338,23 @@ def test_allocate_fits_the_configuration_it_was_sized_for():
     assert int(nl.max_count) <= spec.capacity and int(nl.max_row) <= spec.row_capacity
 
 
+def test_allocate_capacity_is_the_largest_count_times_slack_or_the_floor():
+    """The neighbour capacity is ceil(largest count × slack), raised to ``floor`` when the caller
+    knows the run will need more; the row capacity grows with ``row_slack``. A simple cubic lattice
+    of spacing d within radius 1.5 d has 18 neighbours in its interior (6 faces + 12 edges)."""
+    d = 0.01
+    g = np.arange(7) * d
+    x = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+    grid = make_grid(x.min(0), x.max(0), 1.5 * d)
+    plain = allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.0, row_slack=1.0)
+    assert plain.capacity == 18
+    assert allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.6).capacity == 29  # ceil(18 × 1.6)
+    assert allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.0, floor=40).capacity == 40
+    assert allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.6, floor=20).capacity == 29
+    wide = allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.0, row_slack=2.0)
+    assert wide.row_capacity >= plain.row_capacity
+
+
 def test_overflow_when_only_the_neighbour_capacity_is_exceeded():
     """Row capacity large enough, neighbour capacity too small: overflow, exact max_count,
     and the grown spec is complete."""

@@ -218,3 +218,18 @@ def test_a_scene_without_a_drinking_paper_compiles_no_paper_stage():
     assert not names["sealed"] & {"absorption", "wicking"}
     assert {"absorption", "wicking"} <= names["film"]
     assert float(np.sum(np.asarray(plate.state.boundary.pore_volume))) == 0.0  # a plate has no pores
+
+
+def test_gravity_lets_go_of_a_drained_particle_smoothly():
+    """ghost_gravity (docs/model.md §5): the full gravity up to an absorbed share of 0.9, none at 1,
+    a smoothstep between (half at 0.95), never increasing, with no jump in value or slope at 0.9."""
+    from jaxpaint.step import GHOST_SHARE, ghost_gravity
+
+    a = jnp.asarray([0.0, 0.5, GHOST_SHARE, 0.95, 1.0])
+    np.testing.assert_allclose(np.asarray(ghost_gravity(a)), [1.0, 1.0, 1.0, 0.5, 0.0], atol=1e-6)
+    fine = jnp.linspace(0.0, 1.0, 2001)
+    share = np.asarray(ghost_gravity(fine))
+    assert np.all(np.diff(share) <= 1e-7)
+    slope = np.asarray(jax.vmap(jax.grad(ghost_gravity))(jnp.asarray([GHOST_SHARE - 1e-4, GHOST_SHARE + 1e-4,
+                                                                       1.0 - 1e-4])))
+    assert np.all(np.abs(slope) < 0.1)  # smoothstep: zero slope at both ends
