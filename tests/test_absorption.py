@@ -179,7 +179,7 @@ def test_uptake_budgets_and_washburn_depth(x64, f_dep):
     xb, paper = _paper_scene(dp)
     x = _film_over_paper(dp)
     fb = boundary_pairs(kernel, x, xb, radius=1.5 * kernel.h)
-    n, m = len(x), len(xb)
+    n = len(x)
     pore_volume = jnp.asarray(np.where(paper, phi * H * dp, 0.0))
     V = jnp.full(n, dp * dp)
     rng = np.random.default_rng(3)
