@@ -120,7 +120,8 @@ def step_context(cfg: SimConfig, params: Materials, state: State, dt=None) -> St
     rho = density(kern, ff, fb, m_eff, rho0, b.volume, own_mass)
     return StepContext(cfg=cfg, kernel=kern, box=box, params=params, dt=dt, pcisph_delta=pci_delta, fluid=f,
                        boundary=b, ff=ff, fb=fb, mass=m_eff, own_mass=own_mass, weight=1.0 - f.absorbed, rho=rho,
-                       rest_density=rho0, viscosity=params.viscosity[f.material])
+                       rest_density=rho0, viscosity=params.viscosity[f.material],
+                       time=jnp.asarray(state.time, f.x.dtype))
 
 
 RESTING_SHARE = 1.0  # absorbed share a_i from which a fluid particle rests on the paper (docs/model.md §5.1)

@@ -160,24 +160,41 @@ def test_watercolor_drop_gradients_are_alive_and_match_finite_differences(drop_l
 
 
 def test_pollock_pour_lays_a_rope_along_the_hands_figure_of_eight():
-    """3D pollock_pour: the rope lands along the path the hand traced (0.1 m loops), thick and
-    not spread into a sheet: most pigment lies within 2 cm of the path, none in the loops' eyes."""
+    """3D pollock_pour after 0.3 s of its pour from a moving nozzle (docs/model.md §10c): the hand
+    traces H(t) = (A sin Ωt, 0.4 A sin 2Ωt), A = 0.1 m, Ω = 2π / 0.7 s; the paint that has landed
+    lies along the path the hand has traced so far (most pigment within 2 cm of it), thick and not
+    spread into a sheet (none in the loops' eyes), and what has not been poured yet is still held
+    in the nozzle over the hand, within its radius of 2 d_p."""
+    import equinox as eqx
+
     from jaxpaint.render import density_image, pixel_area, pixel_centres
 
     scene = jp.make_scene("pollock_pour", dim=3)
-    res = jp.simulate(scene, 300, chunk=100)  # everything has landed by ~0.25 s
+    res = jp.simulate(scene, 300, chunk=100)
     st = res.state
+    t = float(st.time)
     x = np.asarray(st.fluid.x)
-    assert x[:, 2].max() < 0.05  # nothing left in the air
+
+    def hand(times):
+        om = 2 * np.pi / 0.7
+        return 0.1 * np.column_stack([np.sin(om * times), 0.4 * np.sin(2 * om * times)])
+
+    held = x[:, 2] > 0.04
+    assert 0.4 < held.mean() < 0.8  # the column still holds what the rest of the pour will lay
+    assert np.max(np.linalg.norm(x[held, :2] - hand(np.array([t])), axis=1)) <= 2 * scene.cfg.spacing
+    landed = x[:, 2] < 0.02
+    assert landed.sum() > 0.2 * len(x)
     ext, shape = (-0.16, 0.16, -0.12, 0.12), (96, 128)
-    dens = np.asarray(density_image(st, ext, shape, 2 * scene.cfg.spacing))[..., 0]
+    on_canvas = eqx.tree_at(lambda s: s.fluid.pigment, st, jnp.where(landed[:, None], st.fluid.pigment, 0.0))
+    dens = np.asarray(density_image(on_canvas, ext, shape, 2 * scene.cfg.spacing)).sum(-1)
     xs, ys = pixel_centres(ext, shape)
-    theta = np.linspace(0, 2 * np.pi, 721)
-    path = 0.1 * np.column_stack([np.sin(theta), 0.8 * np.sin(theta) * np.cos(theta)])
+    path = hand(np.linspace(0.0, t, 301))
     px = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
     dist = np.min(np.linalg.norm(px[:, None, :] - path[None, :, :], axis=-1), axis=1).reshape(shape)
     total = dens.sum()
     assert dens[dist < 0.02].sum() > 0.85 * total
     eyes = (np.hypot(px[:, 0] - 0.065, px[:, 1]) < 0.012) | (np.hypot(px[:, 0] + 0.065, px[:, 1]) < 0.012)
     assert dens.reshape(-1)[eyes].sum() < 1e-3 * total
-    assert abs(total * pixel_area(ext, shape) / float(np.sum(np.asarray(st.fluid.mass * st.fluid.pigment[:, 0]))) - 1) < 0.01
+    # the image holds the landed paint's pigment (the budget of docs/model.md §10.1)
+    landed_pigment = float(np.sum(np.asarray(st.fluid.mass)[landed, None] * np.asarray(st.fluid.pigment)[landed]))
+    assert abs(total * pixel_area(ext, shape) / landed_pigment - 1) < 0.01

@@ -48,7 +48,9 @@ class StepContext(eqx.Module):
     mass m_i (1 − a_i) (kg), ``own_mass`` the mass of a particle's own density term (the full mass
     when absorption is compiled, else ``None``: see :func:`jaxpaint.physics.density.density`),
     ``weight`` = 1 − a_i, ``rho`` the summed density ρ_i (kg/m³, §2), ``rest_density`` ρ0_i and
-    ``viscosity`` μ_i (Pa·s) per particle. ``pcisph_delta`` is δ of §3.2 at this step's Δt.
+    ``viscosity`` μ_i (Pa·s) per particle. ``pcisph_delta`` is δ of §3.2 at this step's Δt;
+    ``time`` (s) is the simulated time at the start of the step (``state.time``), for stages
+    that follow a prescribed motion (:mod:`jaxpaint.physics.emitter`).
     """
 
     cfg: "SimConfig" = eqx.field(static=True)
@@ -67,6 +69,7 @@ class StepContext(eqx.Module):
     rho: Float[Array, " n"]
     rest_density: Float[Array, " n"]
     viscosity: Float[Array, " n"]
+    time: Float[Array, ""]
 
     def per_particle(self, name: str) -> Float[Array, " n"]:
         """The material parameter ``name`` (docs/model.md §8) at every fluid particle."""

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..scene import DryingSpec, Scene
-from . import engine, fitting, paint
+from . import engine, fitting, paint, pour
 from .from_file import read_scene_file
 
 
@@ -45,7 +45,7 @@ PRESETS: dict[str, Preset] = {
     "watercolor_drop": Preset(paint.watercolor_drop, **_WATERCOLOUR),
     "watercolor_stroke": Preset(paint.watercolor_stroke, **_WATERCOLOUR),
     "watercolor_wash": Preset(paint.watercolor_wash, **_WATERCOLOUR),
-    "pollock_pour": Preset(paint.pollock_pour, tuple(paint.POLLOCK_MATERIALS)),
+    "pollock_pour": Preset(pour.pollock_pour, tuple(paint.POLLOCK_MATERIALS)),
     "flower": Preset(paint.flower, tuple(paint.FLOWER_MATERIALS)),
     "logo_drop": Preset(paint.logo_drop, tuple(paint.CASA_MATERIALS)),
     "viscoelastic_compare": Preset(paint.viscoelastic_compare, tuple(paint.VISCOELASTIC_MATERIALS)),
