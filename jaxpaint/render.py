@@ -302,6 +302,41 @@ def height_map(state: State, extent: Extent, shape: tuple[int, int], radius: flo
 
 
 # ---------------------------------------------------------------------------------------------
+# The picture at the resolution of the physics (docs/model.md §9, Eq. 16b)
+# ---------------------------------------------------------------------------------------------
+
+PICTURE_SMOOTHING = 1.0  # ℓ / d_p: the width of the picture's reconstruction of the liquid (Eq. 16b)
+
+
+def _smoothing_matrix(n: int, step: float, length: float) -> np.ndarray:
+    """``[n, n]`` column-stochastic Gaussian matrix along one image axis (host side, float64):
+    ``G[i, s] ∝ exp(−((i − s) step)² / 2ℓ²)`` for ``|i − s| step ≤ 4ℓ``, each column divided by
+    its sum over the n pixels, so that a pixel's content is moved, never lost or created."""
+    i = np.arange(n)
+    d = (i[:, None] - i[None, :]) * float(step)
+    g = np.where(np.abs(d) <= 4.0 * length, np.exp(-0.5 * (d / length) ** 2), 0.0)
+    return g / g.sum(0, keepdims=True)
+
+
+def smooth_image(img: Float[Array, "h w c"], extent: Extent, length: float) -> Float[Array, "h w c"]:
+    """The picture's smooth reconstruction of an areal field ``img [H, W, C]`` (docs/model.md
+    Eq. 16b): ``σ̃ = G_y σ G_xᵀ`` with the column-stochastic Gaussians of standard deviation
+    ``length`` ℓ (m) of :func:`_smoothing_matrix`, truncated at 4ℓ. Linear, so differentiable;
+    exact in the total (``Σ σ̃ = Σ σ``, to round-off: content near the border is kept inside);
+    zero wherever no content lies within 4ℓ. A single row (2D scenes, ``H = 1``) is smoothed
+    along x only. ``length <= 0`` returns ``img`` unchanged."""
+    if length <= 0:
+        return img
+    x0, x1, y0, y1 = map(float, extent)
+    h, w = img.shape[0], img.shape[1]
+    gx = jnp.asarray(_smoothing_matrix(w, (x1 - x0) / w, length), img.dtype)
+    if h == 1:
+        return jnp.einsum("jkc,lk->jlc", img, gx)
+    gy = jnp.asarray(_smoothing_matrix(h, (y1 - y0) / h, length), img.dtype)
+    return jnp.einsum("ij,jkc,lk->ilc", gy, img, gx)
+
+
+# ---------------------------------------------------------------------------------------------
 # Drying (jaxpaint.film.drying): the picture once the volatile liquid has evaporated
 # ---------------------------------------------------------------------------------------------
 
@@ -319,7 +354,8 @@ def drying_for(scene, params=None, **overrides) -> tuple[Drying, tuple[float, ..
 
 
 def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: Drying, volatile=None,
-                 radius: float | None = None, rest_density=None, paper_deposit=None, texture=None) -> dict:
+                 radius: float | None = None, rest_density=None, paper_deposit=None, texture=None,
+                 smoothing: float = 0.0) -> dict:
     """The paper once the volatile liquid has dried (:func:`jaxpaint.film.drying.dry`).
 
     ``volatile`` is the evaporating fraction per material (``[n_materials]``, default all 1):
@@ -333,7 +369,11 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
     ``texture`` [H, W] is the paper's height on this grid (:func:`paper_layers`, the field its
     picture shows): granulation (docs/model.md Eq. 26) then runs down it, so the pigment settles
     in the valleys the picture shows darker, instead of down the drying stage's own texture of
-    ``drying.paper_grain`` and ``drying.paper_seed`` (used when ``texture`` is None)."""
+    ``drying.paper_grain`` and ``drying.paper_seed`` (used when ``texture`` is None).
+
+    ``smoothing`` ℓ (m) > 0 reconstructs the liquid's layers (thickness and suspended pigment)
+    smoothly (:func:`smooth_image`, docs/model.md Eq. 16b) before they dry, as
+    :func:`render_state` does for its pictures; 0 (the default) dries the splats as they are."""
     r = _radius(state, radius)
     f = state.fluid
     if volatile is None:
@@ -348,6 +388,7 @@ def dried_layers(state: State, extent: Extent, shape: tuple[int, int], drying: D
     # one splat of [volatile volume, staying volume, volatile pigment, staying pigment]
     layers = splat(u, jnp.concatenate([vol * share, vol * (1 - share), pig * share, pig * (1 - share)], axis=1),
                    extent, shape, r)
+    layers = smooth_image(layers, extent, float(smoothing))
     n_pig = pig.shape[1]
     film, height = layers[..., 0], layers[..., 1]
     suspended, staying = layers[..., 2:2 + n_pig], layers[..., 2 + n_pig:]
@@ -452,7 +493,7 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
                  shape: tuple[int, int] | None = None, radius: float | None = None, resolution: float | None = None,
                  paper_reflectance=km.DEFAULT_PAPER_REFLECTANCE, rest_density=None, relief: float = 0.0,
                  drying: Drying | None = None, volatile=None, paper: km.Paper | None = None,
-                 min_size: int = 0) -> dict:
+                 min_size: int = 0, smoothing: float | None = None) -> dict:
     """Everything the CLI writes for one state (host side): ``density`` [H, W, P] (kg/m²),
     ``deposited``, ``wet``, ``height`` [H, W] (m), ``linear`` and ``srgb`` [H, W, 3], the
     ``extent`` (m) and ``shape``. Colour: paper, deposited layer, wet layer (docs/model.md §9.1).
@@ -476,9 +517,20 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
     the uniform ``paper_reflectance``, its height is returned as ``"paper_height"`` [H, W], and
     granulation runs down that same height (:func:`dried_layers`' ``texture``). The texture is a
     constant: gradients through the picture are those of the paint over a fixed ground.
+
+    The liquid is drawn at the resolution of the physics, not as particle splats
+    (docs/model.md Eq. 16b): its splatted layers (``wet`` and ``height``, and what dries) are
+    reconstructed by :func:`smooth_image` with ℓ = ``smoothing`` × d_p (default
+    :data:`PICTURE_SMOOTHING` = 1 in 3D; 0 in 2D, whose one row keeps the splat; 0 gives the
+    bare splats of :func:`density_layers`). The totals are unchanged (Σ ``density`` × pixel
+    area is still the state's pigment); the paper's deposit, on the regular lattice of the
+    paper particles, is drawn as splatted. ``"smoothing"`` in the result is ℓ (m).
     """
     dim = state.fluid.x.shape[-1]
     r = _radius(state, radius)
+    if smoothing is None:
+        smoothing = PICTURE_SMOOTHING if dim == 3 else 0.0
+    ell = float(smoothing) * estimate_spacing(state) if smoothing > 0 else 0.0
     if extent is None:
         extent = image_extent(state)
     if shape is None:
@@ -490,13 +542,14 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
         shape = image_shape(extent, res, dim, max_pixels=1024)
     extent, shape = _check(extent, shape, dim)
     dep, wet = density_layers(state, extent, shape, r)
+    wet = smooth_image(wet, extent, ell)
     dens = dep + wet
     npig = dens.shape[-1]
     texture = None
     if paper is not None:
         texture, ground = paper_layers(paper, extent, shape, dim)
         paper_reflectance = jnp.asarray(ground, dens.dtype)
-    height = height_map(state, extent, shape, r, rest_density)
+    height = smooth_image(height_map(state, extent, shape, r, rest_density)[..., None], extent, ell)[..., 0]
     if npig and not isinstance(pigments, km.Pigments):
         sref = km.suggest_reference_density(dens)
         if pigments:  # library names, one per column
@@ -519,19 +572,20 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
     if drying is not None and npig:
         before = {"density": dens, "linear": lin, "srgb": km.to_srgb(lin)}
         dried = dried_layers(state, extent, shape, drying, volatile, r, rest_density, paper_deposit=dep,
-                             texture=texture)
+                             texture=texture, smoothing=ell)
         dep, wet, height = dried["deposited"], dried["wet"], dried["height"]
         dens = dep + wet
         lin = colour(dep, wet)
         extra = {"before_drying": before, "drying": drying_summary(dried["result"])}
     if relief > 0:
-        # shade a smoother height field (1.75 r): the r = 2 d_p splat keeps a ~1 % lattice
-        # ripple that lighting would turn into a visible grid
-        smooth = height_map(state, extent, shape, 1.75 * r, rest_density)
+        # shade a smooth height field: the reconstructed one (Eq. 16b), or without it a wider
+        # splat (1.75 r), since the r = 2 d_p splat keeps a ~1 % lattice ripple that lighting
+        # would turn into a visible grid
+        smooth = height if ell > 0 else height_map(state, extent, shape, 1.75 * r, rest_density)
         coverage = jnp.clip(height / (0.2 * jnp.maximum(jnp.max(height), 1e-30)), 0.0, 1.0)
         lin = shade(lin, smooth, extent, relief=relief, coverage=coverage)
     return {"density": dens, "deposited": dep, "wet": wet, "height": height, "linear": lin,
-            "srgb": km.to_srgb(lin), "extent": list(extent), "shape": list(shape), "radius": r,
+            "srgb": km.to_srgb(lin), "extent": list(extent), "shape": list(shape), "radius": r, "smoothing": ell,
             "pigments": None if npig == 0 else list(pigments.names), **extra,
             **({} if texture is None else {"paper_height": texture})}
 
@@ -544,4 +598,5 @@ def batch_density_images(states: State, extent: Extent, shape: tuple[int, int], 
 __all__: Sequence[str] = ("density_image", "density_layers", "height_map", "image_extent", "image_shape", "pixel_area",
                           "pixel_centres", "splat", "shade", "render_state", "total_pigment", "fluid_pigment_mass",
                           "liquid_volume", "default_radius", "estimate_spacing", "batch_density_images", "dried_layers",
-                          "drying_for", "drying_summary", "plane_coordinates", "paper_layers")
+                          "drying_for", "drying_summary", "plane_coordinates", "paper_layers", "smooth_image",
+                          "PICTURE_SMOOTHING")
