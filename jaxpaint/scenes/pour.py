@@ -39,7 +39,7 @@ def figure_of_eight(half_width: float, period: float, centre=(0.0, 0.0)) -> dict
     ``period`` (s), A = ``half_width`` (m): two loops of A across, 0.8 A high."""
     om = 2 * math.pi / period
     return {"centre": tuple(float(c) for c in centre), "amplitude": (half_width, 0.4 * half_width),
-                "frequency": (om, 2 * om)}
+            "frequency": (om, 2 * om)}
 
 
 def _nozzle_column(nozzle: Nozzle, section: np.ndarray, layers: int, dp: float) -> np.ndarray:
@@ -61,13 +61,14 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
     quarter red (a second paint poured over the first). ``--full`` in 3D has the paper's counts, 29,263
     paint over 20,716 canvas particles (d_p = 5 mm), through a nozzle of radius 8 d_p (exit 6 cm
     up, at the speed that empties it in ``pour_time``, 0.88 m/s) tracing a figure of eight 0.16 m
-    across. 2D (d_p = 1 cm): a nozzle 4 d_p wide, its exit 5 cm over the
-    canvas line, pours at 0.3 m/s while moving along x at 0.3 m/s, black on one side, red on
-    the other. The run lasts ``pour_time`` + 0.2 s (the last paint lands)."""
+    across. 2D (d_p = 1 cm, 5 mm ``--full``): a nozzle 4 d_p wide, its exit 5 d_p over the
+    canvas line, pours at 0.3 m/s while moving along x over 0.6 of the canvas (24 d_p) in
+    ``pour_time``, black on one side, red on the other. The run lasts ``pour_time`` + 0.2 s
+    (the last paint leaves the nozzle and lands)."""
     dt = dt or 1e-3
     rope, streak = PRESET_PIGMENTS["pollock_pour"]
     if dim == 2:
-        dp = spacing or 1e-2
+        dp = spacing or (5e-3 if full else 1e-2)
         side = 40 * dp
         paper = geo.paper(2, -side / 2, side / 2, dp)
         speed, width = 0.3, 4 * dp
