@@ -91,6 +91,7 @@ def test_held_paint_moves_rigidly_with_the_hand(pour):
             continue
         shift = np.concatenate([hand(t) - hand(0.0), [-EXIT_SPEED * t]])
         moved = fr["x"][still_in] - x0[still_in]
+        # float32: at most one rounding of a position near 0.4 m (3e-8 m) per step, 700 steps
         np.testing.assert_allclose(moved, np.broadcast_to(shift, moved.shape), rtol=0, atol=2e-5)
         checked += 1
     assert checked >= 6  # the pour lasts 0.8 s: frames at 0.1 … 0.7 s hold paint
