@@ -97,11 +97,11 @@ def compare_3d():
     mat = np.asarray(scene.state.fluid.material)
     res = jp.simulate(scene, scene.default_steps, chunk=250, frames=26)
     heights = np.stack([[x[mat == k][:, -1].max() for k in range(3)] for x in res.frames_x])
-    return scene, heights
+    return scene, heights, res.state
 
 
 def test_viscoelastic_blob_rebounds_and_viscous_blob_does_not(compare_3d):
-    scene, heights = compare_3d
+    scene, heights, _ = compare_3d
     diameter = 2 * 5 * scene.cfg.spacing  # the blobs' radius is 5 d_p (viscoelastic_compare)
 
     def rebound(h):
@@ -112,6 +112,24 @@ def test_viscoelastic_blob_rebounds_and_viscous_blob_does_not(compare_3d):
     assert rebound(elastic) > 0.15
     assert rebound(viscous) < 0.05
     assert elastic[-1] > 2 * viscous[-1]  # the elastic blob keeps its shape, the viscous one spreads
+
+
+def test_viscoelastic_comparison_keeps_all_its_paint_on_the_plate(compare_3d):
+    """At the end of the default run (3D) every particle of the three blobs lies on the plate:
+    above its top surface (the top boundary layer's centres are d_p/2 below z = 0; a particle
+    resting on it has its centre near z = d_p/2, so z > −d_p/2 allows for the compression of
+    contact) and short of the tray wall's first layer (its centres d_p beyond the plate's
+    outermost centres; liquid pressed against the wall sits half-way, d_p/2 beyond). The plain
+    paint (μ_v 0.05) runs out thin and throws particles on impact; on the earlier 16r × 4r plate
+    in a rim 8 d_p high, 28 were off it by this measure, fallen down to z = −0.3 m."""
+    scene, _, state = compare_3d
+    dp = scene.cfg.spacing
+    b = state.boundary
+    plate = np.asarray(b.x)[np.asarray(b.paper)]
+    lo, hi = plate[:, :2].min(0) - dp, plate[:, :2].max(0) + dp
+    x = np.asarray(state.fluid.x)
+    off = (x[:, -1] < -dp / 2) | np.any(x[:, :2] < lo, axis=1) | np.any(x[:, :2] > hi, axis=1)
+    assert not off.any(), x[off]
 
 
 GRADIENT_KEYS = ["solvent.diffusivity_weight", "solvent.viscosity", "solvent.capillary_radius"]

@@ -370,64 +370,143 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
                        view=View(relief=3.0, paper=ACRYLIC_CANVAS), **kw)
 
 
-def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
-           fitted: Iterable[str] = (), **kw) -> Scene:
-    """The paper's flower (Fig. 7): petals of binder paint dropped into a solvent layer on
-    absorbent paper, Table 1 values (binder μ_v 10, ω_D 0.038; solvent μ_v 5, ω_D 0.05,
-    r_c 2.5e-5 m, γ_s 0.07275)."""
-    dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
-    dt = dt or 2e-3
-    half = 24 * dp
-    petals = []
-    n_petals = 5 if dim == 3 else 3
+def _flower_patch(dp: float, n_petals: int, length: float, width: float, inner: float, centre: float,
+                  margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The 3D flower's lattice patch on the paper (one layer, z from 0 to d_p): positions and
+    the part each particle belongs to (k ≥ 0: petal k, −1: the centre disc, −2: a petal's solvent
+    halo). Petal k is an ellipse of semi-axes ``length``/2 (radial) × ``width``/2 (m) whose inner
+    tip is ``inner`` (m) from the flower's centre, at angle 2πk/n from x, in a halo ``margin``
+    (m) wide; the centre disc has radius ``centre`` (m)."""
+    a, b = length / 2, width / 2
+    n = int(math.ceil((inner + length + margin) / dp))
+    box = geo.layer(3, -n * dp, n * dp, 0.0, dp, dp, -n * dp, n * dp)
+    x, y = box[:, 0], box[:, 1]
+    owner = np.full(len(box), -3)
     for k in range(n_petals):
         ang = 2 * math.pi * k / n_petals
-        rr = 0.0 if dim == 2 and k == 1 else 9 * dp
-        if dim == 2:
-            c = ((k - 1) * 12 * dp, 2 * dp + 3 * dp)
-        else:
-            c = (rr * math.cos(ang), rr * math.sin(ang), 2 * dp + 3 * dp)
-        petals.append(geo.ball(dim, c, 3 * dp, dp))
+        c, s = math.cos(ang), math.sin(ang)
+        along, across = x * c + y * s - (inner + a), -x * s + y * c
+        owner[((along / (a + margin)) ** 2 + (across / (b + margin)) ** 2 <= 1.0) & (owner == -3)] = -2
+        owner[(along / a) ** 2 + (across / b) ** 2 <= 1.0] = k
+    owner[np.hypot(x, y) <= centre] = -1
+    keep = owner > -3
+    return box[keep], owner[keep]
+
+
+def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
+           fitted: Iterable[str] = (), **kw) -> Scene:
+    """The paper's flower (Fig. 7): petals of binder paint in solvent on absorbent paper, Table 1
+    values (binder μ_v 10, ω_D 0.038; solvent μ_v 5, ω_D 0.05, r_c 2.5e-5 m, γ_s 0.07275).
+
+    In 3D (d_p = 1 cm, 0.5 cm ``full``) five elongated petals of quinacridone rose (ellipses
+    12 d_p × 4 d_p, their inner tips 6 d_p from the centre) radiate around a centre disc of hansa
+    yellow (radius 2.5 d_p), each painted into a wet halo of solvent 1 d_p wide (wet in wet),
+    with dry paper between the petals and around the centre; paint and halo are one layer thick
+    (two layers ran out under their weight and filled the gaps; one layer still spreads by about
+    one spacing in the run). With Table 1's ω_D ≈ 0.04–0.05 m²/s pigment diffuses √(2 ω_D t) ≈
+    0.3 m in the run's 1 s (docs/model.md Eq. 7): any liquid joining two parts mixes their
+    pigment, and a solvent layer under the petals (the earlier preset) carried it across the whole
+    sheet, a uniform square. The dry gaps keep each petal's pigment in the petal and its halo.
+    In 2D (an x–z section) three drops of binder sink into a solvent layer 2 d_p deep."""
+    dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
+    dt = dt or 2e-3
     rose, yellow = PRESET_PIGMENTS["flower"]
+    if dim == 3:
+        x, owner = _flower_patch(dp, 5, length=12 * dp, width=4 * dp, inner=6 * dp, centre=2.5 * dp, margin=dp)
+        half = float(np.abs(x[:, :2]).max()) + 4.5 * dp
+        paper = geo.paper(3, -half, half, dp, -half, half)
+        blocks = [(x[owner == -2], "solvent", 0.0, 0.0), (x[owner >= 0], "binder", PAINT_C0, 0.0, rose),
+                  (x[owner == -1], "binder", PAINT_C0, 0.0, yellow)]
+        return paint_scene("flower", dim, dp, dt, FLOWER_MATERIALS, blocks, paper, steps=int(round(1.0 / dt)),
+                           viscosity="implicit", fitted=fitted, view=View(paper=COARSE_PAPER), **kw)
+    half = 24 * dp
+    petals = []
+    for k in range(3):
+        petals.append(geo.ball(dim, ((k - 1) * 12 * dp, 2 * dp + 3 * dp), 3 * dp, dp))
     return _binder_in_solvent("flower", dim, dp, dt, FLOWER_MATERIALS, half, 2 * dp, petals, int(round(1.0 / dt)),
-                              pigment=[yellow if k % 2 else rose for k in range(n_petals)],
+                              pigment=[yellow if k % 2 else rose for k in range(3)],
                               viscosity="implicit", fitted=fitted, view=View(paper=COARSE_PAPER), **kw)
+
+
+# the 3D CASA drops: bottoms this high above the pool (m); falling freely they land
+# √(2 h / g) ≈ 0.06, 0.12, 0.17 and 0.22 s after the start, one after another
+CASA_DROP_HEIGHTS = (0.02, 0.07, 0.14, 0.23)
 
 
 def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
               fitted: Iterable[str] = (), **kw) -> Scene:
     """The paper's CASA scene (Fig. 8): drops of viscous paint (binder μ_v 40, ω_D 0.002) falling
-    one after another into a solvent pool (μ_v 5, ω_D 0.01, r_c 2.5e-4 m) on paper."""
-    dp = spacing or ((2.5e-3 if full else 5e-3) * (1 if dim == 2 else 2))
+    one after another into a solvent pool (μ_v 5, ω_D 0.01, r_c 2.5e-4 m) on paper.
+
+    In 3D (d_p = 5 mm, 2.5 mm ``full``) four round drops of radius 4 d_p (2 cm; a sphere of ~270
+    particles, where 2.5 d_p read as a cube), one pigment each, hang in a row 20 d_p apart with
+    their bottoms :data:`CASA_DROP_HEIGHTS` above a pool one layer deep (80 × 24 d_p) and land
+    one after another at separate spots. In 2D (an x–z section, d_p = 5 mm) four discs of radius
+    2.5 d_p fall into a pool 4 d_p deep."""
+    if dim == 3:
+        dp = spacing or (2.5e-3 if full else 5e-3)
+        dt = dt or 1e-3
+        r = 4 * dp
+        pool = geo.layer(3, -40 * dp, 40 * dp, 0.0, dp, dp, -12 * dp, 12 * dp)
+        blocks = [(pool, "solvent", 0.0, 0.0)]
+        for k, (h, pig) in enumerate(zip(CASA_DROP_HEIGHTS, PRESET_PIGMENTS["logo_drop"])):
+            centre = ((k - 1.5) * 20 * dp, 0.0, dp + h + r)
+            blocks.append((geo.ball(3, centre, r, dp), "binder", PAINT_C0, 0.0, pig))
+        paper = geo.paper(3, -44 * dp, 44 * dp, dp, -16 * dp, 16 * dp)
+        return paint_scene("logo_drop", dim, dp, dt, CASA_MATERIALS, blocks, paper, steps=int(round(0.6 / dt)),
+                           viscosity="implicit", fitted=fitted, view=View(paper=COARSE_PAPER), **kw)
+    dp = spacing or (2.5e-3 if full else 5e-3)
     dt = dt or 1e-3
     half = 20 * dp
     drops = []
     for k in range(4):
         xk = (k - 1.5) * 8 * dp
         zk = 4 * dp + 4 * dp + k * 10 * dp  # later drops start higher: they land one after another
-        c = (xk, zk) if dim == 2 else (xk, 0.0, zk)
-        drops.append(geo.ball(dim, c, 2.5 * dp, dp))
+        drops.append(geo.ball(dim, (xk, zk), 2.5 * dp, dp))
     return _binder_in_solvent("logo_drop", dim, dp, dt, CASA_MATERIALS, half, 4 * dp, drops, int(round(0.6 / dt)),
                               pigment=PRESET_PIGMENTS["logo_drop"], viscosity="implicit", fitted=fitted,
                               view=View(paper=COARSE_PAPER), **kw)
 
 
+def _asymmetric_ball(centre, radius: float, dp: float, offset) -> np.ndarray:
+    """Lattice particles (3D, the lattice of :func:`~jaxpaint.scenes.geometry.ball` about
+    ``centre``) within ``radius`` (m) of ``centre + offset``: a sphere whose particle set has no
+    mirror plane through its centre (an ``offset`` of unequal fractions of d_p per axis)."""
+    c = np.asarray(centre, float)
+    pts = geo.ball(3, c, radius + dp, dp)
+    return pts[np.linalg.norm(pts - (c + np.asarray(offset, float)), axis=1) <= radius]
+
+
 def viscoelastic_compare(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
                          fitted: Iterable[str] = (), drop_height: float | None = None, **kw) -> Scene:
     """The paper's Fig. 5: three equal blobs dropped side by side onto canvas — viscoelastic
-    (μ_v 5, μ_e 1000), viscous (μ_v 5, μ_e 0) and plain (μ_v 0.05) paint. The blobs' radius is
-    r = 5 d_p; their bottoms start ``drop_height`` (default 2r, m) above the canvas."""
+    (μ_v 5, μ_e 1000), viscous (μ_v 5, μ_e 0) and plain (μ_v 0.05) paint, coloured cadmium red,
+    ultramarine blue and hansa yellow. The blobs' radius is r = 5 d_p; their bottoms start
+    ``drop_height`` (default 2r, m) above the canvas.
+
+    In 3D the blobs lie 5r apart on a plate 20r × 10r in a tray whose wall stands 24 d_p (12 cm) high, so
+    that the plain paint, which runs out to a film a layer or two thick (~10 cm across) and throws
+    single particles out on impact, stays on the plate; each sphere's particles are chosen about a
+    point off the lattice's mirror planes (:func:`_asymmetric_ball`): a sphere cut symmetrically
+    from the lattice cracked along its two vertical mirror planes on impact, into four lobes."""
     dp = spacing or (2.5e-3 if full else 5e-3)
     dt = dt or 5e-4
     r = 5 * dp
     z0 = drop_height if drop_height is not None else 2 * r
     blobs = []
     for k, name in enumerate(VISCOELASTIC_MATERIALS):
-        xk = (k - 1) * 4 * r
-        c = (xk, z0 + r) if dim == 2 else (xk, 0.0, z0 + r)
-        blobs.append((geo.ball(dim, c, r, dp), name, PAINT_C0, 0.0, PRESET_PIGMENTS["viscoelastic_compare"][name]))
-    side = 8 * r
-    paper = geo.paper(dim, -side, side, dp, -2 * r, 2 * r)
+        if dim == 2:
+            ball = geo.ball(2, ((k - 1) * 4 * r, z0 + r), r, dp)
+        else:
+            ball = _asymmetric_ball(((k - 1) * 5 * r, 0.0, z0 + r), r, dp, (0.31 * dp, 0.17 * dp, 0.0))
+        blobs.append((ball, name, PAINT_C0, 0.0, PRESET_PIGMENTS["viscoelastic_compare"][name]))
+    if dim == 2:
+        side = 8 * r
+        paper = geo.paper(2, -side, side, dp)
+        tray = {}
+    else:
+        paper = geo.paper(3, -10 * r, 10 * r, dp, -5 * r, 5 * r)
+        tray = {"rim": False, "walls": geo.rim(paper, dp, height_layers=24)}
     return paint_scene("viscoelastic_compare", dim, dp, dt, VISCOELASTIC_MATERIALS, blobs, paper,
                        steps=int(round(0.5 / dt)), viscosity="implicit", fitted=fitted,
-                       view=View(relief=3.0, paper=ACRYLIC_CANVAS), **kw)
+                       view=View(relief=3.0, paper=ACRYLIC_CANVAS), **tray, **kw)
