@@ -140,3 +140,27 @@ def test_mass_is_conserved_and_the_paint_stays_on_the_canvas(pour):
     p0 = np.sum(np.asarray(f0.mass)[:, None] * np.asarray(f0.pigment), 0)
     p1 = np.sum(np.asarray(f1.mass)[:, None] * np.asarray(f1.pigment), 0)
     np.testing.assert_allclose(p1, p0, rtol=1e-5)
+
+
+def test_the_nozzle_stage_holds_only_paint_above_its_exit_and_within_its_radius():
+    """The Nozzle stage alone (Eq. N1, N2) on lone particles (farther apart than the kernel
+    support, no walls): one held under the nozzle follows the hand's drift c + w t and the exit
+    speed; one above the exit but outside the nozzle's radius, and one under the nozzle but below
+    its exit, fall freely (symplectic Euler under g)."""
+    from jaxpaint.config import SimConfig
+    from jaxpaint.physics.emitter import Nozzle
+    from jaxpaint.scene import build_scene
+
+    nozzle = Nozzle(exit_height=0.0, exit_speed=0.2, radius=0.02, centre=(0.0,), drift=(0.5,))
+    cfg = SimConfig(dim=2, spacing=0.01, dt=1e-3, extra_stages=(nozzle,))
+    x = np.array([[0.0, 0.3], [0.5, 0.3], [0.0, -0.3]])
+    v = np.array([[0.5, -0.2], [0.0, 0.0], [0.0, 0.0]])
+    scene = build_scene("lone", cfg, jp.Materials.create({"paint": {"viscosity": 1.0}}), x, np.zeros(3, np.int32), v=v)
+    n = 100
+    state, _ = jp.rollout(scene.cfg, scene.params, scene.state, n)
+    t = n * cfg.dt
+    got = np.asarray(state.fluid.x)
+    np.testing.assert_allclose(got[0], [0.5 * t, 0.3 - 0.2 * t], rtol=0, atol=1e-6)
+    fall = 9.81 * cfg.dt ** 2 * n * (n + 1) / 2  # symplectic Euler: z_n = z_0 − g Δt² n(n+1)/2
+    np.testing.assert_allclose(got[1], [0.5, 0.3 - fall], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(got[2], [0.0, -0.3 - fall], rtol=0, atol=1e-6)
