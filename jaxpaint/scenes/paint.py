@@ -312,62 +312,10 @@ def watercolor_wash(dim: int = 2, spacing: float | None = None, dt: float | None
 
 def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
                  fitted: Iterable[str] = (), **kw) -> Scene:
-    """Viscoelastic acrylic (Table 1: μ_v = 80, μ_e = 1000, ω_D = 0.001) poured as a falling
-    stream onto canvas (no absorption). In 3D a thin rope (d_p = 5 mm) falls from a hand
-    tracing a figure of eight and lands as a looping trail; ``--full`` in 3D has the paper's
-    counts instead, a thick column of 29,263 paint over 20,716 canvas particles (d_p = 5 mm).
-    In 2D a column (d_p = 1 cm) falls with a sideways drift."""
-    dp = spacing or (5e-3 if full else 1e-2)
-    dt = dt or 1e-3
-    if dim == 3 and full and spacing is None:
-        # paper's counts: a 29,263-particle stream and a 20,716-particle two-layer canvas
-        canvas_n = int(math.ceil(math.sqrt(20716 / 2)))
-        side = canvas_n * dp
-        paper = geo.paper(3, -side / 2, side / 2, dp, -side / 2, side / 2)
-        # the paper's count exactly: trim the surplus from the edge of the lower layer
-        order = np.lexsort((paper[:, 0], paper[:, 1], -paper[:, 2]))
-        paper = paper[np.sort(order[:20716])]
-        col_r = 4.5 * dp
-        ring = geo.ball(2, (0.0, 0.0), col_r, dp)
-        nz = int(math.ceil(29263 / len(ring)))
-        z = 0.05 + (np.arange(nz) + 0.5) * dp
-        stream = np.concatenate([np.column_stack([ring, np.full(len(ring), zz)]) for zz in z])[:29263]
-    elif dim == 2:
-        side = 40 * dp
-        paper = geo.paper(2, -side / 2, side / 2, dp)
-        stream = geo.layer(2, -2 * dp, 2 * dp, 0.1, 0.1 + 30 * dp, dp)
-    else:
-        # a thin rope of paint falling from a hand that traces a figure of eight: the layer at
-        # height z left the hand at the point of the path it will land on, so the stream lays
-        # a looping rope across the canvas (d_p = 5 mm, rope 2–4.4 d_p across, 0.1 m loops)
-        dp = spacing or 5e-3
-        side = 0.32
-        paper = geo.paper(3, -side / 2, side / 2, dp, -side / 2, side / 2)
-        n_layers = 90
-        theta = 2 * np.pi * np.arange(n_layers) / n_layers
-        path = 0.1 * np.column_stack([np.sin(theta), 0.8 * np.sin(theta) * np.cos(theta)])
-        z = 0.05 + (np.arange(n_layers) + 0.5) * dp
-        # the flow from the can swells and thins: rope radius 1–2.2 d_p along the path
-        radius = dp * (1.0 + 1.2 * (0.5 + 0.5 * np.sin(3 * theta + 0.7)))
-        discs = [geo.ball(2, c, r, dp) for c, r in zip(path, radius)]
-        stream = [np.column_stack([d, np.full(len(d), zz)]) for d, zz in zip(discs, z)]
-        # drips flung off the stick: small drops beside the path, falling after the rope
-        for k, (a, off) in enumerate(zip((0.6, 1.9, 2.8, 3.7, 4.6, 5.6), (0.03, -0.035, 0.025, -0.03, 0.04, -0.025))):
-            c = 0.1 * np.array([np.sin(a), 0.8 * np.sin(a) * np.cos(a)]) + off * np.array([np.cos(a), np.sin(a)])
-            stream.append(geo.ball(3, (c[0], c[1], z[-1] + (3 + 3 * k) * dp), 1.2 * dp, dp))
-        stream = np.concatenate(stream)
-    vel = np.zeros(dim)
-    if dim == 2 or full:
-        vel[0] = 0.3  # the painter's hand moves sideways: ropes and drips, not a pile
-    vel[-1] = -1.0
-    # colours: a black rope with red drips (3D), or a stream black on one side, red on the other
-    red = stream[:, -1] > z[-1] + dp if dim == 3 and not (full and spacing is None) else stream[:, 0] > 0
-    rope, drips = PRESET_PIGMENTS["pollock_pour"]
-    return paint_scene("pollock_pour", dim, dp, dt, POLLOCK_MATERIALS,
-                       [(stream[~red], "binder", PAINT_C0, vel, rope), (stream[red], "binder", PAINT_C0, vel, drips)],
-                       paper,
-                       steps=int(round(0.6 / dt)), viscosity="implicit", fitted=fitted,
-                       view=View(relief=3.0, paper=ACRYLIC_CANVAS), **kw)
+    """The Pollock pour from a moving nozzle: :func:`jaxpaint.scenes.pour.pollock_pour` (docs/model.md §10c)."""
+    from .pour import pollock_pour as pour
+
+    return pour(dim=dim, spacing=spacing, dt=dt, full=full, fitted=fitted, **kw)
 
 
 def _flower_patch(dp: float, n_petals: int, length: float, width: float, inner: float, centre: float,
