@@ -574,8 +574,11 @@ def _adaptive_summary(res):
 def _write_images(out: Path, res, args, drying) -> dict:
     """final.png (sRGB), density.npy [H, W, P] (kg/m²), height.npy [H, W] (m), and with frames a
     side-view animation rollout.gif (or .mp4). With drying, final.png and the arrays show the
-    dried paper and wet.png the paper at the end of the run. Returns the summary's ``"image"``
-    entry (with the drying diagnostics)."""
+    dried paper and wet.png the paper at the end of the run. In 3D final.png is the top view
+    (render_state); in 2D it is the side view of the x-z slice (render.side_picture: the liquid
+    coloured by its pigment over the paper; dried: the paper band coloured by the dried row),
+    while density.npy and height.npy stay the top view's one row [1, W, P]. Returns the
+    summary's ``"image"`` entry (with the drying diagnostics, and ``side_view`` in 2D)."""
     import numpy as np
 
     from .figures import animate, save_image
@@ -589,15 +592,31 @@ def _write_images(out: Path, res, args, drying) -> dict:
                        relief=relief, drying=None if drying is None else drying[0],
                        volatile=None if drying is None else drying[1], paper=res.scene.view.paper,
                        min_size=DEFAULT_IMAGE_SIZE)
-    save_image(img["srgb"], out / "final.png", min_height=32)
     extra = {}
+    if st.fluid.x.shape[-1] == 2:  # a 2D scene's picture is its side view (x-z); density.npy keeps the row
+        from .render import side_picture
+
+        dried = "before_drying" in img
+        side = side_picture(st, res.scene.view.pigments, size=DEFAULT_IMAGE_SIZE, x_range=tuple(img["extent"][:2]),
+                            paper=res.scene.view.paper, liquid=not dried,
+                            paper_row=np.asarray(img["deposited"])[0] if dried else None)
+        save_image(side["srgb"], out / "final.png")
+        if dried:
+            wet_side = side_picture(st, res.scene.view.pigments, size=DEFAULT_IMAGE_SIZE,
+                                    x_range=tuple(img["extent"][:2]), paper=res.scene.view.paper)
+            save_image(wet_side["srgb"], out / "wet.png")
+        extra["side_view"] = {"extent": side["extent"], "shape": side["shape"],
+                              "z_exaggeration": side["z_exaggeration"], "units": "m (x0, x1, z0, z1)"}
+    else:
+        save_image(img["srgb"], out / "final.png")
+        if "before_drying" in img:
+            save_image(img["before_drying"]["srgb"], out / "wet.png")
     if "before_drying" in img:
-        save_image(img["before_drying"]["srgb"], out / "wet.png", min_height=32)
         if not img["drying"]["quasi_static"]:
             print(f"warning: drying assumes the film relaxes its shape much faster than it dries; here "
                   f"relaxation/drying = {img['drying']['relaxation_ratio']:.3g} (viscous paint), so the dark "
                   f"edge of final.png is overstated", file=sys.stderr)
-        extra = {"wet_png": "wet.png", "drying": {**img["drying"], "settings": _drying_settings(drying)}}
+        extra.update({"wet_png": "wet.png", "drying": {**img["drying"], "settings": _drying_settings(drying)}})
     np.save(out / "density.npy", np.asarray(img["density"]))
     np.save(out / "height.npy", np.asarray(img["height"]))
     if args.frames:

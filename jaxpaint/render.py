@@ -590,6 +590,118 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
             **({} if texture is None else {"paper_height": texture})}
 
 
+# ---------------------------------------------------------------------------------------------
+# The side view of a 2D scene (docs/model.md §9, "Two-dimensional scenes")
+# ---------------------------------------------------------------------------------------------
+
+SIDE_BACKGROUND = (0.93, 0.94, 0.95)  # linear reflectance of the air behind a side view
+SIDE_WATER = (0.72, 0.84, 0.93)  # the tint of liquid without pigment in a side view
+SIDE_WALL = 0.35  # container walls and other non-paper boundary particles
+
+
+def _coverage(fraction):
+    """Smooth step of a splatted area fraction, 0 below 0.25 and 1 above 0.55."""
+    t = jnp.clip((fraction - 0.25) / 0.3, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def side_picture(state: State, pigments: km.Pigments | Sequence[str] | None = None, size: int = DEFAULT_IMAGE_SIZE,
+                 x_range: tuple[float, float] | None = None, paper: km.Paper | None = None,
+                 paper_row=None, liquid: bool = True, min_aspect: float = 0.25, radius: float | None = None) -> dict:
+    """The picture of a 2D scene (an x–z slice) seen from the side (host side): the liquid
+    coloured by its pigment, over the paper and the walls, ``size`` pixels on the long side.
+
+    Fields on the x–z image (splats of radius r_g, Eq. 16, in the x–z plane): the liquid's area
+    fraction φ_l = splat of (1 − a_j) m_j/ρ_j, its pigment per unit area q = splat of
+    m_j (1 − a_j) C_j (kg/m³), the boundary's area fraction from d_p² per particle (paper and
+    walls apart). Colour: the liquid is a slice of depth d_p of concentration q/φ_l, i.e. the
+    Kubelka–Munk layer σ = d_p q/φ_l (kg/m², §9.1) over the water tint ``SIDE_WATER``; the paper
+    is its colour (``paper``'s mean, or the default reflectance) under its pigment, either the
+    paper particles' own (splatted like the liquid's) or ``paper_row`` [W_row, P] (kg/m², e.g.
+    the top view's ``deposited[0]`` after drying, smoothed at ℓ = d_p by :func:`smooth_image`)
+    read along x across the whole paper band;
+    each is laid over ``SIDE_BACKGROUND`` by a smooth step of its area fraction.
+
+    ``x_range`` (m) defaults to :func:`image_extent`'s; the z range covers the liquid and the
+    boundary inside it, with a margin of 1.5 r_g. When the picture would be flatter than
+    ``min_aspect`` the z axis is stretched (``"z_exaggeration"`` ≥ 1 says by how much).
+    ``liquid=False`` leaves the liquid out (a dried picture). Returns ``linear``, ``srgb``
+    ``[H, W, 3]``, ``extent`` (x0, x1, z0, z1; m), ``shape``, ``z_exaggeration``.
+    """
+    x = np.asarray(state.fluid.x, np.float64)
+    if x.shape[-1] != 2:
+        raise ValueError("side_picture draws a 2D scene (an x-z slice); a 3D state has top views (render_state)")
+    dp = estimate_spacing(state)
+    r = 2.0 * dp if radius is None else float(radius)
+    margin = 1.5 * r
+    if x_range is None:
+        x_range = image_extent(state)[:2]
+    x0, x1 = map(float, x_range)
+    xb = np.asarray(state.boundary.x, np.float64)
+    inb = (xb[:, 0] >= x0) & (xb[:, 0] <= x1) if xb.shape[0] else np.zeros(0, bool)
+    zs = np.concatenate([x[:, 1], xb[inb, 1]]) if xb.shape[0] else x[:, 1]
+    z0, z1 = float(zs.min() - margin), float(zs.max() + margin)
+    xspan, zspan = x1 - x0, z1 - z0
+    if xspan >= zspan:
+        w = int(size)
+        h_true = w * zspan / xspan
+        h = int(max(round(h_true), round(min_aspect * w), 1))
+    else:
+        h = int(size)
+        w = int(max(round(h * xspan / zspan), 1))
+        h_true = h
+    exaggeration = h / max(h_true, 1e-300)
+    extent, shape = (x0, x1, z0, z1), (h, w)
+    f = state.fluid
+    dt = f.x.dtype
+    vol = (1.0 - f.absorbed) * f.mass / f.rho
+    pig = fluid_pigment_mass(state)
+    npig = pig.shape[-1]
+    lay = splat(f.x, jnp.concatenate([vol[:, None], pig], 1), extent, shape, r)
+    phi_l, q = lay[..., 0], lay[..., 1:]
+    conc = q / jnp.where(phi_l > 0, phi_l, 1.0)[..., None]
+    bx = jnp.asarray(xb, dt)
+    is_paper = np.asarray(state.boundary.paper, bool) if xb.shape[0] else np.zeros(0, bool)
+    bvol = jnp.full((xb.shape[0], 1), dp * dp, dt)
+    bpig = paper_pigment(state)
+    blay = splat(bx, jnp.concatenate([bvol * is_paper[:, None], bvol * (~is_paper)[:, None], bpig], 1),
+                 extent, shape, r) if xb.shape[0] else jnp.zeros(shape + (2 + npig,), dt)
+    phi_p, phi_w = blay[..., 0], blay[..., 1]
+    if npig and not isinstance(pigments, km.Pigments):
+        sref = km.suggest_reference_density(dp * conc) if float(jnp.max(q)) > 0 else km.DEFAULT_REFERENCE_DENSITY
+        pigments = km.pigments(*pigments, reference_density=sref) if pigments else km.default_pigments(npig, sref)
+    ground = jnp.asarray(paper.colour if paper is not None else (km.DEFAULT_PAPER_REFLECTANCE,) * 3, dt)
+    bg = jnp.broadcast_to(jnp.asarray(SIDE_BACKGROUND, dt), shape + (3,))
+    water = jnp.asarray(SIDE_WATER, dt)
+    if npig:
+        if paper_row is None:
+            pdens = dp * blay[..., 2:] / jnp.where(phi_p > 0, phi_p, 1.0)[..., None]
+        else:
+            row = np.asarray(paper_row, np.float64).reshape(1, -1, npig)  # drawn at ℓ = d_p (Eq. 16b)
+            row = np.asarray(smooth_image(row, (x0, x1, -0.5, 0.5), dp))[0]
+            xr = x0 + (np.arange(row.shape[0]) + 0.5) * (x1 - x0) / row.shape[0]
+            xc = pixel_centres(extent, shape)[0]
+            pdens = jnp.asarray(np.stack([np.interp(xc, xr, row[:, k]) for k in range(npig)], -1), dt)
+            pdens = jnp.broadcast_to(pdens[None], shape + (npig,))
+        zero = jnp.zeros(shape + (npig,), dt)
+        paper_rgb = km.render_layers(pdens, zero, pigments, ground)
+        liquid_rgb = km.render_layers(zero, dp * conc, pigments, water)
+    else:
+        paper_rgb = jnp.broadcast_to(ground, shape + (3,))
+        liquid_rgb = jnp.broadcast_to(water, shape + (3,))
+
+    def over(under, top, alpha):
+        return under + alpha[..., None] * (top - under)
+
+    lin = over(bg, jnp.full(shape + (3,), SIDE_WALL, dt), _coverage(phi_w))
+    lin = over(lin, paper_rgb, _coverage(phi_p))
+    if liquid:
+        lin = over(lin, liquid_rgb, _coverage(phi_l))
+    return {"linear": lin, "srgb": km.to_srgb(lin), "extent": [x0, x1, z0, z1], "shape": [h, w],
+            "z_exaggeration": float(exaggeration),
+            "pigments": None if npig == 0 else list(pigments.names)}
+
+
 def batch_density_images(states: State, extent: Extent, shape: tuple[int, int], radius: float) -> Float[Array, "b h w p"]:
     """``vmap`` of :func:`density_image` over a batch of states (leaves stacked on axis 0)."""
     return jax.vmap(lambda s: density_image(s, extent, shape, radius))(states)
@@ -599,4 +711,4 @@ __all__: Sequence[str] = ("density_image", "density_layers", "height_map", "imag
                           "pixel_centres", "splat", "shade", "render_state", "total_pigment", "fluid_pigment_mass",
                           "liquid_volume", "default_radius", "estimate_spacing", "batch_density_images", "dried_layers",
                           "drying_for", "drying_summary", "plane_coordinates", "paper_layers", "smooth_image",
-                          "PICTURE_SMOOTHING")
+                          "PICTURE_SMOOTHING", "side_picture")
