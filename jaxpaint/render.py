@@ -327,6 +327,7 @@ def smooth_image(img: Float[Array, "h w c"], extent: Extent, length: float) -> F
     along x only. ``length <= 0`` returns ``img`` unchanged."""
     if length <= 0:
         return img
+    img = jnp.asarray(img)
     x0, x1, y0, y1 = map(float, extent)
     h, w = img.shape[0], img.shape[1]
     gx = jnp.asarray(_smoothing_matrix(w, (x1 - x0) / w, length), img.dtype)
@@ -678,7 +679,7 @@ def side_picture(state: State, pigments: km.Pigments | Sequence[str] | None = No
             pdens = dp * blay[..., 2:] / jnp.where(phi_p > 0, phi_p, 1.0)[..., None]
         else:
             row = np.asarray(paper_row, np.float64).reshape(1, -1, npig)  # drawn at ℓ = d_p (Eq. 16b)
-            row = np.asarray(smooth_image(row, (x0, x1, -0.5, 0.5), dp))[0]
+            row = np.asarray(smooth_image(jnp.asarray(row, dt), (x0, x1, -0.5, 0.5), dp), np.float64)[0]
             xr = x0 + (np.arange(row.shape[0]) + 0.5) * (x1 - x0) / row.shape[0]
             xc = pixel_centres(extent, shape)[0]
             pdens = jnp.asarray(np.stack([np.interp(xc, xr, row[:, k]) for k in range(npig)], -1), dt)
