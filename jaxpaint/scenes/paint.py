@@ -346,9 +346,10 @@ def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, 
     """The paper's flower (Fig. 7): petals of binder paint in solvent on absorbent paper, Table 1
     values (binder μ_v 10, ω_D 0.038; solvent μ_v 5, ω_D 0.05, r_c 2.5e-5 m, γ_s 0.07275).
 
-    In 3D (d_p = 1 cm, 0.5 cm ``full``) five elongated petals of quinacridone rose (ellipses
-    12 d_p × 4 d_p, their inner tips 6 d_p from the centre) radiate around a centre disc of hansa
-    yellow (radius 2.5 d_p), each painted into a wet halo of solvent 1 d_p wide (wet in wet),
+    In 3D (d_p = 1 cm; 0.5 cm ``full``, the same flower finer) five elongated petals of
+    quinacridone rose (ellipses 12 × 4 cm, their inner tips 6 cm from the centre) radiate around
+    a centre disc of hansa yellow (radius 2.5 cm), each painted into a wet halo of solvent 1 cm
+    wide (wet in wet),
     with dry paper between the petals and around the centre; paint and halo are one layer thick
     (two layers ran out under their weight and filled the gaps; one layer still spreads by about
     one spacing in the run). With Table 1's ω_D ≈ 0.04–0.05 m²/s pigment diffuses √(2 ω_D t) ≈
@@ -360,7 +361,8 @@ def flower(dim: int = 2, spacing: float | None = None, dt: float | None = None, 
     dt = dt or 2e-3
     rose, yellow = PRESET_PIGMENTS["flower"]
     if dim == 3:
-        x, owner = _flower_patch(dp, 5, length=12 * dp, width=4 * dp, inner=6 * dp, centre=2.5 * dp, margin=dp)
+        u = 1e-2  # the flower's size is set in units of the default spacing, so --full refines it
+        x, owner = _flower_patch(dp, 5, length=12 * u, width=4 * u, inner=6 * u, centre=2.5 * u, margin=u)
         half = float(np.abs(x[:, :2]).max()) + 4.5 * dp
         paper = geo.paper(3, -half, half, dp, -half, half)
         blocks = [(x[owner == -2], "solvent", 0.0, 0.0), (x[owner >= 0], "binder", PAINT_C0, 0.0, rose),
@@ -386,21 +388,22 @@ def logo_drop(dim: int = 2, spacing: float | None = None, dt: float | None = Non
     """The paper's CASA scene (Fig. 8): drops of viscous paint (binder μ_v 40, ω_D 0.002) falling
     one after another into a solvent pool (μ_v 5, ω_D 0.01, r_c 2.5e-4 m) on paper.
 
-    In 3D (d_p = 5 mm, 2.5 mm ``full``) four round drops of radius 4 d_p (2 cm; a sphere of ~270
-    particles, where 2.5 d_p read as a cube), one pigment each, hang in a row 20 d_p apart with
-    their bottoms :data:`CASA_DROP_HEIGHTS` above a pool one layer deep (80 × 24 d_p) and land
-    one after another at separate spots. In 2D (an x–z section, d_p = 5 mm) four discs of radius
+    In 3D (d_p = 5 mm; 2.5 mm ``full``, the same scene finer) four round drops of radius 2 cm
+    (4 d_p, spheres of 280 particles, where 2.5 d_p read as cubes), one pigment each, hang in a
+    row 10 cm apart with their bottoms :data:`CASA_DROP_HEIGHTS` above a pool one layer deep
+    (40 × 12 cm) and land one after another at separate spots. In 2D (an x–z section, d_p = 5 mm) four discs of radius
     2.5 d_p fall into a pool 4 d_p deep."""
     if dim == 3:
         dp = spacing or (2.5e-3 if full else 5e-3)
         dt = dt or 1e-3
-        r = 4 * dp
-        pool = geo.layer(3, -40 * dp, 40 * dp, 0.0, dp, dp, -12 * dp, 12 * dp)
+        u = 5e-3  # sizes in units of the default spacing, so --full refines the same scene
+        r = 4 * u
+        pool = geo.layer(3, -40 * u, 40 * u, 0.0, dp, dp, -12 * u, 12 * u)
         blocks = [(pool, "solvent", 0.0, 0.0)]
         for k, (h, pig) in enumerate(zip(CASA_DROP_HEIGHTS, PRESET_PIGMENTS["logo_drop"])):
-            centre = ((k - 1.5) * 20 * dp, 0.0, dp + h + r)
+            centre = ((k - 1.5) * 20 * u, 0.0, dp + h + r)
             blocks.append((geo.ball(3, centre, r, dp), "binder", PAINT_C0, 0.0, pig))
-        paper = geo.paper(3, -44 * dp, 44 * dp, dp, -16 * dp, 16 * dp)
+        paper = geo.paper(3, -44 * u, 44 * u, dp, -16 * u, 16 * u)
         return paint_scene("logo_drop", dim, dp, dt, CASA_MATERIALS, blocks, paper, steps=int(round(0.6 / dt)),
                            viscosity="implicit", fitted=fitted, view=View(paper=COARSE_PAPER), **kw)
     dp = spacing or (2.5e-3 if full else 5e-3)
