@@ -523,9 +523,10 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
     (docs/model.md Eq. 16b): its splatted layers (``wet`` and ``height``, and what dries) are
     reconstructed by :func:`smooth_image` with ℓ = ``smoothing`` × d_p (default
     :data:`PICTURE_SMOOTHING` = 1 in 3D; 0 in 2D, whose one row keeps the splat; 0 gives the
-    bare splats of :func:`density_layers`). The totals are unchanged (Σ ``density`` × pixel
-    area is still the state's pigment); the paper's deposit, on the regular lattice of the
-    paper particles, is drawn as splatted. ``"smoothing"`` in the result is ℓ (m).
+    bare splats of :func:`density_layers`), and so is the paper particles' deposit (their
+    lattice is regular, but what each particle holds varies from one to the next). The totals
+    are unchanged (Σ ``density`` × pixel area is still the state's pigment). ``"smoothing"``
+    in the result is ℓ (m).
     """
     dim = state.fluid.x.shape[-1]
     r = _radius(state, radius)
@@ -543,7 +544,7 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
         shape = image_shape(extent, res, dim, max_pixels=1024)
     extent, shape = _check(extent, shape, dim)
     dep, wet = density_layers(state, extent, shape, r)
-    wet = smooth_image(wet, extent, ell)
+    dep, wet = smooth_image(dep, extent, ell), smooth_image(wet, extent, ell)
     dens = dep + wet
     npig = dens.shape[-1]
     texture = None

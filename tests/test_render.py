@@ -231,8 +231,10 @@ def test_batch_of_states_by_vmap_and_jit(wet3d):
 
 def test_render_state_colour_and_empty_paper(wet3d):
     st = wet3d.state
+    # the bare splats (smoothing=0): with the picture's reconstruction (Eq. 16b, 4 d_p wide) the
+    # paper's deposit reaches every pixel of this small image; tests/test_render_smooth.py checks it
     out = render.render_state(st, km.pigments("ultramarine blue", "burnt sienna", reference_density=5e-4),
-                              resolution=2000.0, paper_reflectance=0.88)
+                              resolution=2000.0, paper_reflectance=0.88, smoothing=0.0)
     h, w = out["shape"]
     assert out["srgb"].shape == (h, w, 3) and out["density"].shape == (h, w, P) and out["height"].shape == (h, w)
     srgb = np.asarray(out["srgb"])
