@@ -597,7 +597,7 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
 # ---------------------------------------------------------------------------------------------
 
 SIDE_BACKGROUND = (0.93, 0.94, 0.95)  # linear reflectance of the air behind a side view
-SIDE_WATER = (0.72, 0.84, 0.93)  # the tint of liquid without pigment in a side view
+SIDE_WATER = (0.6, 0.76, 0.9)  # the tint of liquid without pigment in a side view
 SIDE_WALL = 0.35  # container walls and other non-paper boundary particles
 
 

@@ -3,6 +3,8 @@ visible particle splats in a 3D top view, and a 2D scene drawn as a side view.""
 
 from __future__ import annotations
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -110,6 +112,9 @@ def test_smoothing_moves_content_by_a_gaussian_of_the_given_width_and_keeps_it()
     far = np.abs(xs[None, :] - xs[70]) > 4 * ell + dx
     assert np.all(out[..., 0][:, far[0]] == 0.0)  # nothing beyond the 4 l truncation
     assert out[:, 40:, 1].max() == 0.0 and out[:, 0, 1].min() > 0
+    # linear and differentiable: every pixel's content reaches the total with weight 1
+    g = np.asarray(jax.grad(lambda a: render.smooth_image(a, ext, ell).sum())(jnp.asarray(img)))
+    np.testing.assert_allclose(g, 1.0, rtol=1e-5)
 
 
 def test_a_2d_scene_is_drawn_from_the_side_with_its_paint_over_the_paper():
