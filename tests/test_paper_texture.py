@@ -307,6 +307,9 @@ def test_presets_put_acrylic_on_canvas_and_watercolour_on_paper(monkeypatch):
     assert View().paper == km.Paper("watercolour")  # every scene's picture has a paper
     # what each preset asks the scene to show, without building it (no neighbour lists)
     monkeypatch.setattr(paint, "build_scene", lambda *a, **kw: kw["view"])
+    from jaxpaint.scenes import pour
+
+    monkeypatch.setattr(pour, "_room_at_the_canvas", lambda view: view)  # (it sizes the built scene's lists)
     looks = {name: getattr(paint, name)(dim=2).paper for name in
              ("pollock_pour", "viscoelastic_compare", "watercolor_drop", "watercolor_wash", "flower", "logo_drop")}
     assert {n for n, p in looks.items() if p.kind == "canvas"} == {"pollock_pour", "viscoelastic_compare"}
