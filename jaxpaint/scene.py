@@ -137,22 +137,26 @@ def _as_float(a, dtype):
 # the liquid's largest neighbour count grows from the lattice's 12 to 16–18 as it disorders and
 # its largest candidate row from 34 to 35; the fluid–wall count from the 4–7 of a drop above its
 # paper to the 12 of liquid resting on it. With 1.25 × the start's counts every one of them
-# compiled its chunk twice. 3D keeps 1.25 × (and no wall floor): every slot of a list is pair work
-# in every pressure iteration, and the 2D rule gave db3d (n = 9) 30 % larger lists (fluid 40 → 52,
-# walls 28 → 37, the walls' largest count being at the tank's corners); whether a second
-# compilation costs the 3D presets more than that is not measured.
-LIQUID_SLACK = {2: 1.6, 3: 1.25}      # the liquid's neighbour capacity: × the start's largest count
-LIQUID_ROW_SLACK = {2: 1.3, 3: 1.15}  # its candidate rows: × the start's largest
+# compiled its chunk twice. 3D uses the same liquid rule: over the default runs of the 3D paint
+# presets the liquid's largest count reached 1.0–1.53 × the start's (logo_drop 32 → 49,
+# watercolor_drop 32 → 47, viscoelastic_compare 32 → 46) and its rows up to 1.26 × (158 → 199);
+# the fluid–wall count reached 24–42 against a start of 0–10 (the paper's own count is 29, the
+# liquid in the tray's corners sees up to 42 = 1.45 × that), so 3D's wall floor is 1.5 × the
+# wall's own count. With the old 3D rule (1.25 ×, no wall floor) each of them compiled its chunk
+# 2–4 times (10–20 s each) and then ran at the grown lists anyway, which are as large as these
+# (measurements and ms/step in docs/model.md §6).
+LIQUID_SLACK = {2: 1.6, 3: 1.6}      # the liquid's neighbour capacity: × the start's largest count
+LIQUID_ROW_SLACK = {2: 1.3, 3: 1.3}  # its candidate rows: × the start's largest
+WALL_SLACK = {2: 1.25, 3: 1.5}       # the fluid–wall list's floor: × the most wall particles a wall particle sees
 
 
 def _wall_spec(x_fluid, x_wall, radius: float, grid) -> NeighborSpec:
-    """The fluid–wall list: in 2D room for what a fluid particle sees at the wall's surface — at
-    least the most wall particles within ``radius`` of a wall particle (a fluid particle on the
-    wall sees fewer), × 1.25 — also for liquid that starts away from its walls (a drop above the
-    paper); in 3D 1.25 × the liquid's own count at the start."""
-    if grid.dim != 2:
-        return allocate(x_fluid, x_wall, radius, grid, exclude_self=False)
-    at_wall = allocate(x_wall, x_wall, radius, grid, exclude_self=False, slack=1.25)
+    """The fluid–wall list: room for what a fluid particle sees at the wall's surface — at least
+    the most wall particles within ``radius`` of a wall particle (a fluid particle on a flat wall
+    sees fewer), × ``WALL_SLACK`` (1.25 in 2D; 1.5 in 3D, where liquid in a tray's corner sees
+    walls on two or three sides) — also for liquid that starts away from its walls (a drop above
+    the paper)."""
+    at_wall = allocate(x_wall, x_wall, radius, grid, exclude_self=False, slack=WALL_SLACK[grid.dim])
     return allocate(x_fluid, x_wall, radius, grid, exclude_self=False, floor=at_wall.capacity)
 
 
