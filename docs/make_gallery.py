@@ -40,6 +40,7 @@ class Entry:
     figure: str | None = None
     shows: str | None = None
     side: bool = False  # picture the particles from the side, coloured by speed (a scene without pigment)
+    differs: str | None = None  # where this run is known to fall short of the figure
 
 
 GALLERY = (
@@ -52,12 +53,17 @@ GALLERY = (
                 "paint (red, elasticity 1000 Pa) springs back and keeps a tall rounded heap; the "
                 "viscous paint of the same viscosity without elasticity (blue) slumps into a low "
                 "dome; the plain, thin paint (yellow) spreads into a wide flat puddle. No paint "
-                "leaves the canvas."),
+                "leaves the canvas.",
+          differs="The elastic blob fractures into lobes on impact (SPH's tensile instability: the "
+                  "elastic force has no artificial-stress correction), and the plain paint spreads as "
+                  "scattered single particles, a film thinner than one particle."),
     Entry("pollock_pour", "Pollock pour on canvas", ("--relief", "3"), figure="Fig. 6",
           shows="A rope of viscoelastic acrylic poured from a hand moving over the canvas: the rope "
                 "forms as it leaves the can, falls and is laid down along the hand's looping path, "
                 "thick and glossy, with its own colour, lying over the canvas weave. The trail grows "
-                "through the pour rather than landing all at once."),
+                "through the pour rather than landing all at once.",
+          differs="The rope does not coil or meander where it lands: at 5 mm particles it is 4 particles "
+                  "across, and the hand moves faster than the paint leaves the nozzle."),
     Entry("flower", "flower: petals of paint in solvent on paper", figure="Fig. 7",
           shows="A flower drawn with drops of paint into a layer of solvent on absorbent paper: "
                 "distinct petals radiating from a centre, in two colours, their edges feathered where "
@@ -65,7 +71,9 @@ GALLERY = (
     Entry("logo_drop", "CASA drops falling into a solvent pool", figure="Fig. 8",
           shows="Drops of viscous paint falling one after another into a shallow solvent pool on "
                 "paper (the paper's CASA logo is made of such drops): each lands as a round spot of "
-                "its own colour, spreading a little and bleeding softly into the wet pool."),
+                "its own colour, spreading a little and bleeding softly into the wet pool.",
+          differs="With Table 1's diffusivity weights about 60 % of the pigment has diffused into the pool "
+                  "by the end, tinting it around the spots."),
     Entry("hydrostatic", "water at rest in a tank: particle speeds at the end (side view)", side=True),
 )
 
@@ -102,7 +110,9 @@ def _described(ax, entry: Entry, summary: dict) -> None:
            f"{summary.get('simulated_time', float('nan')):.2f} s simulated")
     ax.text(0.0, 1.0, f"The paper's {entry.figure} shows:", fontsize=11, weight="bold", va="top",
             transform=ax.transAxes)
-    ax.text(0.0, 0.9, body, fontsize=9.5, va="top", transform=ax.transAxes, linespacing=1.35)
+    if entry.differs:
+        body += "\n\nThis run differs: " + textwrap.fill(entry.differs, 44)
+    ax.text(0.0, 0.9, body, fontsize=9, va="top", transform=ax.transAxes, linespacing=1.3)
     ax.text(0.0, 0.02, textwrap.fill(run, 50), fontsize=8, color="0.35", va="bottom", transform=ax.transAxes)
 
 
@@ -117,8 +127,9 @@ def compose(picture: np.ndarray, entry: Entry, summary: dict, path: Path, title:
     h, w = picture.shape[:2]
     side = 4.8
     wide = entry.shows is not None
-    fig = plt.figure(figsize=(side * (2.0 if wide else 1.0), side * h / w + 0.5), dpi=120)
-    ax = fig.add_axes([0.0, 0.0, 0.5 if wide else 1.0, side * h / w / (side * h / w + 0.5)])
+    tall = max(side * h / w, 3.9 if wide else 0.0)  # room for the description beside a wide picture
+    fig = plt.figure(figsize=(side * (2.0 if wide else 1.0), tall + 0.5), dpi=120)
+    ax = fig.add_axes([0.0, 0.0, 0.5 if wide else 1.0, tall / (tall + 0.5)])
     ax.imshow(picture, interpolation="lanczos")
     ax.axis("off")
     fig.suptitle(title, fontsize=11)
