@@ -7,7 +7,7 @@ simulate`` itself — the pictures are the ``final.png`` (and, for the watercolo
 comparison, the Pollock pour, the flower and the CASA drops) the picture stands beside a
 description of the paper's figure: what should be seen, so that a reader can judge the run
 against it. Each run's ``summary.json`` stays in ``build/gallery/<preset>/`` with the simulated
-time and the wall time, printed as the gallery goes (tens of minutes in all on 2 cores).
+time and the wall time, printed as the gallery goes (about 10 minutes in all on 2 cores).
 
 ``--out DIR`` writes the pictures elsewhere (default ``docs/img``); ``--runs DIR`` keeps the runs
 elsewhere (default ``build/gallery``); ``--reuse`` takes a run already in ``--runs`` instead of
@@ -93,12 +93,11 @@ def run_preset(entry: Entry, runs: Path, reuse: bool) -> tuple[Path, dict]:
 
 def side_picture(out: Path) -> Path:
     """``out/side.png``: the final particles of the run in ``out`` seen from the side, coloured
-    by their speed (m/s), the walls in grey."""
+    by their speed (m/s) (state.npz holds no walls: they are not drawn)."""
     from jaxpaint.figures import side_view
 
     st = np.load(out / "state.npz")
-    return side_view(st["x"], out / "side.png", values=np.linalg.norm(st["v"], axis=1),
-                     boundary_x=st["boundary_x"] if "boundary_x" in st else None, value_label="speed (m/s)",
+    return side_view(st["x"], out / "side.png", values=np.linalg.norm(st["v"], axis=1), value_label="speed (m/s)",
                      cmap="magma")
 
 

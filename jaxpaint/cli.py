@@ -596,6 +596,10 @@ def _write_images(out: Path, res, args, drying) -> dict:
     if st.fluid.x.shape[-1] == 2:  # a 2D scene's picture is its side view (x-z); density.npy keeps the row
         from .render import side_picture
 
+        if args.relief:
+            print(f"jaxpaint: --relief {args.relief:g} shades 3D top views only; the 2D final.png is the side view "
+                  "(not shaded)", file=sys.stderr)
+
         dried = "before_drying" in img
         side = side_picture(st, res.scene.view.pigments, size=DEFAULT_IMAGE_SIZE, x_range=tuple(img["extent"][:2]),
                             paper=res.scene.view.paper, liquid=not dried,
@@ -728,10 +732,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--animation", choices=("gif", "mp4"), default="gif",
                    help="with --frames: write DIR/rollout.gif (default) or DIR/rollout.mp4 (needs imageio-ffmpeg)")
     s.add_argument("--resolution", type=float,
-                   help="image pixels per metre (default 4 per particle spacing, at least 512 pixels on the long side)")
+                   help="image pixels per metre of the top view (default 4 per particle spacing, at least 512 pixels "
+                        "on the long side); in 2D it sets density.npy's row, final.png being the 512-pixel side view")
     s.add_argument("--relief", type=float,
-                   help="impasto shading of final.png by the paint's height, this many times exaggerated "
-                        "(default: the preset's, e.g. 3 for pollock_pour; 0 = flat colour)")
+                   help="impasto shading of the 3D final.png by the paint's height, this many times exaggerated "
+                        "(default: the preset's, e.g. 3 for pollock_pour; 0 = flat colour); a 2D final.png is "
+                        "the side view, which it does not shade")
     s.add_argument("--drying", choices=("auto", "on", "off"), default="auto",
                    help="dry the liquid left on the paper after the run (edge darkening; "
                         "jaxpaint.film.drying): auto = as the preset says (the watercolour presets do), "

@@ -351,8 +351,10 @@ def test_allocate_capacity_is_the_largest_count_times_slack_or_the_floor():
     assert allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.6).capacity == 29  # ceil(18 × 1.6)
     assert allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.0, floor=40).capacity == 40
     assert allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.6, floor=20).capacity == 29
-    wide = allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.0, row_slack=2.0)
-    assert wide.row_capacity >= plain.row_capacity
+    # rows: ceil(largest candidate count × row_slack) + 1 once that exceeds the sub-cell block bound,
+    # so doubling a large row_slack doubles the row capacity less its one spare slot
+    rows = [allocate(x, x, 1.5 * d, grid, exclude_self=True, slack=1.0, row_slack=k).row_capacity for k in (4.0, 8.0)]
+    assert rows[1] - 1 == 2 * (rows[0] - 1) and rows[0] > plain.row_capacity
 
 
 def test_overflow_when_only_the_neighbour_capacity_is_exceeded():

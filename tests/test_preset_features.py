@@ -108,7 +108,7 @@ def casa():
     (`jaxpaint simulate logo_drop --dim 3` at the default length passes the same checks, see the
     report in the commit)."""
     scene = jp.make_scene("logo_drop", dim=3)
-    res = jp.simulate(scene, CASA_STEPS, chunk=25, frames=CASA_STEPS // 25)
+    res = jp.simulate(scene, CASA_STEPS, chunk=25, frames=CASA_STEPS // 25 + 1)  # frames at 0, 25, ..., 350 steps
     return scene, res
 
 
@@ -131,17 +131,22 @@ def test_casa_drops_are_round_balls_of_at_least_four_spacings(casa):
 
 def test_casa_drops_land_one_after_another(casa):
     """Each drop's lowest particle reaches the pool (its centre 1.5 d_p above the paper, the
-    pool's one layer being d_p deep) at its own time: the four landing times, read off frames 25
-    steps (0.025 s) apart, are in the order of the drops' heights and at least 0.04 s apart."""
+    pool's one layer being d_p deep) at its own time: the four landing times, interpolated
+    linearly between frames 25 steps (0.025 s) apart, are in the order of the drops' heights and
+    at least 0.04 s apart (free fall from 2/7/14/23 cm: about 0.05 s apart)."""
     scene, res = casa
     dp = scene.cfg.spacing
     pig = np.asarray(scene.state.fluid.pigment)
+    t = np.asarray(res.frames_t)
+    np.testing.assert_allclose(np.diff(t), 25 * scene.cfg.dt, rtol=1e-4)
+    level = 1.5 * dp
     landed = []
     for k in range(4):
         low = np.asarray(res.frames_x)[:, pig[:, k] > 0, 2].min(axis=1)
-        hit = np.flatnonzero(low < 1.5 * dp)
-        assert len(hit), f"drop {k} never reaches the pool"
-        landed.append(float(res.frames_t[hit[0]]))
+        hit = np.flatnonzero(low < level)
+        assert len(hit) and hit[0] > 0, f"drop {k} never reaches the pool, or starts in it"
+        i = hit[0]
+        landed.append(float(t[i - 1] + (low[i - 1] - level) / (low[i - 1] - low[i]) * (t[i] - t[i - 1])))
     assert np.all(np.diff(landed) >= 0.04), landed
 
 

@@ -7,7 +7,7 @@ exit plane z = z_e. The hand carries the nozzle along the path (m, the horizonta
 
     H(t) = c + w t + a ⊙ sin(ω ⊙ t + φ)                                          (§10c, Eq. N1)
 
-(a drift ``w`` plus a Lissajous figure; a figure of eight is a = (A, A/2·ε), ω = (Ω, 2Ω)).
+(a drift ``w`` plus a Lissajous figure; the preset's figure of eight is a = (A, 0.4 A), ω = (Ω, 2Ω)).
 A particle is *held* while it is above the exit plane and within ``radius`` of the nozzle's
 axis, |x_h − H(t)| ≤ r_n and z > z_e; a held particle's motion is prescribed, over the step
 from t to t + Δt,
@@ -29,7 +29,11 @@ the exit sees them as paint), so the pour costs the whole column's particles fro
 step.
 
 The stage runs last in the ``transport`` phase (after the pressure solve), so that it overrides
-what the force and pressure stages gave the held particles; it has no Δt bound of its own (the
+what the force and pressure stages gave the held particles. An approximation: the implicit
+viscosity and the pressure solves before it treat held particles as free unknowns (not as
+prescribed, boundary-like velocities), so the free paint just below the exit sees the solved
+velocities of its held neighbours, and the pressure reaction on the column is discarded — the
+pull of the nozzle on the hanging thread is weaker than a true constraint's; it has no Δt bound of its own (the
 held column's speed |v| enters the CFL bound through the particles' velocities).
 """
 
@@ -62,6 +66,7 @@ class Nozzle(Stage):
     offset: tuple[float, ...] = eqx.field(static=True, default=())
 
     def __post_init__(self):
+        object.__setattr__(self, "centre", tuple(float(v) for v in self.centre))  # hashable, as static fields must be
         k = len(self.centre)
         if k not in (1, 2):
             raise ValueError(f"centre has one entry per horizontal axis (1 in 2D, 2 in 3D), got {self.centre}")
@@ -75,7 +80,7 @@ class Nozzle(Stage):
 
     def hand(self, t) -> Float[Array, " k"]:
         """The hand's position H(t) (m) on the horizontal axes at time ``t`` (s), Eq. N1."""
-        t = jnp.asarray(t)
+        t = jnp.asarray(t, jnp.result_type(float))  # (an integer time would cast the path's numbers to int)
         c, w, a, om, ph = (jnp.asarray(v, t.dtype) for v in (self.centre, self.drift, self.amplitude,
                                                              self.frequency, self.offset))
         return c + w * t + a * jnp.sin(om * t + ph)

@@ -116,8 +116,8 @@ PRESET_PIGMENTS = {
     "watercolor_drop": "phthalo blue",
     "watercolor_stroke": "burnt sienna",
     "watercolor_wash": "quinacridone rose",
-    "pollock_pour": ("black", "cadmium red"),  # the rope, and the drips (3D) / one side of the stream
-    "flower": ("quinacridone rose", "hansa yellow"),  # petals alternate, meeting in orange
+    "pollock_pour": ("black", "cadmium red"),  # the rope, and its last quarter (3D) / one side of the stream (2D)
+    "flower": ("quinacridone rose", "hansa yellow"),  # 3D: rose petals round a yellow centre
     "logo_drop": ("cadmium red", "hansa yellow", "phthalo blue", "phthalo green"),  # one per drop
     "viscoelastic_compare": {"elastic_paint": "cadmium red", "viscous_paint": "ultramarine blue",
                              "plain_paint": "hansa yellow"},

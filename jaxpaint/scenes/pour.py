@@ -60,11 +60,13 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
     loops, once in 0.7 s, going on along it to the pour's end); the rope is black and its last
     quarter red (a second paint poured over the first). ``--full`` in 3D has the paper's counts, 29,263
     paint over 20,716 canvas particles (d_p = 5 mm), through a nozzle of radius 8 d_p (exit 6 cm
-    up, at the speed that empties it in ``pour_time``, 0.88 m/s) tracing a figure of eight 0.16 m
-    across. 2D (d_p = 1 cm, 5 mm ``--full``): a nozzle 4 d_p wide, its exit 5 d_p over the
+    up, at the speed that empties it in ``pour_time``, 0.88 m/s) tracing a figure of eight of
+    A = 0.16 m (0.16 m loops). 2D (d_p = 1 cm, 5 mm ``--full``): a nozzle 4 d_p wide, its exit 5 d_p over the
     canvas line, pours at 0.3 m/s while moving along x over 0.6 of the canvas (24 d_p) in
     ``pour_time``, black on one side, red on the other. The run lasts ``pour_time`` + 0.2 s
     (the last paint leaves the nozzle and lands)."""
+    if not (pour_time > 0 and math.isfinite(pour_time)):
+        raise ValueError(f"pour_time must be a positive number of seconds, got {pour_time}")
     dt = dt or 1e-3
     rope, streak = PRESET_PIGMENTS["pollock_pour"]
     if dim == 2:
