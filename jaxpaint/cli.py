@@ -603,7 +603,7 @@ def _write_images(out: Path, res, args, drying) -> dict:
         dried = "before_drying" in img
         side = side_picture(st, res.scene.view.pigments, size=DEFAULT_IMAGE_SIZE, x_range=tuple(img["extent"][:2]),
                             paper=res.scene.view.paper, liquid=not dried,
-                            paper_row=np.asarray(img["deposited"])[0] if dried else None)
+                            paper_row=(np.asarray(img["deposited"]) + np.asarray(img["wet"]))[0] if dried else None)
         save_image(side["srgb"], out / "final.png")
         if dried:
             wet_side = side_picture(st, res.scene.view.pigments, size=DEFAULT_IMAGE_SIZE,
