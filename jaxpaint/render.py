@@ -490,6 +490,20 @@ def _shade(rgb, height, extent, light, relief, ambient, gloss, coverage):
     return jnp.clip(out, 0.0, 1.0)
 
 
+def _pigments_for(pigments, npig: int, reference) -> km.Pigments:
+    """The :class:`~jaxpaint.colour.Pigments` of a picture with ``npig`` pigment columns: ``pigments``
+    itself if it is one, else its library names (one per column) or, if none, the library's
+    defaults, at the reference density ``reference()`` (kg/m², computed only when needed)."""
+    if isinstance(pigments, km.Pigments):
+        return pigments
+    if pigments:  # library names, one per column
+        if len(pigments) != npig:
+            raise ValueError(f"{len(pigments)} pigment names {tuple(pigments)} for a state with {npig} "
+                             "pigment columns")
+        return km.pigments(*pigments, reference_density=reference())
+    return km.default_pigments(npig, reference())
+
+
 def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = None, extent: Extent | None = None,
                  shape: tuple[int, int] | None = None, radius: float | None = None, resolution: float | None = None,
                  paper_reflectance=km.DEFAULT_PAPER_REFLECTANCE, rest_density=None, relief: float = 0.0,
@@ -552,15 +566,8 @@ def render_state(state: State, pigments: km.Pigments | Sequence[str] | None = No
         texture, ground = paper_layers(paper, extent, shape, dim)
         paper_reflectance = jnp.asarray(ground, dens.dtype)
     height = smooth_image(height_map(state, extent, shape, r, rest_density)[..., None], extent, ell)[..., 0]
-    if npig and not isinstance(pigments, km.Pigments):
-        sref = km.suggest_reference_density(dens)
-        if pigments:  # library names, one per column
-            if len(pigments) != npig:
-                raise ValueError(f"{len(pigments)} pigment names {tuple(pigments)} for a state with {npig} "
-                                 "pigment columns")
-            pigments = km.pigments(*pigments, reference_density=sref)
-        else:
-            pigments = km.default_pigments(npig, sref)
+    if npig:
+        pigments = _pigments_for(pigments, npig, lambda: km.suggest_reference_density(dens))
 
     def colour(dep, wet):
         if npig == 0:
@@ -669,9 +676,9 @@ def side_picture(state: State, pigments: km.Pigments | Sequence[str] | None = No
     blay = splat(bx, jnp.concatenate([bvol * is_paper[:, None], bvol * (~is_paper)[:, None], bpig], 1),
                  extent, shape, r) if xb.shape[0] else jnp.zeros(shape + (2 + npig,), dt)
     phi_p, phi_w = blay[..., 0], blay[..., 1]
-    if npig and not isinstance(pigments, km.Pigments):
-        sref = km.suggest_reference_density(dp * conc) if float(jnp.max(q)) > 0 else km.DEFAULT_REFERENCE_DENSITY
-        pigments = km.pigments(*pigments, reference_density=sref) if pigments else km.default_pigments(npig, sref)
+    if npig:
+        pigments = _pigments_for(pigments, npig, lambda: km.suggest_reference_density(dp * conc)
+                                 if float(jnp.max(q)) > 0 else km.DEFAULT_REFERENCE_DENSITY)
     ground = jnp.asarray(paper.colour if paper is not None else (km.DEFAULT_PAPER_REFLECTANCE,) * 3, dt)
     bg = jnp.broadcast_to(jnp.asarray(SIDE_BACKGROUND, dt), shape + (3,))
     water = jnp.asarray(SIDE_WATER, dt)

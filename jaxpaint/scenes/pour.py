@@ -120,16 +120,17 @@ def pollock_pour(dim: int = 2, spacing: float | None = None, dt: float | None = 
 def _room_at_the_canvas(scene: Scene) -> Scene:
     """The scene with its neighbour lists sized for paint lying on the canvas, so that the driver
     need not grow them (and recompile) when the rope lands. At t = 0 all the paint is in the
-    nozzle, away from the canvas: the fluid–canvas list gets room for the most canvas particles
-    within the search radius of a canvas particle (what paint touching it can see) × 1.25, as
-    :func:`jaxpaint.scene._wall_spec` gives 2D walls; the fluid list room for twice the most
-    neighbours in the column's lattice, and 1.5 × its search candidates (the rope piles where it lands and where it crosses
-    itself: up to 46 neighbours against the lattice's 27 in the 3D preset, measured)."""
+    nozzle, away from the canvas. The fluid–canvas capacity already has the build's floor for
+    paint touching the canvas (:func:`jaxpaint.scene._wall_spec`); its candidate rows get room for
+    the most canvas particles a canvas particle's search sees. The fluid list gets room for twice
+    the most neighbours in the column's lattice, and 1.5 × its search candidates (the rope piles
+    where it lands and where it crosses itself: up to 46 neighbours against the lattice's 27 in
+    the 3D preset, measured)."""
     cfg = scene.cfg
     fb, ff = cfg.boundary_neighbors, cfg.fluid_neighbors
     xb = np.asarray(scene.state.boundary.x, np.float32)
     at_wall = allocate(xb, xb, fb.radius, fb.grid, exclude_self=False, slack=1.25)
-    fb = replace(fb, capacity=max(fb.capacity, at_wall.capacity), row_capacity=max(fb.row_capacity, at_wall.row_capacity))
+    fb = replace(fb, row_capacity=max(fb.row_capacity, at_wall.row_capacity))
     x = np.asarray(scene.state.fluid.x, np.float32)
     lattice = allocate(x, x, ff.radius, ff.grid, exclude_self=True, slack=1.0)
     ff = ff.grown(2 * lattice.capacity, int(1.5 * lattice.row_capacity), factor=1.0)
