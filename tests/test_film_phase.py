@@ -307,6 +307,47 @@ def test_the_dried_film_is_differentiable_through_sph_hand_off_and_film(x64):
     assert float(tangent) == pytest.approx(fd, rel=1e-3)
 
 
+def test_a_film_layer_fit_whose_sph_end_state_is_not_finite_names_it_not_the_tries():
+    """check_film_tries on FitProblem(layer="film") with 5 film tries (from Δt = 1 ms they reach
+    at most 31 ms of the 1 s): from a finite SPH end state the film ran out of tries
+    (FilmTriesError: raise film_tries); with 3 particles started at a NaN velocity the SPH end
+    state handed over is not finite, and the error (a FilmStartError) says so with the counts of
+    non-finite positions and velocities, counted here from the rollout itself, and does not
+    suggest more tries."""
+    from dataclasses import replace
+
+    import equinox as eqx
+
+    from jaxpaint.inverse.fit import FitProblem, ParamSpace, check_film_tries, differentiable
+
+    scene = jp.sized_for(differentiable(jp.make_scene("watercolor_drop", dim=2, fitted=["solvent.capillary_radius"])),
+                         2)
+    grid = phase.grid_for(scene, scene.state)
+    space = ParamSpace.create(["solvent.capillary_radius"], around={"solvent.capillary_radius": 1e-6})
+    u = jnp.asarray(space.coords([1e-6]))
+
+    def problem(sc):
+        return FitProblem(scene=sc, space=space, steps=2, target=np.zeros(grid.shape), extent=grid.extent,
+                          layer="film", film_seconds=1.0, film_tries=5)
+
+    with pytest.raises(phase.FilmTriesError, match=r"in 5 tries .* raise film_tries") as err:
+        check_film_tries(problem(scene), u)
+    assert type(err.value) is phase.FilmTriesError
+    broken = replace(scene, state=eqx.tree_at(lambda s: s.fluid.v, scene.state,
+                                               scene.state.fluid.v.at[:3].set(jnp.nan)))
+    end = jp.rollout(broken.cfg, broken.params, broken.state, 2, throw=False)[0]
+    positions = int(np.any(~np.isfinite(np.asarray(end.fluid.x)), axis=1).sum())
+    velocities = int(np.any(~np.isfinite(np.asarray(end.fluid.v)), axis=1).sum())
+    assert positions >= 3 and velocities >= 3
+    with pytest.raises(phase.FilmStartError) as err:
+        check_film_tries(problem(broken), u)
+    msg = str(err.value)
+    assert (err.value.positions, err.value.velocities, err.value.particles) == (positions, velocities, scene.n_fluid)
+    assert f"{positions} of {scene.n_fluid} particle positions and {velocities} velocities are NaN/Inf" in msg
+    assert "non-finite SPH end state" in msg and "raise film_tries" not in msg
+    assert isinstance(err.value, phase.FilmTriesError)  # (what `jaxpaint fit` reports with exit 3)
+
+
 def test_a_fit_problem_on_the_film_layer_sees_the_dried_paper_with_all_the_pigment(x64):
     """FitProblem(layer="film"): 10 SPH steps, the hand-off on the target's grid and 1 s of film;
     the dried image holds every kilogram of pigment the scene started with."""

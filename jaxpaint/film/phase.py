@@ -400,6 +400,22 @@ class FilmTriesError(RuntimeError):
                          f"rejected) and ran out of tries: raise {option} (or coarsen the grid)")
 
 
+class FilmStartError(FilmTriesError):
+    """A :class:`FilmTriesError` whose cause is the film's start, not its tries: the SPH end state
+    handed over (Eq. 36) holds ``positions`` and ``velocities`` non-finite (NaN/Inf) particle
+    positions and velocities of ``particles``, so the film's height is not finite and Eq. 35's
+    controller rejects every try; raising the tries would not help (the SPH run failed)."""
+
+    def __init__(self, tries: int, rejected: int, reached: float, seconds: float, positions: int, velocities: int,
+                 particles: int, what: str = "the film phase"):
+        super().__init__(tries, rejected, reached, seconds, None, what)
+        self.positions, self.velocities, self.particles = positions, velocities, particles
+        self.args = (f"{what} started from a non-finite SPH end state: {positions} of {particles} particle "
+                     f"positions and {velocities} velocities are NaN/Inf, so all {tries} tries were rejected "
+                     f"(t = {reached:.4g} s of {seconds:g} s); more film tries would not help: the SPH run broke "
+                     f"before the hand-off (a smaller dt, or other parameter values)",)
+
+
 def tries_error(stats: RunStats, seconds: float, option: str, what: str = "the film phase",
                 labels=None) -> FilmTriesError | None:
     """Host side: the :class:`FilmTriesError` of a run whose ``stats`` (one run, or stacked over
@@ -565,6 +581,6 @@ def dried_density(state: FilmState, stats: RunStats, grid: FilmGrid) -> Float[Ar
     return jnp.where(stats.finished, jnp.sum(dried(state, grid), axis=-1), jnp.nan)
 
 
-__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmState", "FilmTriesError", "HandOff", "RunStats", "StepDiagnostics", "after_sph",
+__all__ = ["FilmGrid", "FilmPaint", "FilmRun", "FilmStartError", "FilmState", "FilmTriesError", "HandOff", "RunStats", "StepDiagnostics", "after_sph",
            "budgets", "carry", "carry_in_pores", "dried", "dried_density", "grid_for", "hand_off", "implicit_exchange",
            "run", "step", "tries_error"]

@@ -520,10 +520,17 @@ class FitProblem:
     def film_stats(self, u):
         """Layer "film": the film run's :class:`~jaxpaint.film.phase.RunStats` at ``u`` (after the
         ``steps``-step rollout): whether it reached ``film_seconds`` within ``film_tries`` tries,
-        and the time it reached (s); what :func:`check_film_tries` reads where the loss is NaN."""
+        and the time it reached (s)."""
+        return self.film_end(u)[0]
+
+    def film_end(self, u):
+        """Layer "film": (:meth:`film_stats` at ``u``, the numbers of fluid particles whose position
+        and whose velocity are not finite in the SPH end state the film started from, int32 [2]);
+        what :func:`check_film_tries` reads where the loss is NaN."""
         params = self.params_at(u)
         state, _ = rollout(self.scene.cfg, params, self.scene.state, self.steps, checkpoint="step", throw=False)
-        return self._film_run(state, params)[1]
+        bad = jnp.stack([jnp.sum(~jnp.all(jnp.isfinite(a), axis=-1)) for a in (state.fluid.x, state.fluid.v)])
+        return self._film_run(state, params)[1], bad
 
     def observe(self, u):
         """Simulated density image [H, W] (summed over pigments) at coordinates ``u``."""
@@ -988,15 +995,28 @@ def check_film_tries(problem, u):
     the host boundary of a NaN loss (inside the compiled loss the run carries ``finished`` and
     the time reached as data, :class:`~jaxpaint.film.phase.RunStats`). Runs the film once more
     (compiled once); a no-op for other layers and for a film that finished (a NaN of another
-    cause: a neighbour list overflowed, a non-finite stage)."""
+    cause: a neighbour list overflowed, a non-finite stage). Where the film started from an SPH
+    end state with non-finite particle positions or velocities (``problem.film_end``: layer
+    "film" after an SPH run) it raises :class:`~jaxpaint.film.phase.FilmStartError` naming their
+    counts instead: more tries would not help."""
     if getattr(problem, "layer", None) != "film" or not hasattr(problem, "film_stats"):
         return
-    from ..film.phase import tries_error
+    from ..film.phase import FilmStartError, tries_error
 
-    stats = compiled_on(problem, "film_stats", lambda: jax.jit(problem.film_stats))(jnp.asarray(u))
+    u = jnp.asarray(u)
+    bad = None
+    if hasattr(problem, "film_end"):  # after an SPH run: its end state's non-finite particles too
+        stats, bad = compiled_on(problem, "film_end", lambda: jax.jit(problem.film_end))(u)
+    else:
+        stats = compiled_on(problem, "film_stats", lambda: jax.jit(problem.film_stats))(u)
     err = tries_error(stats, problem.film_seconds, FILM_TRIES_OPTION, labels=getattr(problem, "film_labels", None))
-    if err is not None:
-        raise err
+    if err is None:
+        return
+    positions, velocities = (0, 0) if bad is None else (int(c) for c in np.asarray(bad))
+    if positions or velocities:
+        raise FilmStartError(err.tries, err.rejected, err.reached, err.seconds, positions, velocities,
+                             int(problem.scene.n_fluid))
+    raise err
 
 
 def compiled_on(problem: FitProblem, name: str, make):
