@@ -102,6 +102,9 @@ def _check_simulate(args):
         raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
     if args.resolution is not None and not (args.resolution > 0 and math.isfinite(args.resolution)):
         raise ValueError(f"--resolution must be a positive number of pixels per metre, got {args.resolution}")
+    _check_film_tries(args)
+    if getattr(args, "film_tries", None) is not None and getattr(args, "film", None) is None:
+        raise ValueError("--film-tries sets the tries of the film phase after the run: give --film SECONDS too")
     if args.frames and args.animation == "mp4":
         try:
             import imageio_ffmpeg  # noqa: F401
@@ -163,10 +166,24 @@ def _positive_seconds(text: str) -> float:
     return value
 
 
+def _check_film_tries(args) -> None:
+    """``--film-tries N``: the film phase's tries (accepted and rejected steps of Eq. 35), >= 1."""
+    tries = getattr(args, "film_tries", None)
+    if tries is not None and tries < 1:
+        raise ValueError(f"--film-tries must be >= 1 (the film phase's tries, accepted and rejected), got {tries}")
+
+
+def _film_tries(args) -> dict:
+    """The film run's ``max_tries`` (``--film-tries``; else the film phase's default) and the
+    option its :class:`~jaxpaint.film.phase.FilmTriesError` tells the user to raise."""
+    tries = getattr(args, "film_tries", None)
+    return {"tries_option": "--film-tries", **({} if tries is None else {"max_tries": int(tries)})}
+
+
 def cmd_simulate(args) -> int:
     """`jaxpaint simulate`: run a preset or scene file and write DIR/ (summary.json, states,
-    images); returns the exit code (0 ok, 2 bad input, 3 unstable). Every argument is checked
-    before the scene is built."""
+    images); returns the exit code (0 ok, 2 bad input, 3 unstable, or its --film phase out of its
+    --film-tries). Every argument is checked before the scene is built."""
     import time
 
     t0 = time.perf_counter()
@@ -234,7 +251,11 @@ def cmd_simulate(args) -> int:
     if args.frames:
         write_npz(out / "frames.npz", t=res.frames_t, x=res.frames_x)
     image = _write_images(out, res, args, drying)
-    film = _run_film(args, res, out) if getattr(args, "film", None) else None
+    try:
+        film = _run_film(args, res, out) if getattr(args, "film", None) else None
+    except RuntimeError as e:  # the film phase ran out of --film-tries, or is stuck at its smallest Δt
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     t_out = time.perf_counter()
     h = st.health
     summary = {
@@ -283,9 +304,11 @@ def _run_film(args, res, out: Path) -> dict:
 
     progress, close = _film_progress(args, float(args.film))
     resolution = None if args.resolution is None else 1.0 / float(args.resolution)
-    run = after_sph(res.scene, res.state, float(args.film), resolution=resolution, frames=args.frames or 0,
-                    progress=progress)
-    close()
+    try:
+        run = after_sph(res.scene, res.state, float(args.film), resolution=resolution, frames=args.frames or 0,
+                        progress=progress, **_film_tries(args))
+    finally:
+        close()
     rec = write_film(run, out, pigment_names=res.scene.view.pigments)
     _say_film(rec, out)
     return rec
@@ -448,6 +471,7 @@ def _check_film_start(args) -> tuple[float, dict[str, dict], str | None]:
         raise ValueError(f"--chunk must be >= 1, got {args.chunk}")
     if args.resolution is not None and not (args.resolution > 0 and math.isfinite(args.resolution)):
         raise ValueError(f"--resolution must be a positive number of pixels per metre, got {args.resolution}")
+    _check_film_tries(args)
     groups, pigment = _parse_film_set(args.scene, args.set)
     return float(seconds), groups, pigment
 
@@ -457,8 +481,8 @@ def _simulate_film_start(args, t0: float, startup: float) -> int:
     (:func:`jaxpaint.film.deposit.brush_stroke`, Eqs. 42a–c, or :func:`~jaxpaint.film.deposit.wash`,
     Eq. 42f) on its grid (:func:`_film_start_grid`, cells of 1/--resolution m), carry it SECONDS
     wet to dry by the film phase (:func:`jaxpaint.film.phase.carry`, Eqs. 31–41) and write
-    film_final.png, film.npz, film.gif (with --frames) and summary.json; exit 0, or 2 for a bad
-    argument (named before anything runs)."""
+    film_final.png, film.npz, film.gif (with --frames) and summary.json; exit 0, 2 for a bad
+    argument (named before anything runs), or 3 for a film out of its --film-tries or stuck."""
     import time
 
     import jax.numpy as jnp
@@ -491,7 +515,7 @@ def _simulate_film_start(args, t0: float, startup: float) -> int:
     t_built = time.perf_counter()
     try:
         run = carry(state, seconds, paint, grid, frames=args.frames or 0, chunk=args.chunk or FILM_CHUNK,
-                    progress=progress)
+                    progress=progress, **_film_tries(args))
     except RuntimeError as e:
         close()
         print(f"error: {e}", file=sys.stderr)
@@ -765,6 +789,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(and DIR/film.gif with --frames); --resolution sets its grid. Required by film_stroke and "
                         "film_wash, which start in the film phase (their grid: the stroke's box with 5 mm of paper "
                         "around it, or the wash's square; default --resolution 4000 (0.25 mm) and 2000 (0.5 mm))")
+    s.add_argument("--film-tries", type=int, metavar="N",
+                   help="with --film: the film phase's tries, accepted and rejected steps (default 20000); a film "
+                        "not dry by then stops with an error naming the time it reached (exit 3)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_simulate)
 

@@ -106,6 +106,9 @@ def test_readme_python_example_runs_when_pasted(tmp_path):
     (["watercolor_drop", "--dry-set", "evaporation_rate=-1"], "Drying.evaporation_rate must be > 0"),
     (["watercolor_drop", "--drying", "off", "--dry-set", "granulation=0.5"], "no effect with --drying off"),
     (["watercolor_drop", "--set", "binder.viscosity=-2"], "out of range"),
+    (["watercolor_drop", "--film-tries", "10"], "--film-tries sets the tries of the film phase after the run: give "
+                                                "--film SECONDS too"),
+    (["watercolor_drop", "--film", "60", "--film-tries", "0"], "--film-tries must be >= 1"),
 ])
 def test_simulate_checks_every_argument_before_building_the_scene(argv, message, capsys, tmp_path, monkeypatch):
     from dataclasses import replace
@@ -120,6 +123,20 @@ def test_simulate_checks_every_argument_before_building_the_scene(argv, message,
     rc = main(["simulate", *argv, "--out", str(tmp_path), "--quiet"])
     assert rc == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_film_after_the_run_out_of_its_film_tries_names_the_option(tmp_path, capsys):
+    """simulate --film 600 --film-tries 3 after a 2-step 2D drop: 3 film tries from Δt = 1 ms
+    reach at most 7 ms of the 600 s, so the film phase stops with exit 3 and an error naming the
+    3 tries and the simulate option that raises them (--film-tries), not the Python keyword
+    max_tries; summary.json is not written."""
+    out = tmp_path / "run"
+    rc = main(["simulate", "watercolor_drop", "--steps", "2", "--film", "600", "--film-tries", "3",
+               "--drying", "off", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    assert "in 3 tries" in err and "raise --film-tries" in err and "max_tries" not in err
+    assert (out / "state.npz").exists() and not (out / "summary.json").exists()
 
 
 def test_simulate_help_lists_every_scene(capsys):

@@ -162,12 +162,26 @@ def test_a_bad_setting_is_named_before_anything_runs(scene, item, named, tmp_pat
     (["--film", "60", "--drying", "off"], "--drying off"),
     (["--film", "60", "--relief", "0"], "--relief"),
     (["--film", "60", "--animation", "mp4"], "DIR/film.gif"),
+    (["--film", "60", "--film-tries", "0"], "--film-tries must be >= 1"),
 ])
 def test_a_missing_duration_or_a_flag_of_an_sph_run_is_named(extra, named, tmp_path, capsys):
     out = tmp_path / "never"
     assert main(["simulate", "film_stroke", *extra, "--quiet", "--out", str(out)]) == 2
     assert named in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_film_start_run_out_of_its_film_tries_names_the_option(tmp_path, capsys):
+    """--film-tries 3: the stroke's film, 3 tries from Δt = 1 ms (at most 7 ms of the 600 s), stops
+    with exit 3 naming the 3 tries and --film-tries (the simulate option that raises them), not
+    the Python keyword max_tries; with the default tries the same stroke dries (``stroke``)."""
+    out = tmp_path / "short"
+    code = main(["simulate", "film_stroke", "--film", "600", "--film-tries", "3", "--resolution", str(1 / CELL),
+                 "--quiet", "--out", str(out), *STROKE])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert "in 3 tries" in err and "raise --film-tries" in err and "max_tries" not in err
+    assert not (out / "summary.json").exists()
 
 
 def test_simulate_help_names_the_film_start_scenes():

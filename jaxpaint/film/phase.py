@@ -501,12 +501,14 @@ _RUN = jax.jit(run, static_argnames=("grid", "max_steps", "controller"))
 
 def carry(state: FilmState, seconds: float, paint: FilmPaint, grid: FilmGrid, frames: int = 0,
           controller: tf.Controller | None = None, chunk: int = 100, max_tries: int = 20000,
-          progress=None) -> FilmRun:
+          progress=None, tries_option: str = "max_tries") -> FilmRun:
     """Carry the film ``state`` on ``grid`` with ``paint`` ``seconds`` (s) on from its time
     (Eqs. 36–41 by :func:`run`), in compiled chunks of ``chunk`` tries (one compilation serves
-    them all per grid), reporting ``progress(t, seconds)`` between chunks and recording
-    ``frames`` states evenly spaced in time (the first is ``state``); raises
-    :class:`FilmTriesError` (a ``RuntimeError``) naming the tries and the time reached if
+    them all per grid; a last chunk cut to the tries left compiles once more), reporting
+    ``progress(t, seconds)`` between chunks and recording ``frames`` states evenly spaced in
+    time (the first is ``state``); raises
+    :class:`FilmTriesError` (a ``RuntimeError``) naming the tries, the time reached and
+    ``tries_option`` (what sets ``max_tries`` for the caller: ``--film-tries`` for the CLI) if
     ``max_tries`` tries do not reach the end, or ``RuntimeError`` as soon as a whole
     chunk of tries is rejected at the controller's smallest Δt (a film the controller cannot step). The run's ``handoff`` is ``state`` with ``moving`` 0 (a brush deposit:
     :mod:`jaxpaint.film.deposit`); :func:`after_sph` puts the SPH hand-off there."""
@@ -523,8 +525,12 @@ def carry(state: FilmState, seconds: float, paint: FilmPaint, grid: FilmGrid, fr
     dt_min = (DEFAULT_CONTROLLER if controller is None else controller).dt_min
     for goal in goals:
         while float(st.time) < goal:
+            left = max_tries - acc - rej  # (a last chunk of fewer tries: max_tries is what runs)
+            if left <= 0:
+                raise FilmTriesError(acc + rej, rej, float(st.time) - t0, seconds, tries_option,
+                                     f"the film phase (last Δt {dt:.3g} s)")
             dt_in = dt  # (a rejection never raises Δt: a chunk begun at Δt_min tried only Δt_min)
-            st, stats = _RUN(st, goal, paint, grid=grid, dt0=dt, controller=controller, max_steps=chunk)
+            st, stats = _RUN(st, goal, paint, grid=grid, dt0=dt, controller=controller, max_steps=min(chunk, left))
             tries = int(stats.accepted) + int(stats.rejected)
             acc, rej, dt = acc + int(stats.accepted), rej + tries - int(stats.accepted), float(stats.dt)
             if progress is not None:
@@ -536,9 +542,6 @@ def carry(state: FilmState, seconds: float, paint: FilmPaint, grid: FilmGrid, fr
                                    f"{tries} tries in a row were rejected at the smallest Δt ({dt_min:g} s; the "
                                    f"flow's change, positivity or solve residual of Eq. 35): lower the controller's "
                                    f"dt_min or coarsen the grid")
-            if acc + rej >= max_tries and float(st.time) < goal:
-                raise FilmTriesError(acc + rej, rej, float(st.time) - t0, seconds, "max_tries",
-                                     f"the film phase (last Δt {dt:.3g} s)")
         if frames > 1 and goal < end:
             recorded.append(st)
     if frames > 1:
@@ -549,11 +552,11 @@ def carry(state: FilmState, seconds: float, paint: FilmPaint, grid: FilmGrid, fr
 
 def after_sph(scene, sph_state, seconds: float, resolution: float | None = None, frames: int = 0,
               controller: tf.Controller | None = None, chunk: int = 100, max_tries: int = 20000,
-              progress=None, drying=None) -> FilmRun:
+              progress=None, drying=None, tries_option: str = "max_tries") -> FilmRun:
     """The film phase after an SPH run: hand ``sph_state`` of ``scene`` over (Eq. 36, on
     :func:`grid_for`'s grid at ``resolution`` m) and carry the film ``seconds`` (s) on
-    (:func:`carry`: ``frames``, ``controller``, ``chunk``, ``max_tries``, ``progress``; the
-    first frame is the hand-off). ``drying`` defaults to the scene's
+    (:func:`carry`: ``frames``, ``controller``, ``chunk``, ``max_tries``, ``progress``,
+    ``tries_option``; the first frame is the hand-off). ``drying`` defaults to the scene's
     (:func:`jaxpaint.render.drying_for`)."""
     from ..render import drying_for
 
@@ -565,7 +568,7 @@ def after_sph(scene, sph_state, seconds: float, resolution: float | None = None,
     grid = grid_for(scene, sph_state, resolution)
     ho = hand_off(sph_state, scene.params, grid, drying=drying)
     film = carry(ho.state, seconds, ho.paint, grid, frames=frames, controller=controller, chunk=chunk,
-                 max_tries=max_tries, progress=progress)
+                 max_tries=max_tries, progress=progress, tries_option=tries_option)
     return film._replace(handoff=ho)
 
 
