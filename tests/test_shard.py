@@ -179,6 +179,8 @@ def test_bad_batches_are_clear_errors(scene):
         batch_fit(problem, np.full((2, 1, 8), np.nan), {k: 1e-6 for k in FITTED}, 1)
     with pytest.raises(ValueError, match="3 start values for 2 targets"):
         batch_fit(problem, np.zeros((2, 1, 8)), [{k: 1e-6 for k in FITTED}] * 3, 1)
+    with pytest.raises(ValueError, match=r"of an SPH run, not layer 'film' \(the film phase after the SPH run\)"):
+        batch_fit(replace(problem, layer="film"), np.zeros((2, 1, 8)), {k: 1e-6 for k in FITTED}, 1)
     assert jax.devices()  # the in-process cases ran on the default device set
 
 
@@ -242,3 +244,42 @@ def test_fit_cli_shard_fits_each_directory_and_names_incompatible_ones(tmp_path,
     assert "steps" in err and str(c) in err
     assert main(["fit", str(a), str(b), "--out", str(tmp_path / "o")]) == 2
     assert "--out takes one FIT_DIR" in capsys.readouterr().err
+
+
+FILM_TOML = """
+[scene]
+preset = "film_stroke"
+from_target = true
+options = {{ paper_thickness = 1e-4 }}
+[target]
+image = "target.png"
+kind = "photo"
+crop = "none"
+pixels = 24
+[fit]
+params = ["paint.viscosity"]
+iterations = 2
+film_seconds = 200
+film_tries = 3
+"""
+
+
+def test_fit_cli_shard_of_film_start_scenes_is_a_named_error_not_a_silent_nan(tmp_path, capsys):
+    """A film fit (film_stroke: no SPH run) with 3 film tries, which a lone fit stops with a
+    FilmTriesError, is not batch fitted (the batch compares an SPH run's image and would not
+    name a film out of its tries): `jaxpaint fit A B --shard` names the first directory and what
+    it asks for, exit 2, before any fit (no results/); one directory alone, the same. Fitted
+    alone (no --shard) the film out of its 3 tries is named: exit 3."""
+    from jaxpaint.cli import main
+
+    a = _case(tmp_path, "a", (10, 70), toml=FILM_TOML)
+    b = _case(tmp_path, "b", (25, 55), toml=FILM_TOML)
+    assert main(["fit", str(b), "--quiet"]) == 3
+    assert "in 3 tries" in capsys.readouterr().err
+    assert not (b / "results" / "params.json").exists()
+    for dirs in ([a, b], [a]):
+        assert main(["fit", *map(str, dirs), "--shard", "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert f"{a}: batch fits support layer 'total', 'deposited', 'dried' of an SPH run" in err
+        assert "starts in the film phase" in err and "without --shard" in err
+        assert not (a / "results").exists()

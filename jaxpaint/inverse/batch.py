@@ -81,11 +81,28 @@ class BatchFitResult:
     stop_reason: list[str] = field(default_factory=list)
 
 
+BATCH_LAYERS = ("total", "deposited", "dried")  # the images a batch fit compares (FitProblem.layer)
+
+
+def check_batch_layer(problem, where: str = "") -> None:
+    """A batch fit compares the SPH rollout's image of :data:`BATCH_LAYERS`; a film phase (a
+    ``FitProblem(layer="film")``, or a scene that starts in it: a film fit) is a ValueError
+    (``where`` prefixed): the batch does not run the film, nor name one that runs out of its
+    tries, as a lone fit does (:func:`~jaxpaint.inverse.fit.check_film_tries`)."""
+    layer = getattr(problem, "layer", None)
+    if layer in BATCH_LAYERS and hasattr(problem, "scene"):
+        return
+    what = (f"layer {layer!r} (the film phase after the SPH run)" if hasattr(problem, "scene")
+            else "a scene that starts in the film phase (a film fit, no SPH run)")
+    raise ValueError(f"{where}batch fits support layer {', '.join(map(repr, BATCH_LAYERS))} of an SPH run, not {what}: "
+                     "fit these directories one after another instead (without --shard), where a film that runs out "
+                     "of its tries is named (FilmTriesError)")
+
+
 def _check_batch_problem(problem: FitProblem, targets: np.ndarray, init) -> list[dict]:
     """The per-element start values; a batch fit supports pixel losses on the full or deposited
-    or dried image, with finite targets on the problem's grid."""
-    if problem.layer not in ("total", "deposited", "dried"):
-        raise ValueError(f"batch fits support layer 'total', 'deposited' or 'dried', not {problem.layer!r}")
+    or dried image (:func:`check_batch_layer`), with finite targets on the problem's grid."""
+    check_batch_layer(problem)
     other = sorted(k for k, v in problem.loss_weights.items() if v and k not in ("l2", "sinkhorn", "mass"))
     if other:
         raise ValueError(f"batch fits support the image losses l2, sinkhorn and mass, not {other}")
@@ -277,7 +294,10 @@ def run_batch_fit_dirs(fit_dirs: Sequence, *, mesh: Mesh | None = None, progress
     if ft.get("method", "adam") != "adam":
         raise ValueError(f"{dirs[0]}: a sharded batch fit runs Adam; method = {ft['method']!r} fits one directory "
                          "at a time (without --shard)")
-    built = [build_problem(d, c) for d, c in zip(dirs, cfgs)]
+    built = []
+    for d, c in zip(dirs, cfgs):  # (each checked as it is built: a film phase before the next build)
+        built.append(build_problem(d, c))
+        check_batch_layer(built[-1][0], f"{d}: ")
     problems = [b[0] for b in built]
     _check_compatible(dirs, problems, cfgs)
     mesh = local_mesh() if mesh is None else mesh
@@ -302,4 +322,5 @@ def run_batch_fit_dirs(fit_dirs: Sequence, *, mesh: Mesh | None = None, progress
     return outs
 
 
-__all__ = ["BatchFitResult", "batch_fit", "element_loss", "grown", "neighbour_counts", "run_batch_fit_dirs"]
+__all__ = ["BATCH_LAYERS", "BatchFitResult", "batch_fit", "check_batch_layer", "element_loss", "grown",
+           "neighbour_counts", "run_batch_fit_dirs"]
