@@ -123,7 +123,8 @@ def test_a_not_determined_parameter_is_reported_without_a_std(plate, tmp_path, m
     a tight std. The plate's r_c, given a tight Laplace std (1 % of its value, as a gradient that
     measures roughness gives), is written to params.json with ``std: null``, the number kept as
     ``laplace_std_unreliable`` beside the verdict and its reason; the seen μ keeps its std. The
-    console (``jaxpaint fit``) and compare.png's caption say "not determined", with no ± for r_c."""
+    console (``jaxpaint fit``) and compare.png's caption say "not determined", with no ± for r_c,
+    and μ's value ± its std."""
     from jaxpaint.cli import main
     from jaxpaint.inverse import fitdir
 
@@ -135,10 +136,14 @@ def test_a_not_determined_parameter_is_reported_without_a_std(plate, tmp_path, m
     assert rc["laplace_std_unreliable"] == pytest.approx(3e-8) and rc["reason"]
     assert mu["verdict"] != "not determined" and mu["std"] == pytest.approx(0.01)
     assert "laplace_std_unreliable" not in mu
-    # compare.png's caption: the verdicts, no ± for r_c
+    # compare.png's caption: μ's value ± its std and verdict; r_c's value and "not determined",
+    # no ± (its 3e-08 named as the Laplace std that measures nothing)
     (caption,) = captions
-    rc_caption = [line for line in caption.splitlines() if line.startswith("paint.capillary_radius")]
-    assert len(rc_caption) == 1 and "not determined" in rc_caption[0] and "±" not in rc_caption[0]
+    (rc_caption,) = [line for line in caption.splitlines() if line.startswith("paint.capillary_radius")]
+    (mu_caption,) = [line for line in caption.splitlines() if line.startswith("paint.viscosity")]
+    assert rc_caption.startswith("paint.capillary_radius = 3e-06: not determined (") and "±" not in rc_caption
+    assert "Laplace std (3e-08) measures nothing" in rc_caption
+    assert mu_caption.startswith(f"paint.viscosity = 0.1 ± 0.01: {mu['verdict']} (")
     # the console of `jaxpaint fit` on these results
     monkeypatch.setattr(fitdir, "run_fit_dir", lambda d, **kw: saved)
     assert main(["fit", str(tmp_path), "--quiet"]) == 0

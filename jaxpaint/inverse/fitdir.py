@@ -716,7 +716,8 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float,
     parameter's entry names the search bound or stability limit its value ends on (``bound``,
     :func:`~jaxpaint.inverse.fit.bound_notes`; warned when ``res`` does not carry it yet) and
     says whether this image determines it (``verdict``, ``reason``, ``sensitivity_fd``,
-    ``sensitivity_ad``: :mod:`jaxpaint.inverse.identifiability`); compare.png carries the verdicts.
+    ``sensitivity_ad``: :mod:`jaxpaint.inverse.identifiability`); compare.png carries each
+    parameter's :func:`param_line` (as the console).
     A "not determined" parameter is written with ``std`` null (the image does not fix it, so no
     value ± std is reported) and its Laplace std as ``laplace_std_unreliable``; where the fit did
     not converge, every other verdict's reason says so (a "determined" μ of the 3D drop's
@@ -724,7 +725,7 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float,
     docs/bench/drop_recover_100.json)."""
     from ..io import write_json
     from .fit import report_bounds
-    from .identifiability import NOT_DETERMINED, summary_lines, verdicts
+    from .identifiability import NOT_DETERMINED, verdicts
 
     keys = problem.space.keys
     space = problem.space
@@ -765,7 +766,9 @@ def write_results(problem, res, start: dict, target, out_dir: Path, wall: float,
     out.update(extra or {})  # e.g. "held_out": the losses of scans not fitted
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     write_json(Path(out_dir) / "params.json", out)
-    _figures(problem, res, Path(out_dir), caption="\n".join(summary_lines(found)))
+    # compare.png's caption: the console's lines (param_line): value ± std and verdict, a "not
+    # determined" one without a std
+    _figures(problem, res, Path(out_dir), caption="\n".join(param_line(k, out[k]) for k in found))
     return out
 
 

@@ -224,8 +224,3 @@ def tied_to_bounds(found: dict[str, Verdict], correlation, limit: float = TIED) 
                                f"it is correlated (ρ = {r:.2f}) with {other}, which ends {found[other].bound}: the "
                                f"bound, not the image, holds their trade-off ({v.reason})", v.sensitivity_fd_fine)
     return out
-
-
-def summary_lines(found: dict[str, Verdict]) -> list[str]:
-    """One console line per parameter: ``key = value: verdict (reason)``."""
-    return [f"{v.key} = {v.value:.4g}: {v.verdict} ({v.reason})" for v in found.values()]
