@@ -10,7 +10,10 @@ The scene matches :func:`jaxpaint.scenes.db3d`: water 0.5 × 1.0 × 0.5 m (verti
 is y-up, so jaxpaint's (x, y, z) is its (x, z, y)) of n × 2n × n particles at spacing 0.5/n
 (particle radius 0.25/n; SPlisHSPlasH's support radius is 4 radii = 2 spacings, jaxpaint's
 h = 2 d_p, so the neighbour counts match) in a closed 1.6 × 1.2 × 0.6 m box of Akinci
-boundary particles; viscosity 1e-3 Pa s standard. METHOD is SPlisHSPlasH's simulation method:
+boundary particles; water's viscosity μ = 1e-3 Pa s, given to SPlisHSPlasH's "Standard viscosity"
+as the kinematic ν = μ/ρ0 = 1e-6 m²/s it takes (it read 1e-3 until the fifteenth session: a
+fluid 1000× more viscous than jaxpaint's; over db3d n = 29's first 0.1 s that moved SPlisHSPlasH
+from 51 to 53 steps, docs/bench/README.md). METHOD is SPlisHSPlasH's simulation method:
 1 = PCISPH (jaxpaint's pressure solver), 4 = DFSPH. The first form runs a fixed time step (no CFL
 control); ``adaptive`` runs SPlisHSPlasH's standard CFL control (``cflMethod`` 1: Δt =
 ``cflFactor`` · 0.4 · 2r / v_max with its defaults cflFactor 0.5 and Δt in [0.1 ms, 5 ms], the
@@ -64,7 +67,7 @@ def scene(n: int, dt: float, method: int, model: str, cfl: bool = False, boundar
                       "maxErrorV": 0.1, "enableDivergenceSolver": True},
         },
         "Materials": [{"id": "Fluid", "density0": 1000, "viscosityMethod": 1,
-                       "Standard viscosity": {"viscosity": 1e-3}}],
+                       "Standard viscosity": {"viscosity": WATER_KINEMATIC_VISCOSITY}}],
         "RigidBodies": [{"geometryFile": model, "translation": [0.8, 0.6, 0.3], "scale": [1.6, 1.2, 0.6],
                          "isDynamic": False, "isWall": True, "mapInvert": True, "mapThickness": 0.0,
                          "mapResolution": [32, 24, 12]}],
@@ -78,6 +81,9 @@ def scene(n: int, dt: float, method: int, model: str, cfl: bool = False, boundar
         "FluidBlocks": [{"denseMode": 0, "start": [-dp / 2] * 3, "end": [0.5 + dp / 2, 1.0 + dp / 2, 0.5 + dp / 2],
                          "translation": [dp, dp, dp], "scale": [1, 1, 1]}],
     }
+
+
+WATER_KINEMATIC_VISCOSITY = 1e-3 / 1000.0  # ν = μ/ρ0 (m²/s) of jaxpaint's engine water (scenes.engine.WATER)
 
 
 def _simulator(n: int, dt: float, method: int, cfl: bool = False, boundary: int = 0):
