@@ -348,3 +348,13 @@ def test_peer_scene_runs_its_cfl_control_on_jaxpaints_block():
     counts = [round((e - s) / dp) for s, e in zip(block["start"], block["end"])]
     assert counts == [n + 1, 2 * n + 1, n + 1]  # one spacing larger: n x 2n x n sampled strictly inside
     assert all(t >= dp for t in block["translation"])  # clear of the wall particles (see peer_splishsplash)
+
+
+def test_peer_water_has_jaxpaints_viscosity_in_the_units_splishsplash_reads():
+    """SPlisHSPlasH's "Standard viscosity" is the kinematic ν (m²/s): the peer's water must be
+    jaxpaint's μ = 1e-3 Pa s over ρ0 = 1000 kg/m³, i.e. 1e-6 m²/s (it once read 1e-3: 1000× water)."""
+    from jaxpaint.bench import peer_splishsplash as peer
+
+    material = peer.scene(9, 1e-3, 4, "box.obj")["Materials"][0]
+    assert material["viscosityMethod"] == 1  # Standard
+    assert material["Standard viscosity"]["viscosity"] == pytest.approx(1e-6, rel=1e-9)
