@@ -15,7 +15,7 @@ from .sph.neighbors import NeighborSpec
 
 VISCOSITY_SOLVERS = ("explicit", "implicit", "none")
 PRESSURE_SOLVERS = ("pcisph", "dfsph")
-WALL_PRESSURES = ("single", "mirror")  # the DFSPH wall term (docs/model.md §3.3)
+WALL_PRESSURES = ("single", "mirror", "adami")  # the DFSPH wall term (docs/model.md §3.3)
 REORDER_MODES = ("none", "cells")  # SimConfig.reorder (jaxpaint.locality)
 SPEED_LIMIT_FACTOR = 10.0  # paint presets: speed_limit = this × the energy bound of :func:`free_fall_speed_limit`
 
@@ -68,11 +68,16 @@ class SimConfig:
     against ``pci_tol``, and stops its divergence-free solve at a mean relative density change per
     step of ``dfsph_divergence_tol``; ``dfsph_relaxation`` is its Jacobi relaxation ω).
     ``wall_pressure`` is the wall term of the DFSPH pressure acceleration (docs/model.md §3.3):
-    ``"single"`` (Eq. 3, the wall counted once, the default) or ``"mirror"`` (a mirrored wall
-    pressure with hydrostatic extrapolation, Adami et al. 2012; DFSPH only). ``dfsph_warm_start``
+    ``"single"`` (Eq. 3, the wall counted once, the default), ``"mirror"`` (a mirrored wall
+    pressure extrapolated hydrostatically from each fluid particle, pairwise) or ``"adami"`` (the
+    wall particle's pressure interpolated from all its fluid neighbours with the hydrostatic term,
+    Adami, Hu & Adams 2012, Eq. 3b); both DFSPH only. ``dfsph_warm_start``
     is the share of the last step's pressure each DFSPH solve starts from, at every particle with
     ``dfsph_warm_everywhere`` (else only where its source compresses); ``dfsph_compression_only``
-    clamps the constant-density source at 0 (only compression corrected).
+    clamps the constant-density source at 0 (only compression corrected); ``dfsph_error_filter``
+    Shepard-averages the constant-density error at the warm start over filled neighbourhoods
+    (docs/model.md Eq. 3c), so that the solve is not asked to remove a checkerboard of density
+    errors its gradient operator cannot see.
     """
 
     dim: int
@@ -90,10 +95,11 @@ class SimConfig:
     pressure_solver: str = "pcisph"  # "pcisph" | "dfsph"
     dfsph_divergence_tol: float = 0.01
     dfsph_relaxation: float = 0.5
-    wall_pressure: str = "single"  # "single" | "mirror" (DFSPH only; docs/model.md §3.3)
+    wall_pressure: str = "single"  # "single" | "mirror" | "adami" (DFSPH only; docs/model.md §3.3)
     dfsph_warm_start: float = 0.5
     dfsph_warm_everywhere: bool = False
     dfsph_compression_only: bool = False
+    dfsph_error_filter: bool = False
     cg_tol: float = 1e-5
     cg_max_iterations: int = 100
     boundary_friction: bool = True

@@ -248,10 +248,15 @@ def test_mirrored_wall_pressure_balances_the_exact_hydrostatic_state():
     corner = single[floor & wall]
     assert len(corner) == 2 and np.all(np.abs(corner) > 50.0) and np.all(corner[:, 1] < 0)
     assert np.all(np.abs(single[wall & ~floor & (x[:, 1] < 0.1), 0]) > 10.0)  # into the side walls
-    # mirrored: balanced on every wall-adjacent particle
-    assert np.abs(mirror[floor | wall]).max() < 1.0
-    assert np.abs(mirror[floor]).max() < 0.01
-    for a in (single, mirror):
+    # mirrored, and the Adami wall (each wall pressure interpolated from its fluid neighbours,
+    # Eq. 3b; measured the same: 6.1e-4 on the floor row, 0.35 at the wall columns' top):
+    # balanced on every wall-adjacent particle
+    adami = np.asarray(pressure_acceleration(*args, gravity=g, interpolated=True)) + np.asarray(g)
+    for balanced in (mirror, adami):
+        assert np.abs(balanced[floor | wall]).max() < 1.0
+        assert np.abs(balanced[floor]).max() < 0.01
+        assert np.abs(balanced[wall & (x[:, 1] < 0.17)]).max() < 0.01  # below the free surface
+    for a in (single, mirror, adami):
         assert np.abs(a[interior]).max() < 1e-3
 
 
@@ -295,7 +300,7 @@ def test_dfsph_factor_with_the_mirror_is_the_diagonal_of_the_density_map():
 
 
 def test_wall_pressure_option_is_validated_and_dfsph_only():
-    with pytest.raises(ValueError, match=r"wall_pressure must be one of \('single', 'mirror'\)"):
+    with pytest.raises(ValueError, match=r"wall_pressure must be one of \('single', 'mirror', 'adami'\)"):
         SimConfig(dim=2, spacing=0.01, dt=1e-3, pressure_solver="dfsph", wall_pressure="double")
     with pytest.raises(ValueError, match="DFSPH stage only"):
         SimConfig(dim=2, spacing=0.01, dt=1e-3, wall_pressure="mirror")  # PCISPH, the default solver

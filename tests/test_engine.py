@@ -25,7 +25,7 @@ from jaxpaint.sph.kernels import Kernel, lattice_gradient_sums, lattice_volume
 def settled_tank():
     """A 2D tank (20 × 20 particles, 0.2 m deep) settled for 0.8 s with a damping viscosity,
     then run 0.1 s more with water's viscosity, averaging the last 10 samples."""
-    scene = jp.make_scene("hydrostatic", dim=2, dt=1e-3)
+    scene = jp.make_scene("hydrostatic", dim=2, dt=1e-3, pressure_solver="pcisph")
     water = scene.params
     damped = scene.with_params(water.set("water.viscosity", 0.5))
     scene = jp.simulate(damped, 800, chunk=200).scene.with_params(water)

@@ -414,7 +414,7 @@ TANK_SAMPLES = 20  # pressure and density averaged over this many samples, 0.01 
 
 def _settled_tank(dp: float, dt: float, x64: bool):
     with jax.enable_x64(x64):
-        scene = make_scene("hydrostatic", dim=2, spacing=dp, dt=dt)
+        scene = make_scene("hydrostatic", dim=2, spacing=dp, dt=dt, pressure_solver="pcisph")
         water = scene.params
         steps = int(round(0.8 / dt))
         r = simulate(scene.with_params(water.set("water.viscosity", 0.5)), steps, chunk=steps)

@@ -175,40 +175,87 @@ def filled_neighbourhood(ff: Pairs, fb: Pairs, dim: int) -> Bool[Array, " n"]:
 class WallMirror(eqx.Module):
     """The mirrored wall of the module docstring over one step's fluid–wall pairs: the
     hydrostatic offsets c_ib = ρ0_i g·(x_b − x_i) (Pa; 0 on unlisted pairs) and the terms
-    V_b ∇W_ib / ρ0_i (m²/kg, so that Pa times it is m/s²)."""
+    V_b ∇W_ib / ρ0_i (m²/kg, so that Pa times it is m/s²). With ``weight`` (W_ib on the listed
+    pairs, 1/m^dim), ``wall`` (the pairs' wall indices) and ``n_wall`` it is the Adami wall
+    (``wall_pressure="adami"``): each wall particle's pressure is interpolated from all its fluid
+    neighbours (Eq. 3b) instead of mirrored from the one fluid particle of the pair."""
     offset: Float[Array, "n kb"]
     vol_grad: Float[Array, "n kb dim"]
+    weight: Float[Array, "n kb"] | None = None
+    wall: Int[Array, "n kb"] | None = None
+    n_wall: int = eqx.field(static=True, default=0)
+
+    def _wall_sum(self, values: Float[Array, "n kb"]) -> Float[Array, " m"]:
+        """Σ over the fluid neighbours i of each wall particle b of ``values``_ib (a scatter over the
+        pairs; the padding index collects the unlisted pairs and is dropped)."""
+        return jnp.zeros((self.n_wall + 1,), values.dtype).at[jnp.minimum(self.wall, self.n_wall)].add(values)[:-1]
+
+    def _unclamped(self, p: Float[Array, " n"]) -> Float[Array, "n kb"]:
+        """p_b before the clamp at 0, on every listed pair (Pa): p_i + c_ib mirrored, or the
+        Adami wall's Σ_i W_ib (p_i + c_ib) / Σ_i W_ib of Eq. 3b."""
+        if self.weight is None:
+            return p[:, None] + self.offset
+        num = self._wall_sum(self.weight * (p[:, None] + self.offset))
+        den = self._wall_sum(self.weight)
+        return gather(num / jnp.where(den > 0, den, 1.0), self.wall)
+
+    def pair_pressure(self, p: Float[Array, " n"]) -> Float[Array, "n kb"]:
+        """p_b = max(unclamped, 0) on every listed pair (Pa)."""
+        return jnp.maximum(self._unclamped(p), 0.0)
 
     def accel(self, p: Float[Array, " n"]) -> Float[Array, "n dim"]:
         """The mirror's addition to the single-term a_i(p): −(1/ρ0_i) Σ_b V_b p_b ∇W_ib (m/s²)."""
-        p_b = jnp.maximum(p[:, None] + self.offset, 0.0)
-        return -jnp.einsum("nk,nkd->nd", p_b, self.vol_grad)
+        return -jnp.einsum("nk,nkd->nd", self.pair_pressure(p), self.vol_grad)
 
     def doubled_sum(self, p: Float[Array, " n"], rest_density: Float[Array, " n"]) -> Float[Array, "n dim"]:
-        """ρ0_i Σ_b χ_ib V_b ∇W_ib (kg/m⁴) with χ_ib = [p_i + c_ib > 0]: the wall part of S'_i."""
-        chi = (p[:, None] + self.offset > 0.0).astype(p.dtype)
+        """ρ0_i Σ_b χ_ib s_ib V_b ∇W_ib (kg/m⁴) with χ_ib = [p_b > 0 before its clamp]: the wall part
+        of S'_i; s_ib = ∂p_b/∂p_i, 1 for the mirror and W_ib / Σ_i' W_i'b for the Adami wall."""
+        chi = (self._unclamped(p) > 0.0).astype(p.dtype)
+        if self.weight is not None:
+            den = gather(self._wall_sum(self.weight), self.wall)
+            chi = chi * self.weight / jnp.where(den > 0, den, 1.0)
         return (rest_density ** 2)[:, None] * jnp.einsum("nk,nkd->nd", chi, self.vol_grad)  # vol_grad has 1/ρ0
 
 
 def wall_mirror(fb: Pairs, rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"],
-                gravity: Float[Array, " dim"]) -> WallMirror:
-    """:class:`WallMirror` of the pairs ``fb`` (``fb.rij`` = x_i − x_b, so c_ib = −ρ0_i g·r_ib)."""
+                gravity: Float[Array, " dim"], interpolated: bool = False) -> WallMirror:
+    """:class:`WallMirror` of the pairs ``fb`` (``fb.rij`` = x_i − x_b, so c_ib = −ρ0_i g·r_ib);
+    ``interpolated``: the Adami wall (each wall pressure from all its fluid neighbours, Eq. 3b)."""
     offset = -rest_density[:, None] * jnp.einsum("nkd,d->nk", fb.rij, gravity) * fb.mask
     vol_grad = (gather(boundary_volume, fb.j) / rest_density[:, None])[..., None] * fb.grad_w
+    if interpolated:
+        return WallMirror(offset=offset, vol_grad=vol_grad, weight=fb.w * fb.mask, wall=fb.j,
+                          n_wall=boundary_volume.shape[0])
     return WallMirror(offset=offset, vol_grad=vol_grad)
+
+
+def shepard_average(ff: Pairs, field: Float[Array, " n"], volume: Float[Array, " n"],
+                    own_weight: Float[Array, ""]) -> Float[Array, " n"]:
+    """The Shepard average of a per-particle field over the fluid neighbours, the particle's own
+    term included (docs/model.md Eq. 3c): (V_i W(0) f_i + Σ_j V_j W_ij f_j) / (V_i W(0) + Σ_j V_j W_ij),
+    ``volume`` V_j (m³; 0 leaves a particle out of its neighbours' averages), ``own_weight``
+    W(0) (1/m^dim). Exact for a constant field; a field alternating between neighbours (the
+    lattice checkerboard) is averaged away."""
+    vj = gather(volume, ff.j)
+    own = own_weight * volume
+    num = own * field + jnp.sum(ff.w * vj * gather(field, ff.j), 1)
+    den = own + jnp.sum(ff.w * vj, 1)
+    return num / jnp.where(den > 0, den, 1.0)
 
 
 def pressure_acceleration(ff: Pairs, fb: Pairs, p: Float[Array, " n"], mass_eff: Float[Array, " n"],
                           rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"],
-                          gravity: Float[Array, " dim"] | None = None) -> Float[Array, "n dim"]:
+                          gravity: Float[Array, " dim"] | None = None, interpolated: bool = False
+                          ) -> Float[Array, "n dim"]:
     """a_i(p) of the module docstring (m/s²) for a pressure field ``p`` (Pa): Eq. (3) with the
-    wall counted once, or with the mirrored wall pressure when ``gravity`` (m/s²) is given."""
+    wall counted once, or with the mirrored wall pressure when ``gravity`` (m/s²) is given
+    (``interpolated``: the Adami wall of Eq. 3b)."""
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
     self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
     q = p * inv_rho0_sq
     a = -q[:, None] * self_sum - jnp.einsum("nk,nkd->nd", gather(q, ff.j) * gather(mass_eff, ff.j), ff.grad_w)
     if gravity is not None:
-        a = a + wall_mirror(fb, rest_density, boundary_volume, gravity).accel(p)
+        a = a + wall_mirror(fb, rest_density, boundary_volume, gravity, interpolated).accel(p)
     return a
 
 
@@ -220,20 +267,24 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
           kappa_divergence: Float[Array, " n"] | None = None,
           gravity: Float[Array, " dim"] | None = None, pressure_ref: Float[Array, " n"] | None = None,
           warm_start: float = WARM_START, warm_everywhere: bool = False,
-          compression_only: bool = False) -> DFSPHResult:
+          compression_only: bool = False, interpolated_wall: bool = False,
+          error_filter_weight: Float[Array, ""] | None = None) -> DFSPHResult:
     """The divergence-free then the constant-density solve of the module docstring over the
     step's pairs ``ff``/``fb``. ``v`` is the velocity at the start of the step, ``a_np`` the
     non-pressure acceleration, ``rho`` the summed density (§2), ``weight`` = 1 − a_i; the
     ``kappa_*`` (Pa) are the warm starts (zero when ``None``). With ``gravity`` (m/s²) the wall
     pressure is mirrored (``wall_pressure="mirror"``), its factor's χ taken at ``pressure_ref``
     (Pa; the last step's pressure, zero when ``None``). ``warm_start``, ``warm_everywhere`` and
-    ``compression_only`` are the options of the module docstring."""
+    ``compression_only`` are the options of the module docstring; ``interpolated_wall`` makes the
+    mirror the Adami wall (Eq. 3b); with ``error_filter_weight`` (W(0), 1/m^dim) the
+    constant-density error at the warm start is Shepard-averaged where the neighbourhood is
+    filled (Eq. 3c)."""
     n, dim = v.shape
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
     # S_i = Σ_j m_j ∇W_ij + ρ0_i Σ_b V_b ∇W_ib and the pair terms m_j ∇W_ij, fixed for the step
     self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
     mass_grad = gather(mass_eff, ff.j)[..., None] * ff.grad_w
-    mirror = None if gravity is None else wall_mirror(fb, rest_density, boundary_volume, gravity)
+    mirror = None if gravity is None else wall_mirror(fb, rest_density, boundary_volume, gravity, interpolated_wall)
     if mirror is None:
         alpha = dfsph_factor(ff, self_sum, mass_eff, rest_density)
     else:
@@ -281,7 +332,13 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
     else:  # a(p^v + p) − a^v, so that a^v + a^ρ = a(p^v + p^ρ)
         def accel_r(p):
             return accel(p_v + p) - a_v
-    p_r, a_r, res_r, it_r = _jacobi(accel_r, response, src_r, warm(kappa_density, src_r), alpha, tol=tol, **common)
+    p_warm = warm(kappa_density, src_r)
+    if error_filter_weight is not None:  # Eq. 3c: the error at the warm start, Shepard-averaged where filled
+        start_response = response(accel_r(p_warm))
+        error = src_r + start_response
+        error = jnp.where(filled, shepard_average(ff, error, mass_eff / rest_density, error_filter_weight), error)
+        src_r = error - start_response
+    p_r, a_r, res_r, it_r = _jacobi(accel_r, response, src_r, p_warm, alpha, tol=tol, **common)
     return DFSPHResult(density_pressure=p_r, divergence_pressure=p_v, accel=a_v + a_r, residual=res_r,
                        divergence_residual=res_v, iterations=it_r, divergence_iterations=it_v)
 
@@ -304,9 +361,11 @@ class DFSPH(Stage):
                     tol=cfg.pci_tol, divergence_tol=cfg.dfsph_divergence_tol, fixed=cfg.pci_fixed,
                     relaxation=cfg.dfsph_relaxation, kappa_density=f.kappa_density,
                     kappa_divergence=f.kappa_divergence,
-                    gravity=jnp.asarray(cfg.gravity, f.v.dtype) if cfg.wall_pressure == "mirror" else None,
+                    gravity=jnp.asarray(cfg.gravity, f.v.dtype) if cfg.wall_pressure != "single" else None,
                     pressure_ref=f.pressure, warm_start=cfg.dfsph_warm_start,
-                    warm_everywhere=cfg.dfsph_warm_everywhere, compression_only=cfg.dfsph_compression_only)
+                    warm_everywhere=cfg.dfsph_warm_everywhere, compression_only=cfg.dfsph_compression_only,
+                    interpolated_wall=cfg.wall_pressure == "adami",
+                    error_filter_weight=(ctx.kernel.w(jnp.zeros((), f.v.dtype)) if cfg.dfsph_error_filter else None))
         fluid = eqx.tree_at(lambda q: q.pressure, update.fluid, res.density_pressure + res.divergence_pressure)
         if f.kappa_density is not None and f.kappa_divergence is not None:
             fluid = eqx.tree_at(lambda q: (q.kappa_density, q.kappa_divergence), fluid,

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import numpy as np
 
 from ..config import Features, SimConfig
@@ -42,15 +43,40 @@ def _water_in_open_tank(name: str, dim: int, spacing: float, dt: float, fluid: n
                        default_steps=default_steps, periodic_origin=(0.0,) * dim)
 
 
+# The pressure solve that keeps the tank at rest (docs/model.md §3.3, "the resting tank"): DFSPH
+# with the Adami wall, the full last pressure as every particle's warm start, only compression
+# corrected, and the warm-start error Shepard-averaged. ``hydrostatic(pressure_solver="pcisph")``
+# (the accuracy bench, tests/test_engine.py) builds the plain PCISPH tank.
+RESTING_TANK = {"pressure_solver": "dfsph", "wall_pressure": "adami", "dfsph_warm_start": 1.0,
+                "dfsph_warm_everywhere": True, "dfsph_compression_only": True, "dfsph_error_filter": True}
+
+
 def hydrostatic(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
                 depth: float = 0.2, width: float = 0.2, viscosity: str = "explicit", **cfg_kw) -> Scene:
-    """Water at rest in an open box ``width`` × ``depth`` (m); 3D is a periodic slab in y."""
+    """Water at rest in an open box ``width`` × ``depth`` (m); 3D is a periodic slab in y.
+
+    Without a ``pressure_solver`` it is solved with :data:`RESTING_TANK` (other ``cfg_kw`` may
+    override single options) from the exact hydrostatic pressure p = ρ0 g (H − z) (Pa; H half a
+    spacing above the top particles) as the first warm start, so that the lattice starts in
+    balance. Naming a solver (``pressure_solver="pcisph"`` or ``"dfsph"``) builds the plain tank
+    with that solver's defaults, starting from zero pressure."""
     spacing = spacing or (depth / (40 if full else 20))
     dt = dt or 0.25 * spacing / math.sqrt(9.81 * depth)
     nx, nz = int(round(width / spacing)), int(round(depth / spacing))
     fluid = lattice_block((0.0, 0.0), (nx, nz), spacing)
-    return _water_in_open_tank("hydrostatic", dim, spacing, dt, fluid, (nx * spacing, nz * spacing), viscosity,
-                               int(round(0.5 / dt)), **cfg_kw)
+    resting = "pressure_solver" not in cfg_kw
+    if resting:
+        cfg_kw = {**RESTING_TANK, **cfg_kw}
+    scene = _water_in_open_tank("hydrostatic", dim, spacing, dt, fluid, (nx * spacing, nz * spacing), viscosity,
+                                int(round(0.5 / dt)), **cfg_kw)
+    if not resting:
+        return scene
+    f = scene.state.fluid
+    z = f.x[:, -1]
+    surface = float(np.max(np.asarray(z))) + spacing / 2
+    g = -float(scene.cfg.gravity[-1])
+    p = (WATER["rest_density"] * g * (surface - z)).astype(f.x.dtype)
+    return scene.with_state(eqx.tree_at(lambda s: (s.fluid.pressure, s.fluid.kappa_density), scene.state, (p, p)))
 
 
 def dam_break(dim: int = 2, spacing: float | None = None, dt: float | None = None, full: bool = False,
