@@ -20,14 +20,16 @@ G, DEPTH = 9.81, 0.2
 LIMIT = 0.01 * math.sqrt(G * DEPTH)  # 1 % of √(g H), m/s
 
 
-@pytest.mark.parametrize("dim", [2, 3])
-def test_the_hydrostatic_preset_rests_over_its_run(dim):
+@pytest.mark.parametrize("dim, full", [(2, False), (3, False), (2, True)])
+def test_the_hydrostatic_preset_rests_over_its_run(dim, full):
     """Measured (fifteenth session, float32, preset Δt 1.785 ms): the largest speed over the run
     2D 0.0100 m/s, 3D 0.0082 (the top row at about 0.04 s, the start's free-surface adjustment;
     at the end 0.0029 and 0.0020), the median particle at the end 2.8e-4 and 3.5e-4 m/s. The same
     tank with DFSPH's defaults (`pressure_solver="dfsph"`) reaches 0.42 and 0.43 m/s, with PCISPH
-    0.17 and 0.23."""
-    scene = jp.make_scene("hydrostatic", dim=dim)
+    0.17 and 0.23. At the full size (`full`, d_p 5 mm, its preset Δt 0.892 ms) it rests as well:
+    0.0071 (2D), 0.0058 (3D, 12,800 particles, not run here: 54 s). At half the preset Δt it does
+    not (2D 0.028, 3D 0.039: docs/model.md §3.3)."""
+    scene = jp.make_scene("hydrostatic", dim=dim, full=full)
     assert scene.cfg.pressure_solver == "dfsph" and scene.cfg.wall_pressure == "adami"
     assert scene.default_steps * scene.cfg.dt == pytest.approx(0.5, rel=0.01)
     n = scene.n_fluid
