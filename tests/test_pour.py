@@ -164,3 +164,21 @@ def test_the_nozzle_stage_holds_only_paint_above_its_exit_and_within_its_radius(
     fall = 9.81 * cfg.dt ** 2 * n * (n + 1) / 2  # symplectic Euler: z_n = z_0 − g Δt² n(n+1)/2
     np.testing.assert_allclose(got[1], [0.5, 0.3 - fall], rtol=0, atol=1e-6)
     np.testing.assert_allclose(got[2], [0.0, -0.3 - fall], rtol=0, atol=1e-6)
+
+
+def test_the_laid_rope_shows_no_particle_splats_in_its_surface(pour):
+    """The end of the default run (1 s), as final.png draws it (picture_checks.splat_pictures):
+    inside the laid rope (2 spacings from its edge; 3, the 40-step check of test_presets, leaves
+    too little of a rope 4 particles across) the height of the liquid that the relief lights has
+    a contrast at 1-3 spacings below 1 % and below 0.3 of the bare splats' (measured 0.0068 vs
+    0.065). The colour's contrast there is larger (0.040 vs the splats' 0.110: the red and black
+    streaks of its two paints and the gloss lines lie in the same band) and is not judged."""
+    from picture_checks import band_contrast, paint_interior, spacing_pixels, splat_pictures
+
+    scene, res, _ = pour
+    img, bare = splat_pictures(res.state, res.scene)
+    spx = spacing_pixels(res.state, img)
+    inside = paint_interior(img, spx, 2.0)
+    assert inside.sum() >= 10 * spx * spx  # the rope's interior: about 2,600 px at 4 px per spacing
+    height = [band_contrast(np.asarray(i["height"], np.float64), inside, spx) for i in (img, bare)]
+    assert height[0] < 0.01 and height[0] < 0.3 * height[1], height
