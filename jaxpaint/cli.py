@@ -251,9 +251,11 @@ def cmd_simulate(args) -> int:
     if args.frames:
         write_npz(out / "frames.npz", t=res.frames_t, x=res.frames_x)
     image = _write_images(out, res, args, drying)
+    from .film.phase import FilmStuckError, FilmTriesError
+
     try:
         film = _run_film(args, res, out) if getattr(args, "film", None) else None
-    except RuntimeError as e:  # the film phase ran out of --film-tries, or is stuck at its smallest Δt
+    except (FilmTriesError, FilmStuckError) as e:  # the film ran out of --film-tries, or is stuck at its smallest Δt
         print(f"error: {e}", file=sys.stderr)
         return 3
     t_out = time.perf_counter()
@@ -273,6 +275,7 @@ def cmd_simulate(args) -> int:
                                     "export": (export or {}).get("seconds", 0.0)},
         "kernel": scene.cfg.kernel, "spacing": scene.cfg.spacing, "support": scene.cfg.support,
         "viscosity_solver": scene.cfg.features.viscosity,
+        "pressure_solver": scene.cfg.pressure_solver, "wall_pressure": scene.cfg.wall_pressure,
         "params": res.scene.params.as_dict(),
         "neighbors": {"capacity": res.scene.cfg.fluid_neighbors.capacity,
                       "boundary_capacity": res.scene.cfg.boundary_neighbors.capacity,

@@ -35,6 +35,7 @@ def test_simulate_writes_the_documented_files(tmp_path):
     assert parts["simulation"] == summary["simulation_wall_time"] >= summary["compile_time"] > 0
     assert summary["command_wall_time"] > summary["simulation_wall_time"]
     assert summary["steps"] == 30 and summary["dim"] == 2
+    assert (summary["pressure_solver"], summary["wall_pressure"]) == ("pcisph", "single")  # the solve that ran
     assert summary["params"]["water.viscosity"] == pytest.approx(0.002)
     assert summary["simulated_time"] == pytest.approx(30 * summary["dt"], rel=1e-5)
     state = np.load(out / "state.npz")

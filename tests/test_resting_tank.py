@@ -61,8 +61,7 @@ def test_naming_a_solver_builds_the_plain_tank():
         assert getattr(resting.cfg, key) == value, key
     z = np.asarray(resting.state.fluid.x)[:, -1]
     p = np.asarray(resting.state.fluid.kappa_density)
-    surface = z.max() + resting.cfg.spacing / 2
-    np.testing.assert_allclose(p, 1000.0 * G * (surface - z), rtol=1e-5)
+    np.testing.assert_allclose(p, 1000.0 * G * (DEPTH - z), rtol=1e-5)  # the water's surface is at 0.2 m
     assert np.allclose(np.asarray(resting.state.fluid.pressure), p)
 
 

@@ -283,3 +283,17 @@ def test_fit_cli_shard_of_film_start_scenes_is_a_named_error_not_a_silent_nan(tm
         assert f"{a}: batch fits support layer 'total', 'deposited', 'dried' of an SPH run" in err
         assert "starts in the film phase" in err and "without --shard" in err
         assert not (a / "results").exists()
+
+
+def test_a_batch_names_a_wrong_layer_without_calling_it_the_film():
+    """check_batch_layer: layer 'layers' (valid for a lone fit) is named as itself, 'film' as the film phase."""
+    from types import SimpleNamespace
+
+    from jaxpaint.inverse.batch import check_batch_layer
+
+    with pytest.raises(ValueError, match=r"not layer 'layers': fit these") as err:
+        check_batch_layer(SimpleNamespace(layer="layers", scene=None))
+    assert "film phase" not in str(err.value).split(": fit these")[0]
+    with pytest.raises(ValueError, match=r"not layer 'film' \(the film phase after the SPH run\)"):
+        check_batch_layer(SimpleNamespace(layer="film", scene=None))
+    check_batch_layer(SimpleNamespace(layer="dried", scene=None))  # a batch layer passes

@@ -388,6 +388,10 @@ class RunStats(NamedTuple):
     reached: Array
 
 
+class FilmStuckError(RuntimeError):
+    """The film phase rejected every try of a chunk at its smallest Δt (it cannot go on)."""
+
+
 class FilmTriesError(RuntimeError):
     """The film phase spent its tries (accepted and rejected steps of Eq. 35's controller) before
     its end time: raised at the host boundary in place of a NaN image. Names the ``tries`` used,
@@ -538,7 +542,7 @@ def carry(state: FilmState, seconds: float, paint: FilmPaint, grid: FilmGrid, fr
             if tries == 0:  # the run saw its end reached (round-off of the goal): nothing left to do
                 break
             if int(stats.accepted) == 0 and dt_in <= dt_min * (1 + 1e-6):  # every try of a chunk refused at Δt_min
-                raise RuntimeError(f"the film phase is stuck at t = {float(st.time) - t0:.4g} s of {seconds:g} s: "
+                raise FilmStuckError(f"the film phase is stuck at t = {float(st.time) - t0:.4g} s of {seconds:g} s: "
                                    f"{tries} tries in a row were rejected at the smallest Δt ({dt_min:g} s; the "
                                    f"flow's change, positivity or solve residual of Eq. 35): lower the controller's "
                                    f"dt_min or coarsen the grid")

@@ -92,8 +92,10 @@ def check_batch_layer(problem, where: str = "") -> None:
     layer = getattr(problem, "layer", None)
     if layer in BATCH_LAYERS and hasattr(problem, "scene"):
         return
-    what = (f"layer {layer!r} (the film phase after the SPH run)" if hasattr(problem, "scene")
-            else "a scene that starts in the film phase (a film fit, no SPH run)")
+    if not hasattr(problem, "scene"):
+        what = "a scene that starts in the film phase (a film fit, no SPH run)"
+    else:
+        what = f"layer {layer!r}" + (" (the film phase after the SPH run)" if layer == "film" else "")
     raise ValueError(f"{where}batch fits support layer {', '.join(map(repr, BATCH_LAYERS))} of an SPH run, not {what}: "
                      "fit these directories one after another instead (without --shard), where a film that runs out "
                      "of its tries is named (FilmTriesError)")

@@ -78,7 +78,11 @@ Options of both solves (defaults as above): ``cfg.dfsph_warm_start`` is the shar
 step's pressure a solve starts from (0.5), ``cfg.dfsph_warm_everywhere`` starts it at every
 particle rather than only where the source compresses, and ``cfg.dfsph_compression_only`` clamps
 the constant-density source to s_i ≥ 0 (only compression is corrected, as in the divergence
-solve and SPlisHSPlasH).
+solve and SPlisHSPlasH). ``cfg.wall_pressure == "adami"`` interpolates each wall particle's
+pressure from all its fluid neighbours (docs/model.md Eq. 3b, :class:`WallMirror`), and
+``cfg.dfsph_error_filter`` Shepard-averages the constant-density error at the warm start where
+the neighbourhood is filled (Eq. 3c, :func:`shepard_average`); the `hydrostatic` preset's
+resting tank uses both (``scenes.engine.RESTING_TANK``).
 
 Stops: at least ``cfg.pci_min_iterations`` and at most ``cfg.pci_iterations`` Jacobi updates per
 solve (``lax.while_loop``); with ``cfg.pci_fixed`` exactly ``cfg.pci_iterations`` per solve

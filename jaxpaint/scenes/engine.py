@@ -58,8 +58,10 @@ def hydrostatic(dim: int = 2, spacing: float | None = None, dt: float | None = N
     Without a ``pressure_solver`` it is solved with :data:`RESTING_TANK` (other ``cfg_kw`` may
     override single options) from the exact hydrostatic pressure p = ρ0 g (H − z) (Pa; H half a
     spacing above the top particles) as the first warm start, so that the lattice starts in
-    balance. Naming a solver (``pressure_solver="pcisph"`` or ``"dfsph"``) builds the plain tank
-    with that solver's defaults, starting from zero pressure."""
+    balance (with the engine water's ρ0 = 1000 kg/m³: a rest density set after the build, e.g. by
+    ``--set water.rest_density``, is not in it). It rests at 0.8–1.25× the default Δt and for
+    about 1 s (docs/model.md §3.3). Naming a solver (``pressure_solver="pcisph"`` or ``"dfsph"``)
+    builds the plain tank with that solver's defaults, starting from zero pressure."""
     spacing = spacing or (depth / (40 if full else 20))
     dt = dt or 0.25 * spacing / math.sqrt(9.81 * depth)
     nx, nz = int(round(width / spacing)), int(round(depth / spacing))
