@@ -115,6 +115,14 @@ def recovery(steps: int = 300, iterations: int = 20, noise: float = 0.05, seed: 
             "build_s": built, "fit_s": fitted, "fit_std_verdicts_s": wall}
 
 
+def _scaled(values: np.ndarray, k: int, d: float) -> tuple[np.ndarray, np.ndarray]:
+    """``values`` with entry ``k`` scaled by e^{+d} and by e^{−d}: the ±δ pair of a central difference in ln p."""
+    hi, lo = values.copy(), values.copy()
+    hi[k] *= np.exp(d)
+    lo[k] *= np.exp(-d)
+    return hi, lo
+
+
 def sensitivity(steps: int = 300, steps_ln=(0.01, 0.1, 0.3, 0.69), layers=("total", "dried"),
                 film_seconds: float = 600.0, film_tries: int = 4000) -> dict:
     """At the preset's values: per parameter and layer the relative image change |ΔS|/|S| between
@@ -162,9 +170,7 @@ def sensitivity(steps: int = 300, steps_ln=(0.01, 0.1, 0.3, 0.69), layers=("tota
     for k, key in enumerate(KEYS):
         out["change"][key], out["s_fd"][key] = {L: {} for L in layers}, {L: {} for L in layers}
         for d in steps_ln:
-            hi, lo = v0.copy(), v0.copy()
-            hi[k] *= np.exp(d)
-            lo[k] *= np.exp(-d)
+            hi, lo = _scaled(v0, k, d)
             ih, il = f(jnp.asarray(space.coords(hi), jnp.float32)), f(jnp.asarray(space.coords(lo), jnp.float32))
             for L in layers:
                 c = float(np.linalg.norm(np.asarray(ih[L], np.float64) - np.asarray(il[L], np.float64))
@@ -199,11 +205,10 @@ def smoothed(image, spacing: float, pixel: float) -> dict:
 
 def gyration_radius(image, extent) -> float:
     """R_g (m) of a density image over ``extent``: √(Σ I |x − x̄|² / Σ I), the drop's spread."""
+    from ..render import pixel_centres
+
     image = np.asarray(image, np.float64)
-    h, w = image.shape
-    y = extent[2] + (np.arange(h) + 0.5) * (extent[3] - extent[2]) / h
-    x = extent[0] + (np.arange(w) + 0.5) * (extent[1] - extent[0]) / w
-    yy, xx = np.meshgrid(y, x, indexing="ij")
+    xx, yy = np.meshgrid(*pixel_centres(extent, image.shape))
     t = image.sum()
     cx, cy = (image * xx).sum() / t, (image * yy).sum() / t
     return float(np.sqrt((image * ((xx - cx) ** 2 + (yy - cy) ** 2)).sum() / t))
@@ -286,10 +291,7 @@ def smoothing(steps: int = 300, average: int = 30, members: int = 4, jitter: flo
         sfd = {t: {m: {str(e): {} for e in (1, members)} for m in names} for t in kinds}
         rec["dlnRg_dlnp"][key] = {t: {} for t in kinds}
         for d in steps_ln:
-            hi, lo = v0.copy(), v0.copy()
-            hi[k] *= np.exp(d)
-            lo[k] *= np.exp(-d)
-            (ih, rh), (il, rl) = run(hi), run(lo)
+            (ih, rh), (il, rl) = (run(v) for v in _scaled(v0, k, d))
             for t in kinds:
                 for m in names:
                     for e in (1, members):

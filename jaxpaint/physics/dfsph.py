@@ -132,16 +132,20 @@ def dfsph_factor(ff: Pairs, self_sum: Float[Array, "n dim"], mass_eff: Float[Arr
 
 
 def _jacobi(apply, response, source, p0, alpha, rest_density, dt, relaxation, tol, iterations, min_iterations,
-            fixed):
+            fixed, start=None):
     """Relaxed Jacobi p ← max(p + ω α e(p)/Δt², 0) from ``p0``, with the error
-    e(p) = source + response(a(p)) (kg/m³), ``apply(p)`` = a(p). Returns p, a(p), the mean of
-    max(e, 0)/ρ0 at the returned p, and the updates made."""
+    e(p) = source + response(a(p)) (kg/m³), ``apply(p)`` = a(p); ``start`` = (a(p0), e(p0)) where
+    the caller has them already. Returns p, a(p), the mean of max(e, 0)/ρ0 at the returned p, and
+    the updates made."""
     gain = relaxation * alpha / (dt * dt)
+
+    def residual(e):
+        return jnp.mean(jnp.maximum(e, 0.0) / rest_density)
 
     def evaluate(p):
         a = apply(p)
         e = source + response(a)
-        return a, e, jnp.mean(jnp.maximum(e, 0.0) / rest_density)
+        return a, e, residual(e)
 
     def body(carry):
         p, _, e, _, it = carry
@@ -149,7 +153,11 @@ def _jacobi(apply, response, source, p0, alpha, rest_density, dt, relaxation, to
         a, e, res = evaluate(p)
         return p, a, e, res, it + 1
 
-    a0, e0, r0 = evaluate(p0)
+    if start is None:
+        a0, e0, r0 = evaluate(p0)
+    else:
+        a0, e0 = start
+        r0 = residual(e0)
     init = (p0, a0, e0, r0, jnp.zeros((), jnp.int32))
     if fixed:
         out = jax.lax.fori_loop(0, iterations, lambda _, c: body(c), init)
@@ -176,32 +184,32 @@ def filled_neighbourhood(ff: Pairs, fb: Pairs, dim: int) -> Bool[Array, " n"]:
     return inside >= FILLED_NEIGHBOURS[dim]
 
 
+def _wall_sum(values: Float[Array, "n kb"], wall: Int[Array, "n kb"], n_wall: int) -> Float[Array, " m"]:
+    """Σ over the fluid neighbours i of each wall particle b of ``values``_ib (a scatter over the
+    fluid–wall pairs; the padding index n_wall collects the unlisted pairs and is dropped)."""
+    return jnp.zeros((n_wall + 1,), values.dtype).at[jnp.minimum(wall, n_wall)].add(values)[:-1]
+
+
 class WallMirror(eqx.Module):
     """The mirrored wall of the module docstring over one step's fluid–wall pairs: the
     hydrostatic offsets c_ib = ρ0_i g·(x_b − x_i) (Pa; 0 on unlisted pairs) and the terms
-    V_b ∇W_ib / ρ0_i (m²/kg, so that Pa times it is m/s²). With ``weight`` (W_ib on the listed
-    pairs, 1/m^dim), ``wall`` (the pairs' wall indices) and ``n_wall`` it is the Adami wall
-    (``wall_pressure="adami"``): each wall particle's pressure is interpolated from all its fluid
-    neighbours (Eq. 3b) instead of mirrored from the one fluid particle of the pair."""
+    V_b ∇W_ib / ρ0_i (m²/kg, so that Pa times it is m/s²). With ``share`` (s_ib = W_ib / Σ_i' W_i'b
+    on the listed pairs, fixed for the step), ``wall`` (the pairs' wall indices) and ``n_wall`` it
+    is the Adami wall (``wall_pressure="adami"``): each wall particle's pressure is interpolated
+    from all its fluid neighbours (Eq. 3b) instead of mirrored from the one fluid particle of the
+    pair."""
     offset: Float[Array, "n kb"]
     vol_grad: Float[Array, "n kb dim"]
-    weight: Float[Array, "n kb"] | None = None
+    share: Float[Array, "n kb"] | None = None
     wall: Int[Array, "n kb"] | None = None
     n_wall: int = eqx.field(static=True, default=0)
 
-    def _wall_sum(self, values: Float[Array, "n kb"]) -> Float[Array, " m"]:
-        """Σ over the fluid neighbours i of each wall particle b of ``values``_ib (a scatter over the
-        pairs; the padding index collects the unlisted pairs and is dropped)."""
-        return jnp.zeros((self.n_wall + 1,), values.dtype).at[jnp.minimum(self.wall, self.n_wall)].add(values)[:-1]
-
     def _unclamped(self, p: Float[Array, " n"]) -> Float[Array, "n kb"]:
         """p_b before the clamp at 0, on every listed pair (Pa): p_i + c_ib mirrored, or the
-        Adami wall's Σ_i W_ib (p_i + c_ib) / Σ_i W_ib of Eq. 3b."""
-        if self.weight is None:
+        Adami wall's Σ_i s_ib (p_i + c_ib) of Eq. 3b."""
+        if self.share is None:
             return p[:, None] + self.offset
-        num = self._wall_sum(self.weight * (p[:, None] + self.offset))
-        den = self._wall_sum(self.weight)
-        return gather(num / jnp.where(den > 0, den, 1.0), self.wall)
+        return gather(_wall_sum(self.share * (p[:, None] + self.offset), self.wall, self.n_wall), self.wall)
 
     def pair_pressure(self, p: Float[Array, " n"]) -> Float[Array, "n kb"]:
         """p_b = max(unclamped, 0) on every listed pair (Pa)."""
@@ -215,9 +223,8 @@ class WallMirror(eqx.Module):
         """ρ0_i Σ_b χ_ib s_ib V_b ∇W_ib (kg/m⁴) with χ_ib = [p_b > 0 before its clamp]: the wall part
         of S'_i; s_ib = ∂p_b/∂p_i, 1 for the mirror and W_ib / Σ_i' W_i'b for the Adami wall."""
         chi = (self._unclamped(p) > 0.0).astype(p.dtype)
-        if self.weight is not None:
-            den = gather(self._wall_sum(self.weight), self.wall)
-            chi = chi * self.weight / jnp.where(den > 0, den, 1.0)
+        if self.share is not None:
+            chi = chi * self.share
         return (rest_density ** 2)[:, None] * jnp.einsum("nk,nkd->nd", chi, self.vol_grad)  # vol_grad has 1/ρ0
 
 
@@ -228,8 +235,11 @@ def wall_mirror(fb: Pairs, rest_density: Float[Array, " n"], boundary_volume: Fl
     offset = -rest_density[:, None] * jnp.einsum("nkd,d->nk", fb.rij, gravity) * fb.mask
     vol_grad = (gather(boundary_volume, fb.j) / rest_density[:, None])[..., None] * fb.grad_w
     if interpolated:
-        return WallMirror(offset=offset, vol_grad=vol_grad, weight=fb.w * fb.mask, wall=fb.j,
-                          n_wall=boundary_volume.shape[0])
+        n_wall = boundary_volume.shape[0]
+        weight = fb.w * fb.mask
+        den = gather(_wall_sum(weight, fb.j, n_wall), fb.j)
+        return WallMirror(offset=offset, vol_grad=vol_grad, share=weight / jnp.where(den > 0, den, 1.0), wall=fb.j,
+                          n_wall=n_wall)
     return WallMirror(offset=offset, vol_grad=vol_grad)
 
 
@@ -337,12 +347,15 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
         def accel_r(p):
             return accel(p_v + p) - a_v
     p_warm = warm(kappa_density, src_r)
+    start = None
     if error_filter_weight is not None:  # Eq. 3c: the error at the warm start, Shepard-averaged where filled
-        start_response = response(accel_r(p_warm))
+        a_warm = accel_r(p_warm)
+        start_response = response(a_warm)
         error = src_r + start_response
         error = jnp.where(filled, shepard_average(ff, error, mass_eff / rest_density, error_filter_weight), error)
         src_r = error - start_response
-    p_r, a_r, res_r, it_r = _jacobi(accel_r, response, src_r, p_warm, alpha, tol=tol, **common)
+        start = (a_warm, error)  # e(p_warm) = src_r + response(a_warm): the Jacobi loop need not evaluate it again
+    p_r, a_r, res_r, it_r = _jacobi(accel_r, response, src_r, p_warm, alpha, tol=tol, start=start, **common)
     return DFSPHResult(density_pressure=p_r, divergence_pressure=p_v, accel=a_v + a_r, residual=res_r,
                        divergence_residual=res_v, iterations=it_r, divergence_iterations=it_v)
 
