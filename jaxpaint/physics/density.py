@@ -23,16 +23,20 @@ def density(kernel: Kernel, ff: Pairs, fb: Pairs, mass_eff: Float[Array, " n"], 
     return fluid + wall
 
 
+def _distance_sq(box: Box, x: Float[Array, "n dim"], x_src: Float[Array, "m dim"], idx: Int[Array, "n k"]
+                 ) -> Float[Array, "n k"]:
+    """|x_i − x_j|² (m²) over the listed pairs, one axis at a time (see :class:`~jaxpaint.sph.operators.Pairs`)."""
+    return sum(box.minimum_image_axis(d, x[:, d][:, None] - gather(x_src[:, d], idx)) ** 2 for d in range(x.shape[1]))
+
+
 def density_at(kernel: Kernel, box: Box, x: Float[Array, "n dim"], idx_ff: Int[Array, "n k"],
                x_b: Float[Array, "m dim"], idx_fb: Int[Array, "n kb"], mass_eff: Float[Array, " n"],
                rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"],
                self_mass: Float[Array, " n"] | None = None) -> Float[Array, " n"]:
     """The same sum evaluated at (predicted) positions ``x`` over fixed neighbour lists."""
     own = mass_eff if self_mass is None else self_mass
-    rij = box.minimum_image(x[:, None, :] - gather(x, idx_ff))
-    w_ff = kernel.w(jnp.sum(rij * rij, -1)) * (idx_ff < x.shape[0])
-    rib = box.minimum_image(x[:, None, :] - gather(x_b, idx_fb))
-    w_fb = kernel.w(jnp.sum(rib * rib, -1)) * (idx_fb < x_b.shape[0])
+    w_ff = kernel.w(_distance_sq(box, x, x, idx_ff)) * (idx_ff < x.shape[0])
+    w_fb = kernel.w(_distance_sq(box, x, x_b, idx_fb)) * (idx_fb < x_b.shape[0])
     fluid = own * kernel.w0() + jnp.sum(gather(mass_eff, idx_ff) * w_ff, axis=1)
     wall = rest_density * jnp.sum(gather(boundary_volume, idx_fb) * w_fb, axis=1)
     return fluid + wall

@@ -99,7 +99,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ..sph.operators import Pairs, gather, gradient_sum
+from ..sph.operators import Pairs, component_sum, dot_sum, gather, gather_components, gradient_sum
 from .base import Stage, StepContext, StepUpdate
 
 WARM_START = 0.5  # default share of the last step's pressure a solve starts from (cfg.dfsph_warm_start)
@@ -124,7 +124,7 @@ def dfsph_factor(ff: Pairs, self_sum: Float[Array, "n dim"], mass_eff: Float[Arr
     """α_i = ρ0_i² / (S_i·S'_i + m_i Σ_j m_j |∇W_ij|²) (m²), 0 where the denominator is not
     positive (a particle without neighbours). S'_i = S_i + ``mirror_sum`` (the mirrored wall's
     ρ0_i Σ_b χ_ib V_b ∇W_ib, kg/m⁴, module docstring); without it S'_i = S_i."""
-    grad_sq = jnp.sum(ff.grad_w * ff.grad_w, -1)
+    grad_sq = sum(g * g for g in ff.grad_c)
     other = self_sum if mirror_sum is None else self_sum + mirror_sum
     denom = jnp.sum(self_sum * other, -1) + mass_eff * jnp.sum(gather(mass_eff, ff.j) * grad_sq, 1)
     ok = denom > 1e-12 * jnp.max(denom, initial=0.0)
@@ -199,7 +199,7 @@ class WallMirror(eqx.Module):
     from all its fluid neighbours (Eq. 3b) instead of mirrored from the one fluid particle of the
     pair."""
     offset: Float[Array, "n kb"]
-    vol_grad: Float[Array, "n kb dim"]
+    vol_grad: tuple[Float[Array, "n kb"], ...]  # by component
     share: Float[Array, "n kb"] | None = None
     wall: Int[Array, "n kb"] | None = None
     n_wall: int = eqx.field(static=True, default=0)
@@ -217,7 +217,7 @@ class WallMirror(eqx.Module):
 
     def accel(self, p: Float[Array, " n"]) -> Float[Array, "n dim"]:
         """The mirror's addition to the single-term a_i(p): −(1/ρ0_i) Σ_b V_b p_b ∇W_ib (m/s²)."""
-        return -jnp.einsum("nk,nkd->nd", self.pair_pressure(p), self.vol_grad)
+        return -component_sum(self.pair_pressure(p), self.vol_grad)
 
     def doubled_sum(self, p: Float[Array, " n"], rest_density: Float[Array, " n"]) -> Float[Array, "n dim"]:
         """ρ0_i Σ_b χ_ib s_ib V_b ∇W_ib (kg/m⁴) with χ_ib = [p_b > 0 before its clamp]: the wall part
@@ -225,15 +225,16 @@ class WallMirror(eqx.Module):
         chi = (self._unclamped(p) > 0.0).astype(p.dtype)
         if self.share is not None:
             chi = chi * self.share
-        return (rest_density ** 2)[:, None] * jnp.einsum("nk,nkd->nd", chi, self.vol_grad)  # vol_grad has 1/ρ0
+        return (rest_density ** 2)[:, None] * component_sum(chi, self.vol_grad)  # vol_grad has 1/ρ0
 
 
 def wall_mirror(fb: Pairs, rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"],
                 gravity: Float[Array, " dim"], interpolated: bool = False) -> WallMirror:
     """:class:`WallMirror` of the pairs ``fb`` (``fb.rij`` = x_i − x_b, so c_ib = −ρ0_i g·r_ib);
     ``interpolated``: the Adami wall (each wall pressure from all its fluid neighbours, Eq. 3b)."""
-    offset = -rest_density[:, None] * jnp.einsum("nkd,d->nk", fb.rij, gravity) * fb.mask
-    vol_grad = (gather(boundary_volume, fb.j) / rest_density[:, None])[..., None] * fb.grad_w
+    offset = -rest_density[:, None] * sum(r * gravity[d] for d, r in enumerate(fb.rij_c)) * fb.mask
+    volume = gather(boundary_volume, fb.j) / rest_density[:, None]
+    vol_grad = tuple(volume * g for g in fb.grad_c)
     if interpolated:
         n_wall = boundary_volume.shape[0]
         weight = fb.w * fb.mask
@@ -267,7 +268,7 @@ def pressure_acceleration(ff: Pairs, fb: Pairs, p: Float[Array, " n"], mass_eff:
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
     self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
     q = p * inv_rho0_sq
-    a = -q[:, None] * self_sum - jnp.einsum("nk,nkd->nd", gather(q, ff.j) * gather(mass_eff, ff.j), ff.grad_w)
+    a = -q[:, None] * self_sum - gradient_sum(ff, q * mass_eff)
     if gravity is not None:
         a = a + wall_mirror(fb, rest_density, boundary_volume, gravity, interpolated).accel(p)
     return a
@@ -297,7 +298,8 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
     # S_i = Σ_j m_j ∇W_ij + ρ0_i Σ_b V_b ∇W_ib and the pair terms m_j ∇W_ij, fixed for the step
     self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
-    mass_grad = gather(mass_eff, ff.j)[..., None] * ff.grad_w
+    mass_j = gather(mass_eff, ff.j)
+    mass_grad = tuple(mass_j * g for g in ff.grad_c)  # m_j ∇W_ij by component
     mirror = None if gravity is None else wall_mirror(fb, rest_density, boundary_volume, gravity, interpolated_wall)
     if mirror is None:
         alpha = dfsph_factor(ff, self_sum, mass_eff, rest_density)
@@ -307,11 +309,11 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
 
     def accel(p):
         q = p * inv_rho0_sq
-        a = -q[:, None] * self_sum - jnp.einsum("nk,nkd->nd", gather(q, ff.j), mass_grad)
+        a = -q[:, None] * self_sum - component_sum(gather(q, ff.j), mass_grad)
         return a if mirror is None else a + mirror.accel(p)
 
     def rate(u):  # (Dρ/Dt)_i = u_i·S_i − Σ_j m_j u_j·∇W_ij (kg/m³/s)
-        return jnp.sum(u * self_sum, -1) - jnp.einsum("nkd,nkd->n", gather(u, ff.j), mass_grad)
+        return jnp.sum(u * self_sum, -1) - dot_sum(gather_components(u, ff.j), mass_grad)
 
     def response(a):  # density change over Δt from the velocity change Δt a
         return weight * (dt * dt) * rate(a)

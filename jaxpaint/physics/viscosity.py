@@ -21,7 +21,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..sph.kernels import Kernel
-from ..sph.operators import Pairs, difference_sum, gather
+from ..sph.operators import Pairs, component_sum, difference_sum, gather, gather_components
 from .base import Stage, StepContext, StepUpdate, largest, limit
 
 
@@ -44,7 +44,7 @@ def viscous_accel(kernel: Kernel, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"]
     """Explicit Eq. (4) acceleration (m/s²)."""
     c_ff, c_fb = _pair_coefficients(kernel, ff, fb, mass_eff, rho, mu, boundary_volume, friction)
     a = difference_sum(c_ff, ff.j, v)
-    return a + jnp.einsum("nk,nkd->nd", c_fb, gather(v_b, fb.j) - v[:, None, :])
+    return a + difference_sum(c_fb, fb.j, v_b, target=v)
 
 
 def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: Float[Array, "n dim"],
@@ -65,7 +65,7 @@ def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: 
         lap = difference_sum(c_ff, ff.j, u)
         return m[:, None] * (u - dt * lap) + (dt * m * jnp.sum(c_fb, 1))[:, None] * u
 
-    wall = jnp.einsum("nk,nkd->nd", c_fb, gather(v_b, fb.j))
+    wall = component_sum(c_fb, gather_components(v_b, fb.j))
     rhs = m[:, None] * (v_star + dt * wall)
     inv_diag = 1.0 / diag
     # CG for the correction v' − v* from zero, not for v' from x0 = v*: jax's cg starts the

@@ -101,10 +101,14 @@ class Kernel:
         t = jnp.maximum(1.0 - q, 0.0)
         return self._wendland_c * (-20.0 * q * t**3) / h
 
+    def grad_factor(self, r: Float[Array, "..."]) -> Float[Array, "..."]:
+        """F(r) = dW/dr / r (1/m^{dim+2}, with ``grad_scale``), so that ∇_i W_ij = F(r) (x_i − x_j);
+        ``r`` is the guarded norm of :func:`safe_norm`."""
+        return self.grad_scale * self.dwdr(r) / r
+
     def grad_w(self, rij: Float[Array, "... dim"]) -> Float[Array, "... dim"]:
         """∇_i W(x_i - x_j) for ``rij = x_i - x_j``: spiky (Müller) or Wendland gradient."""
-        r = safe_norm(rij, self.eps)
-        return (self.grad_scale * self.dwdr(r) / r)[..., None] * rij
+        return self.grad_factor(safe_norm(rij, self.eps))[..., None] * rij
 
     def lap_visc(self, r: Float[Array, "..."]) -> Float[Array, "..."]:
         """Viscosity-kernel Laplacian ∇²W_visc(r) = c (h - r) for r < h (Eq. 4)."""

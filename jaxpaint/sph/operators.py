@@ -7,11 +7,13 @@ computed once per step. Gathers use ``mode="fill"`` so that the padding index re
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .kernels import Kernel, safe_norm
+from .kernels import Kernel
 
 
 class Box(eqx.Module):
@@ -26,6 +28,13 @@ class Box(eqx.Module):
         L = jnp.asarray(self.length, rij.dtype)
         safe = jnp.where(L > 0, L, 1.0)
         return jnp.where(L > 0, rij - safe * jnp.round(rij / safe), rij)
+
+    def minimum_image_axis(self, axis: int, d: Float[Array, "..."]) -> Float[Array, "..."]:
+        """Displacements ``d`` (m) along one axis, wrapped to the nearest image if it is periodic."""
+        length = self.length[axis] if axis < len(self.length) else 0.0
+        if not length:
+            return d
+        return d - length * jnp.round(d / length)
 
     def wrap(self, x: Float[Array, "n dim"], origin: tuple[float, ...]) -> Float[Array, "n dim"]:
         """Positions ``x`` (m) wrapped into the box on periodic axes."""
@@ -45,14 +54,29 @@ def gather(field: Array, idx: Int[Array, "n k"]) -> Array:
 
 
 class Pairs(eqx.Module):
-    """Geometry of target–source pairs over a neighbour list (one step's worth)."""
+    """Geometry of target–source pairs over a neighbour list (one step's worth).
+
+    Vectors per pair are stored by component (``rij_c[d]``, ``grad_c[d]``, each [n, k]): XLA on
+    the CPU sums a contiguous [n, k] array over its last axis several times faster than the
+    middle axis of an [n, k, dim] one, and every pair sum of a step is a sum over k
+    (:func:`component_sum`). ``rij`` and ``grad_w`` give the stacked [n, k, dim] views."""
 
     j: Int[Array, "n k"]
     mask: Float[Array, "n k"]
-    rij: Float[Array, "n k dim"]
     r: Float[Array, "n k"]
     w: Float[Array, "n k"]
-    grad_w: Float[Array, "n k dim"]
+    rij_c: tuple[Float[Array, "n k"], ...]
+    grad_c: tuple[Float[Array, "n k"], ...]
+
+    @property
+    def rij(self) -> Float[Array, "n k dim"]:
+        """Separations x_i − x_j (m), stacked."""
+        return jnp.stack(self.rij_c, axis=-1)
+
+    @property
+    def grad_w(self) -> Float[Array, "n k dim"]:
+        """Kernel gradients ∇_i W_ij (1/m^{dim+1}), stacked; 0 beyond h."""
+        return jnp.stack(self.grad_c, axis=-1)
 
 
 def make_pairs(kernel: Kernel, box: Box, x_t: Float[Array, "n dim"], x_src: Float[Array, "m dim"],
@@ -60,28 +84,52 @@ def make_pairs(kernel: Kernel, box: Box, x_t: Float[Array, "n dim"], x_src: Floa
     """Separations and kernel values for every listed pair; entries beyond ``h`` get weight 0."""
     n_src = x_src.shape[0]
     valid = idx < n_src
-    xj = gather(x_src, idx)
-    rij = box.minimum_image(x_t[:, None, :] - xj)
-    r2 = jnp.sum(rij * rij, -1)
+    rij_c = tuple(box.minimum_image_axis(d, x_t[:, d][:, None] - gather(x_src[:, d], idx))
+                  for d in range(x_t.shape[1]))
+    r2 = sum(c * c for c in rij_c)
     inside = valid & (r2 < kernel.h * kernel.h)
     mask = inside.astype(x_t.dtype)
-    r = safe_norm(rij, kernel.eps)
+    r = jnp.sqrt(r2 + kernel.eps * kernel.eps)  # safe_norm of the separation
     w = kernel.w(r2) * mask
-    gw = kernel.grad_w(rij) * mask[..., None]
-    return Pairs(j=idx, mask=mask, rij=rij, r=r, w=w, grad_w=gw)
+    radial = kernel.grad_factor(r) * mask
+    return Pairs(j=idx, mask=mask, r=r, w=w, rij_c=rij_c, grad_c=tuple(c * radial for c in rij_c))
+
+
+def gather_components(field: Float[Array, "m dim"], idx: Int[Array, "n k"]) -> tuple[Float[Array, "n k"], ...]:
+    """``field[idx]`` component by component (zeros at the padding index), one [n, k] per axis."""
+    return tuple(gather(field[:, d], idx) for d in range(field.shape[1]))
+
+
+def component_sum(coeff: Float[Array, "n k"], vectors: tuple[Float[Array, "n k"], ...]) -> Float[Array, "n dim"]:
+    """Σ_k c_ik v_ik (a vector per target) for pair vectors stored by component."""
+    return jnp.stack([jnp.sum(coeff * v, axis=1) for v in vectors], axis=-1)
+
+
+def dot_sum(a: tuple[Float[Array, "n k"], ...], b: tuple[Float[Array, "n k"], ...]) -> Float[Array, " n"]:
+    """Σ_k a_ik · b_ik (a scalar per target) for pair vectors stored by component."""
+    return jnp.sum(sum(x * y for x, y in zip(a, b)), axis=1)
 
 
 def gradient_sum(pairs: Pairs, source_weight: Float[Array, " m"]) -> Float[Array, "n dim"]:
     """Σ_j s_j ∇_i W_ij over the listed pairs (``source_weight`` s is per source particle)."""
-    return jnp.einsum("nk,nkd->nd", gather(source_weight, pairs.j), pairs.grad_w)
+    return component_sum(gather(source_weight, pairs.j), pairs.grad_c)
 
 
-def difference_sum(coeff: Float[Array, "n k ..."], j: Int[Array, "n k"], field: Float[Array, "n ..."]
-                   ) -> Float[Array, "n ..."]:
+def difference_sum(coeff: Float[Array, "n k ..."], j: Int[Array, "n k"], field: Float[Array, "m ..."],
+                   target: Float[Array, "n ..."] | None = None) -> Float[Array, "n ..."]:
     """Σ_j c_ij (f_j − f_i): the symmetric pair sum of the viscosity, diffusion and implicit
     operators. ``coeff`` is [n, k] (one coefficient for every component of ``field``) or has
-    ``field``'s trailing shape (one per component)."""
-    diff = gather(field, j) - field[:, None]
-    if coeff.ndim == diff.ndim:
-        return jnp.sum(coeff * diff, axis=1)
-    return jnp.einsum("nk,nk...->n...", coeff, diff)
+    ``field``'s trailing shape (one per component). ``target`` (default ``field``) holds the f_i
+    when the sources are other particles (the walls). Summed one component at a time (see
+    :class:`Pairs`)."""
+    own = field if target is None else target
+    n, m = own.shape[0], field.shape[0]
+    if field.ndim == 1:
+        return jnp.sum(coeff * (gather(field, j) - own[:, None]), axis=1)
+    width = math.prod(field.shape[1:])
+    src, tgt = field.reshape(m, width), own.reshape(n, width)
+    per_component = coeff.ndim == field.ndim + 1
+    cols = coeff.reshape(coeff.shape[:2] + (width,)) if per_component else None
+    out = [jnp.sum((cols[..., c] if per_component else coeff) * (gather(src[:, c], j) - tgt[:, c][:, None]), axis=1)
+           for c in range(src.shape[1])]
+    return jnp.stack(out, axis=-1).reshape(own.shape)
