@@ -190,13 +190,15 @@ def run_splishsplash_adaptive(n: int, t_end: float, method: int = 4, timeout: fl
     raise RuntimeError(f"SPlisHSPlasH run failed (exit {proc.returncode}): {tail}")
 
 
-def run_adaptive_case(n: int, t_end: float, solver: str, chunk: int = 25) -> dict:
+def run_adaptive_case(n: int, t_end: float, solver: str, chunk: int = 25, label: str = "", **overrides) -> dict:
     """db3d at ``n`` with ``solver`` ("pcisph" or "dfsph") for ``t_end`` simulated seconds at
-    jaxpaint's adaptive Δt (:class:`~jaxpaint.timestep.AdaptiveStep`, docs/model.md Eq. 15).
+    jaxpaint's adaptive Δt (:class:`~jaxpaint.timestep.AdaptiveStep`, docs/model.md Eq. 15), with
+    ``overrides`` of its :class:`~jaxpaint.config.SimConfig` (named in the row after ``label``).
     A 10-step run first compiles the chunk and grows the lists (its time is ``compile_s`` with the
     compilations of the timed run); ``wall_s`` is the timed run less its compile time (rejected and
     re-run chunks included: they are the controller's cost)."""
-    scene = make_scene("db3d", dim=3, n=n, pressure_solver=solver)
+    scene = make_scene("db3d", dim=3, n=n, pressure_solver=solver, **overrides)
+    rebuilds_before = int(scene.state.health.rebuilds)
     t0 = time.perf_counter()
     warm = simulate(scene, 10, chunk=10)
     startup = time.perf_counter() - t0
@@ -209,7 +211,9 @@ def run_adaptive_case(n: int, t_end: float, solver: str, chunk: int = 25) -> dic
     rejected = [q for r in log for q in r["rejected"]]
     h = res.scene.state.health
     return {
-        "code": f"jaxpaint {solver.upper()} (XLA CPU, float32)", "solver": solver, "time_step": "AdaptiveStep",
+        "code": f"jaxpaint {solver.upper()}{label} (XLA CPU, float32)", "solver": solver, "overrides": overrides,
+        "time_step": "AdaptiveStep", "neighbour_rebuilds": int(h.rebuilds) - rebuilds_before,
+        "skin": scene.cfg.skin, "min_iterations": scene.cfg.pci_min_iterations,
         "n_particles": scene.n_fluid, "t_end": float(res.scene.state.time), "steps": res.steps,
         "dt_mean": t_end / res.steps if res.steps else None, "dt_min": min(dts) if dts else None,
         "dt_max": max(dts) if dts else None, "chunks": len(log), "limited_by": limited,
@@ -232,7 +236,11 @@ def _load() -> list[float]:
     return [round(v, 2) for v in os.getloadavg()]
 
 
-COMPARE_SOLVERS = ("pcisph", "dfsph")  # jaxpaint's rows of ``bench speed --compare``
+# jaxpaint's rows of ``bench speed --compare``: (solver, label, SimConfig overrides). The last runs
+# DFSPH at SPlisHSPlasH's minimum of 2 Jacobi updates per solve (its DFSPH minIterations;
+# jaxpaint's pci_min_iterations is 3); both stop at a mean density error of 1 %.
+COMPARE_SOLVERS = (("pcisph", "", {}), ("dfsph", "", {}),
+                   ("dfsph", ", min 2 iterations as SPlisHSPlasH", {"pci_min_iterations": 2}))
 
 
 def compare_adaptive(n: int, t_end: float, solvers=COMPARE_SOLVERS, json_path: str | None = None,
@@ -246,9 +254,10 @@ def compare_adaptive(n: int, t_end: float, solvers=COMPARE_SOLVERS, json_path: s
     status = 0
     meta = {"machine": platform.platform(), "processor": platform.processor(), "jax": jax.__version__,
             "cpus": __import__("os").cpu_count()}
-    for solver in solvers:
+    for row in solvers:
+        solver, label, overrides = (row, "", {}) if isinstance(row, str) else row
         before = _load()
-        r = run_adaptive_case(n, t_end, solver, chunk)
+        r = run_adaptive_case(n, t_end, solver, chunk, label=label, **overrides)
         r["load_before_after"] = [before, _load()]
         rows.append(r)
         print(f"  {r['code']}: {r['steps']} steps, {r['wall_s']:.1f} s wall (load {before[0]} -> {_load()[0]})",
@@ -279,14 +288,14 @@ def compare_adaptive(n: int, t_end: float, solvers=COMPARE_SOLVERS, json_path: s
     head = (f"db3d block, n = {n}: {rows[0]['n_particles']} fluid particles, d_p = {0.5 / n * 1e3:.3g} mm, "
             f"h = {rows[0]['support_radius'] * 1e3:.3g} mm, {t_end:g} s simulated, each code at its own adaptive dt; "
             "wall excludes compile/start-up")
-    cols = (f"{'code':<56}{'steps':>6}{'dt mean ms':>11}{'wall s':>9}{'wall/sim':>10}{'max rho err':>12}"
+    cols = (f"{'code':<75}{'steps':>6}{'dt mean ms':>11}{'wall s':>9}{'wall/sim':>10}{'max rho err':>12}"
             f"{'startup s':>10}{'ratio':>7}")
     lines = [head, cols]
     for r in rows:
         ratio = "-" if r["ratio_to_splishsplash"] is None else f"{r['ratio_to_splishsplash']:.2f}"
         err = "-" if r.get("max_density_error") is None else f"{r['max_density_error'] * 100:.2f} %"
         start = r.get("compile_s", r.get("startup_s"))
-        lines.append(f"{r['code']:<56}{r['steps']:>6}{r['dt_mean'] * 1e3:>11.3f}{r['wall_s']:>9.1f}"
+        lines.append(f"{r['code']:<75}{r['steps']:>6}{r['dt_mean'] * 1e3:>11.3f}{r['wall_s']:>9.1f}"
                      f"{r['wall_s_per_sim_s']:>10.1f}{err:>12}{start:>10.1f}{ratio:>7}")
     lines.append("ratio: wall seconds per simulated second of the row / SPlisHSPlasH DFSPH's; startup s: "
                  "jaxpaint's compile time, SPlisHSPlasH's scene set-up and first step")

@@ -96,14 +96,24 @@ def dam_break(dim: int = 2, spacing: float | None = None, dt: float | None = Non
                                viscosity, int(math.ceil(t_end / dt)), **cfg_kw)
 
 
+SPLASH_SKIN = 0.02  # db3d's Verlet skin, a share of the support radius (its lists are rebuilt every step)
+
+
 def db3d(dim: int = 3, spacing: float | None = None, dt: float | None = None, full: bool = False, n: int | None = None,
          viscosity: str = "explicit", **cfg_kw) -> Scene:
     """The comparison block: water 0.5 × 1.0 × 0.5 m (vertical 1.0) of n × 2n × n particles at
     spacing 0.5/n in a closed tank 1.6 × 1.2 × 0.6 m (vertical 1.2). n = 29 → 48,778 particles.
-    In 2D: the x–z section (n × 2n particles in a 1.6 × 1.2 m tank)."""
+    In 2D: the x–z section (n × 2n particles in a 1.6 × 1.2 m tank).
+
+    Its Verlet skin is :data:`SPLASH_SKIN` of the support radius (not the engine's 0.1): the
+    collapse moves its fastest particles (4–9 m/s) more than half the default skin every step
+    at its Δt (measured at n = 29 over 0.3 s at the adaptive Δt: 488 rebuilds in 525 steps), so
+    the lists are rebuilt every step whatever the skin and a skin only enlarges every pair array
+    (the search radius h + skin, cubed: 1.33× at 0.1 h). Pass ``skin=`` to choose another."""
     if n is None:
         n = int(round(0.5 / spacing)) if spacing else (29 if full else 17)
     spacing = 0.5 / n
+    cfg_kw.setdefault("skin", SPLASH_SKIN * cfg_kw.get("support", 2 * spacing))
     dt = dt or 0.2 * spacing / math.sqrt(2 * 9.81 * 1.0)
     if dim == 3:
         fluid = lattice_block((0.0, 0.0, 0.0), (n, n, 2 * n), spacing)
