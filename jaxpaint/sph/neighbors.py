@@ -496,7 +496,11 @@ def update(spec: NeighborSpec, x_t: Float[Array, "n dim"], x_src: Float[Array, "
 
     batches = (batched(x_t[pick]), batched(first[pick]), batched(length[pick]),
                batched(jnp.where(real, total[pick], 0)), self_slot)
-    slot, count = jax.lax.map(lambda bt: _query_batch(spec, xs, n_src, bt), batches)
+    def query(bt):  # a batch without candidates (e.g. targets far from every wall) has no neighbours
+        empty = (jnp.full((b, spec.capacity), n_src, jnp.int32), jnp.zeros((b,), jnp.int32))
+        return jax.lax.cond(jnp.max(bt[3]) > 0, lambda q: _query_batch(spec, xs, n_src, q), lambda q: empty, bt)
+
+    slot, count = jax.lax.map(query, batches)
     # back to the targets' order: target by_count[i] is row i
     row_of = jnp.zeros((n,), jnp.int32).at[by_count].set(jnp.arange(n, dtype=jnp.int32))
     slot = slot.reshape(n_batch * b, spec.capacity)[row_of]
