@@ -158,6 +158,14 @@ class SimConfig:
             raise ValueError(f"gravity must have {self.dim} components, got {self.gravity}")
         if not self.periodic_length:
             object.__setattr__(self, "periodic_length", (0.0,) * self.dim)
+        try:
+            lengths = [float(v) for v in self.periodic_length]
+        except (TypeError, ValueError):
+            lengths = []
+        if len(lengths) != self.dim or len(self.periodic_length) != self.dim or not all(
+                v >= 0 and math.isfinite(v) for v in lengths):
+            raise ValueError(f"periodic_length needs {self.dim} lengths >= 0 in m (0: not periodic), "
+                             f"got {self.periodic_length!r}")
         if self.pci_iterations < 1 or self.pci_min_iterations < 1:
             raise ValueError("PCISPH needs at least one iteration")
         if not (0 < self.pci_tol < 1):

@@ -237,10 +237,11 @@ def _load() -> list[float]:
 
 
 # jaxpaint's rows of ``bench speed --compare``: (solver, label, SimConfig overrides). The last runs
-# DFSPH at SPlisHSPlasH's minimum of 2 Jacobi updates per solve (its DFSPH minIterations;
-# jaxpaint's pci_min_iterations is 3); both stop at a mean density error of 1 %.
+# DFSPH with at least 2 Jacobi updates in each of its solves (jaxpaint's pci_min_iterations is 3;
+# SPlisHSPlasH's DFSPH has minIterations 2 in its density solve and 1 in its divergence solve);
+# both stop the density solve at a mean density error of 1 %.
 COMPARE_SOLVERS = (("pcisph", "", {}), ("dfsph", "", {}),
-                   ("dfsph", ", min 2 iterations as SPlisHSPlasH", {"pci_min_iterations": 2}))
+                   ("dfsph", ", min 2 iterations per solve", {"pci_min_iterations": 2}))
 
 
 def compare_adaptive(n: int, t_end: float, solvers=COMPARE_SOLVERS, json_path: str | None = None,

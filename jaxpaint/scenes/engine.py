@@ -106,14 +106,15 @@ def db3d(dim: int = 3, spacing: float | None = None, dt: float | None = None, fu
     In 2D: the x–z section (n × 2n particles in a 1.6 × 1.2 m tank).
 
     Its Verlet skin is :data:`SPLASH_SKIN` of the support radius (not the engine's 0.1): the
-    collapse moves its fastest particles (4–9 m/s) more than half the default skin every step
-    at its Δt (measured at n = 29 over 0.3 s at the adaptive Δt: 488 rebuilds in 525 steps), so
-    the lists are rebuilt every step whatever the skin and a skin only enlarges every pair array
-    (the search radius h + skin, cubed: 1.33× at 0.1 h). Pass ``skin=`` to choose another."""
+    collapse moves its fastest particles (4–9 m/s) more than half the default skin in most steps
+    (measured at n = 29 over 0.3 s at the adaptive Δt: 488 rebuilds in 525 steps at 0.1 h), so the
+    skin saves few rebuilds, while it widens the search (cells and candidate rows) and, once the
+    block is disordered, the lists (at 0.15 s: 62 fluid and 40 wall slots per particle at 0.1 h,
+    52 and 32 at 0.02 h; one rebuild 54 against 44 ms). Pass ``skin=`` to choose another."""
     if n is None:
         n = int(round(0.5 / spacing)) if spacing else (29 if full else 17)
     spacing = 0.5 / n
-    cfg_kw.setdefault("skin", SPLASH_SKIN * cfg_kw.get("support", 2 * spacing))
+    cfg_kw.setdefault("skin", SPLASH_SKIN * (cfg_kw.get("support") or 2 * spacing))
     dt = dt or 0.2 * spacing / math.sqrt(2 * 9.81 * 1.0)
     if dim == 3:
         fluid = lattice_block((0.0, 0.0, 0.0), (n, n, 2 * n), spacing)

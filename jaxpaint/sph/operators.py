@@ -32,7 +32,7 @@ class Box(eqx.Module):
     def minimum_image_axis(self, axis: int, d: Float[Array, "..."]) -> Float[Array, "..."]:
         """Displacements ``d`` (m) along one axis, wrapped to the nearest image if it is periodic."""
         length = self.length[axis] if axis < len(self.length) else 0.0
-        if not length:
+        if not length > 0:
             return d
         return d - length * jnp.round(d / length)
 
@@ -127,9 +127,12 @@ def difference_sum(coeff: Float[Array, "n k ..."], j: Int[Array, "n k"], field: 
     if field.ndim == 1:
         return jnp.sum(coeff * (gather(field, j) - own[:, None]), axis=1)
     width = math.prod(field.shape[1:])
+    if width == 0:
+        return jnp.zeros(own.shape, jnp.result_type(coeff, field))
     src, tgt = field.reshape(m, width), own.reshape(n, width)
     per_component = coeff.ndim == field.ndim + 1
-    cols = coeff.reshape(coeff.shape[:2] + (width,)) if per_component else None
+    cols = jnp.broadcast_to(coeff, coeff.shape[:2] + field.shape[1:]).reshape(coeff.shape[:2] + (width,)) \
+        if per_component else None
     out = [jnp.sum((cols[..., c] if per_component else coeff) * (gather(src[:, c], j) - tgt[:, c][:, None]), axis=1)
            for c in range(src.shape[1])]
     return jnp.stack(out, axis=-1).reshape(own.shape)
