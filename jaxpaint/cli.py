@@ -492,7 +492,7 @@ def _simulate_film_start(args, t0: float, startup: float) -> int:
 
     from .film import deposit as dep
     from .film.output import write_film
-    from .film.phase import FilmPaint, carry
+    from .film.phase import FilmPaint, FilmStuckError, FilmTriesError, carry
     from .io import write_json
 
     try:
@@ -519,7 +519,7 @@ def _simulate_film_start(args, t0: float, startup: float) -> int:
     try:
         run = carry(state, seconds, paint, grid, frames=args.frames or 0, chunk=args.chunk or FILM_CHUNK,
                     progress=progress, **_film_tries(args))
-    except RuntimeError as e:
+    except (FilmTriesError, FilmStuckError) as e:  # out of --film-tries, or stuck at its smallest Δt
         close()
         print(f"error: {e}", file=sys.stderr)
         return 3
