@@ -835,6 +835,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--profile", action="store_true",
                    help="speed only: where a step's time goes on db3d (n = 13 with --quick, else 17): each stage "
                         "timed alone, per pressure-solver iteration, neighbour-rebuild amortisation")
+    b.add_argument("--trace", action="store_true",
+                   help="speed only: a compiled db3d chunk (n = 13 with --quick, else 29, or --n; PCISPH and DFSPH, "
+                        "--steps steps) traced with jax.profiler, its op time summed by jaxpaint function and source "
+                        "line (where inside a stage or the solver loop the time goes)")
     b.add_argument("--stages", action="store_true",
                    help="speed only: just the cost of each stage on the 3D watercolour drop (ms/step with each "
                         "stage removed, and with elasticity or surface tension forced on)")

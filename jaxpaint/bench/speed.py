@@ -451,6 +451,10 @@ def main(args) -> int:
         from .profile import main as profile
 
         return profile(args)
+    if getattr(args, "trace", False):
+        from .trace import main as trace
+
+        return trace(args)
     records, timers, before = [], {}, _load()
     print(f"{'case':<34}{'dim':>4}{'N':>8}{'nbrs':>6}{'dt ms':>8}{'ms/step':>10}{'Mpart-st/s':>11}"
           f"{'wall/sim':>10}{'rebuild ms':>11}{'compile s':>10}{'max rho err':>12}")
