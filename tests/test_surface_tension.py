@@ -64,8 +64,13 @@ def test_block_rounds_up(relaxed):
     a0, c0 = _shape(np.asarray(scene.state.fluid.x))
     a1, c1 = _shape(np.asarray(state.fluid.x))
     assert a0 == pytest.approx(3.0, rel=0.05)  # a 2:1 block
-    assert a1 < 0.05 * a0  # measured 0.045–0.053 (from 3.05)
-    assert c1 > c0 + 0.1  # measured 0.68 → 0.97 already by 0.2 s
+    # The second-moment anisotropy at 0.3 s is round-off-chaotic: from this exact lattice 0.082
+    # (code of 2edb6c9) and 0.098 / 0.196 (pairs by component, XLA's default / the suite's legacy
+    # emitters); from the same lattice jittered by 1e-6 or 1e-4 d_p 0.22–0.27 in either code, and
+    # it plateaus there (0.33–0.38 at 0.5 s: a jittered block stays slightly elongated). What is
+    # robust is the tenfold fall from 3.05 and the round hull (0.982–0.987 in all of those runs).
+    assert a1 < 0.1 * a0
+    assert c1 > 0.97 and c1 > c0 + 0.1  # 0.68 → 0.98
 
 
 def test_momentum_is_conserved(relaxed):
