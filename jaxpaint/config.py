@@ -162,8 +162,7 @@ class SimConfig:
             lengths = [float(v) for v in self.periodic_length]
         except (TypeError, ValueError):
             lengths = []
-        if len(lengths) != self.dim or len(self.periodic_length) != self.dim or not all(
-                v >= 0 and math.isfinite(v) for v in lengths):
+        if len(lengths) != self.dim or not all(v >= 0 and math.isfinite(v) for v in lengths):
             raise ValueError(f"periodic_length needs {self.dim} lengths >= 0 in m (0: not periodic), "
                              f"got {self.periodic_length!r}")
         if self.pci_iterations < 1 or self.pci_min_iterations < 1:

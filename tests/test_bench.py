@@ -298,7 +298,7 @@ def test_speed_compare_without_the_peer_runs_jaxpaint_and_says_the_peer_is_missi
     from jaxpaint.cli import main
 
     monkeypatch.setattr(speed, "find_peers", list)
-    monkeypatch.setattr(speed, "COMPARE_SOLVERS", ("pcisph",))  # one solver keeps it to one compilation
+    monkeypatch.setattr(speed, "COMPARE_SOLVERS", (("pcisph", "", {}),))  # one solver keeps it to one compilation
     path = tmp_path / "cmp.json"
     assert main(["bench", "speed", "--compare", "--n", str(TINY_N), "--t-end", str(TINY_T), "--json", str(path)]) == 0
     out = capsys.readouterr().out
@@ -327,7 +327,7 @@ def test_speed_compare_with_a_mocked_peer_reports_the_ratio_per_simulated_second
 
     monkeypatch.setattr(speed, "find_peers", lambda: ["pysplishsplash"])
     monkeypatch.setattr(speed, "run_splishsplash_adaptive", fake_peer)
-    status, rows = speed.compare_adaptive(TINY_N, TINY_T, solvers=("pcisph",))
+    status, rows = speed.compare_adaptive(TINY_N, TINY_T, solvers=(("pcisph", "", {}),))
     assert status == 0 and asked == [(TINY_N, TINY_T, 4)]  # DFSPH (method 4), same block, same simulated time
     jp_row, peer = rows
     assert peer["code"].startswith("SPlisHSPlasH") and peer["ratio_to_splishsplash"] == 1.0

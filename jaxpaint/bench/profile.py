@@ -59,18 +59,39 @@ def _compiled(f, *args):
     return jax.jit(f).lower(*args).compile()
 
 
-def profile_case(name: str, scene, steps: int = 20, reps: int = 5, iterations=(2, 8)) -> dict:
-    """The profile record of ``scene`` (see the module docstring); ms are wall-clock per call."""
+def warmed_chunk(scene, steps: int):
+    """``scene`` warmed up through the driver (10 steps, then a chunk of ``steps`` so that its lists
+    fit one), its state, the driver's compiled chunk ``fn``, Δt, the wall ms per step of one timed
+    chunk of ``steps`` steps at the preset Δt (after a warm call) and that chunk's end state."""
     warm = simulate(scene, 10, chunk=10)
     done = run_chunk(warm.scene, warm.scene.state, steps)  # lists that fit the timed chunk
     scene, state = done.scene, done.scene.state
-    cfg, params = scene.cfg, scene.params
-    dt = np.asarray(cfg.dt, state.fluid.x.dtype)
-    fn, _ = compiled_chunk(cfg, params, state)
-    jax.block_until_ready(fn(params, state, 1, dt))
+    dt = np.asarray(scene.cfg.dt, state.fluid.x.dtype)
+    fn, _ = compiled_chunk(scene.cfg, scene.params, state)
+    jax.block_until_ready(fn(scene.params, state, 1, dt))
     t = time.perf_counter()
-    out = jax.block_until_ready(fn(params, state, steps, dt))
-    step_ms = (time.perf_counter() - t) / steps * 1e3
+    out = jax.block_until_ready(fn(scene.params, state, steps, dt))
+    return scene, state, fn, dt, (time.perf_counter() - t) / steps * 1e3, out
+
+
+def run_records(cases, measure, show, json_path: str | None = None) -> int:
+    """``measure(name, scene)`` of every ``(name, build)`` of ``cases``, each shown as it comes
+    (``show(record)``) and all written to ``json_path``; exit code 0."""
+    records = []
+    for name, build in cases:
+        rec = measure(name, build())
+        show(rec)
+        records.append(rec)
+    if json_path:
+        with open(json_path, "w") as fh:
+            json.dump(records, fh, indent=2)
+    return 0
+
+
+def profile_case(name: str, scene, steps: int = 20, reps: int = 5, iterations=(2, 8)) -> dict:
+    """The profile record of ``scene`` (see the module docstring); ms are wall-clock per call."""
+    scene, state, fn, dt, step_ms, out = warmed_chunk(scene, steps)
+    cfg, params = scene.cfg, scene.params
     rebuilds = int(out.health.rebuilds) - int(state.health.rebuilds)
     chunk_iterations = int(out.health.pci_iterations)  # the largest count of any step of the chunk
 
@@ -149,12 +170,5 @@ def print_record(rec: dict) -> None:
 
 
 def main(args) -> int:
-    records = []
-    for name, build in cases(args.quick, getattr(args, "n", None)):
-        rec = profile_case(name, build(), steps=args.steps)
-        print_record(rec)
-        records.append(rec)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(records, fh, indent=2)
-    return 0
+    return run_records(cases(args.quick, getattr(args, "n", None)),
+                       lambda name, scene: profile_case(name, scene, steps=args.steps), print_record, args.json)

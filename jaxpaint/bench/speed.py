@@ -256,7 +256,7 @@ def compare_adaptive(n: int, t_end: float, solvers=COMPARE_SOLVERS, json_path: s
     meta = {"machine": platform.platform(), "processor": platform.processor(), "jax": jax.__version__,
             "cpus": __import__("os").cpu_count()}
     for row in solvers:
-        solver, label, overrides = (row, "", {}) if isinstance(row, str) else row
+        solver, label, overrides = row
         before = _load()
         r = run_adaptive_case(n, t_end, solver, chunk, label=label, **overrides)
         r["load_before_after"] = [before, _load()]

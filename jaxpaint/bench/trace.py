@@ -21,12 +21,10 @@ import gzip
 import json
 import re
 import tempfile
-import time
 
 import jax
-import numpy as np
 
-from ..driver import compiled_chunk, run_chunk, simulate
+from .profile import run_records, warmed_chunk
 
 _TABLES = ("FileNames", "FunctionNames", "FileLocations", "StackFrames")
 
@@ -43,7 +41,8 @@ def source_frames(hlo_text: str) -> dict[str, tuple[str, ...]]:
             continue
         m = re.match(r"^(\d+) (.*)$", line)
         if table is None or not m:
-            table = None if table and line.strip() else table
+            if line.strip():  # a table ends at its first line that is not an entry
+                table = None
             continue
         key, rest = int(m.group(1)), m.group(2)
         if table == "FileNames":
@@ -84,15 +83,15 @@ def op_times(run, directory: str) -> dict[str, float]:
     by_thread = collections.defaultdict(list)
     for e in events:
         by_thread[(e.get("pid"), e.get("tid"))].append(e)
+
+    def close(item):  # [end, event, its children's time]: count the event's self time
+        name = item[1]["name"]
+        if not name.startswith(("Thunk", "$", "Pjit", "CommonPjRt")):
+            times[name] += max(item[1]["dur"] - item[2], 0.0) * 1e-6
+
     for thread in by_thread.values():  # self time: an event's span less its direct children's on its thread
         thread.sort(key=lambda e: (e["ts"], -e["dur"]))
-        stack: list[list] = []  # [end, event, children's time]
-
-        def close(item):
-            name = item[1]["name"]
-            if not name.startswith(("Thunk", "$", "Pjit", "CommonPjRt")):
-                times[name] += max(item[1]["dur"] - item[2], 0.0) * 1e-6
-
+        stack: list[list] = []
         for e in thread:
             while stack and stack[-1][0] <= e["ts"]:
                 close(stack.pop())
@@ -108,15 +107,7 @@ def trace_case(name: str, scene, steps: int = 10) -> dict:
     """The op time of ``steps`` steps of ``scene``'s compiled chunk (at the preset Δt, after a
     10-step warm-up that sizes the lists), by innermost ``jaxpaint`` source line and by function;
     ms per step. ``unattributed_ms`` is the ops without a frame in the package."""
-    warm = simulate(scene, 10, chunk=10)
-    done = run_chunk(warm.scene, warm.scene.state, steps)
-    scene, state = done.scene, done.scene.state
-    dt = np.asarray(scene.cfg.dt, state.fluid.x.dtype)
-    fn, _ = compiled_chunk(scene.cfg, scene.params, state)
-    jax.block_until_ready(fn(scene.params, state, steps, dt))
-    t = time.perf_counter()
-    jax.block_until_ready(fn(scene.params, state, steps, dt))
-    wall = (time.perf_counter() - t) / steps * 1e3
+    scene, state, fn, dt, wall, _ = warmed_chunk(scene, steps)
     with tempfile.TemporaryDirectory() as tmp:
         ops = op_times(lambda: fn(scene.params, state, steps, dt), tmp)
     frames = source_frames(fn.as_text())
@@ -151,13 +142,6 @@ def main(args) -> int:
     from ..scenes import make_scene
 
     n = getattr(args, "n", None) or (13 if args.quick else 29)
-    records = []
-    for solver in ("pcisph", "dfsph"):
-        rec = trace_case(f"db3d_n{n}_{solver}", make_scene("db3d", dim=3, n=n, pressure_solver=solver),
-                         steps=args.steps)
-        print_trace(rec)
-        records.append(rec)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(records, fh, indent=2)
-    return 0
+    cases = [(f"db3d_n{n}_{solver}", lambda solver=solver: make_scene("db3d", dim=3, n=n, pressure_solver=solver))
+             for solver in ("pcisph", "dfsph")]
+    return run_records(cases, lambda name, scene: trace_case(name, scene, steps=args.steps), print_trace, args.json)

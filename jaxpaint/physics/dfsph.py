@@ -384,7 +384,7 @@ class DFSPH(Stage):
                     pressure_ref=f.pressure, warm_start=cfg.dfsph_warm_start,
                     warm_everywhere=cfg.dfsph_warm_everywhere, compression_only=cfg.dfsph_compression_only,
                     interpolated_wall=cfg.wall_pressure == "adami",
-                    error_filter_weight=(ctx.kernel.w(jnp.zeros((), f.v.dtype)) if cfg.dfsph_error_filter else None))
+                    error_filter_weight=ctx.kernel.w0() if cfg.dfsph_error_filter else None)
         fluid = eqx.tree_at(lambda q: q.pressure, update.fluid, res.density_pressure + res.divergence_pressure)
         if f.kappa_density is not None and f.kappa_divergence is not None:
             fluid = eqx.tree_at(lambda q: (q.kappa_density, q.kappa_divergence), fluid,
