@@ -66,7 +66,8 @@ class SimConfig:
     (:mod:`jaxpaint.physics.pressure`) or ``"dfsph"`` (:mod:`jaxpaint.physics.dfsph`, which reads
     the same ``pci_*`` iteration settings, with the mean rather than the largest density error
     against ``pci_tol``, and stops its divergence-free solve at a mean relative density change per
-    step of ``dfsph_divergence_tol``; ``dfsph_relaxation`` is its Jacobi relaxation ω).
+    step of ``dfsph_divergence_tol`` after at least ``dfsph_divergence_min_iterations`` updates,
+    default ``pci_min_iterations``; ``dfsph_relaxation`` is its Jacobi relaxation ω).
     ``wall_pressure`` is the wall term of the DFSPH pressure acceleration (docs/model.md §3.3):
     ``"single"`` (Eq. 3, the wall counted once, the default), ``"mirror"`` (a mirrored wall
     pressure extrapolated hydrostatically from each fluid particle, pairwise) or ``"adami"`` (the
@@ -78,6 +79,13 @@ class SimConfig:
     Shepard-averages the constant-density error at the warm start over filled neighbourhoods
     (docs/model.md Eq. 3c), so that the solve is not asked to remove a checkerboard of density
     errors its gradient operator cannot see.
+
+    ``wall_rows`` makes the fluid–wall neighbour list compact (``NeighborSpec.target_capacity``):
+    only the fluid particles with a wall particle within the search radius get a row, with room
+    for those near a wall at the start times ``wall_rows`` (at least a tenth of the fluid), grown
+    as lists are when more come (an overflow re-runs the chunk, and recompiles). It pays where
+    most of the liquid is away from its walls (a tank, a splash); ``None`` (default) gives every
+    fluid particle a row.
     """
 
     dim: int
@@ -94,6 +102,7 @@ class SimConfig:
     pci_relaxation: float = 0.5
     pressure_solver: str = "pcisph"  # "pcisph" | "dfsph"
     dfsph_divergence_tol: float = 0.01
+    dfsph_divergence_min_iterations: int | None = None  # None → pci_min_iterations
     dfsph_relaxation: float = 0.5
     wall_pressure: str = "single"  # "single" | "mirror" | "adami" (DFSPH only; docs/model.md §3.3)
     dfsph_warm_start: float = 0.5
@@ -106,6 +115,7 @@ class SimConfig:
     skin: float = 0.0  # 0 → 0.1 * support
     fluid_neighbors: NeighborSpec | None = None
     boundary_neighbors: NeighborSpec | None = None
+    wall_rows: float | None = None  # compact fluid–wall list: room for the near-wall fluid × this
     periodic_length: tuple[float, ...] = ()
     # paint stages (used only when the matching Features flag is on)
     curvature_coeff: float = 1.0  # c_κ of Eq. (8); 0 → constant diffusivity ω_D
@@ -165,8 +175,16 @@ class SimConfig:
         if len(lengths) != self.dim or not all(v >= 0 and math.isfinite(v) for v in lengths):
             raise ValueError(f"periodic_length needs {self.dim} lengths >= 0 in m (0: not periodic), "
                              f"got {self.periodic_length!r}")
+        if self.wall_rows is not None and not (isinstance(self.wall_rows, (int, float)) and self.wall_rows >= 1
+                                               and math.isfinite(self.wall_rows)):
+            raise ValueError(f"wall_rows is the room for the fluid near a wall as a multiple (>= 1) of those "
+                             f"near one at the start, or None, got {self.wall_rows!r}")
         if self.pci_iterations < 1 or self.pci_min_iterations < 1:
             raise ValueError("PCISPH needs at least one iteration")
+        if self.dfsph_divergence_min_iterations is not None and not (
+                isinstance(self.dfsph_divergence_min_iterations, int) and self.dfsph_divergence_min_iterations >= 1):
+            raise ValueError(f"dfsph_divergence_min_iterations must be an integer >= 1 or None, "
+                             f"got {self.dfsph_divergence_min_iterations!r}")
         if not (0 < self.pci_tol < 1):
             raise ValueError(f"pci_tol is a relative density error in (0, 1), got {self.pci_tol}")
         if self.pressure_solver not in PRESSURE_SOLVERS:

@@ -65,11 +65,19 @@ def inverse_permutation(perm: Int[Array, " n"]) -> Int[Array, " n"]:
 
 
 def _rows(nl: NeighborList, perm, renumber=None) -> NeighborList:
-    idx = nl.idx[perm]
+    n = perm.shape[0]
+    rows = nl.rows
+    if rows is None:
+        idx = nl.idx[perm]
+    else:  # a compact list: its targets renumbered (padding n stays n), rows kept ascending
+        inv = inverse_permutation(perm)
+        moved = jnp.where(rows < n, inv[jnp.clip(rows, 0, n - 1)], n)
+        order = jnp.argsort(moved)
+        rows, idx = moved[order], nl.idx[order]
     if renumber is not None:  # fluid sources: old index j → its new slot; padding (n) stays n
-        n = perm.shape[0]
         idx = jnp.where(idx < n, renumber[jnp.clip(idx, 0, n - 1)], n)
-    return NeighborList(idx=idx, max_count=nl.max_count, max_row=nl.max_row, overflow=nl.overflow)
+    return NeighborList(idx=idx, max_count=nl.max_count, max_row=nl.max_row, overflow=nl.overflow, rows=rows,
+                        max_targets=nl.max_targets)
 
 
 def permute_state(state: State, perm: Int[Array, " n"]) -> State:

@@ -150,20 +150,23 @@ LIQUID_ROW_SLACK = {2: 1.3, 3: 1.3}  # its candidate rows: × the start's larges
 WALL_SLACK = {2: 1.25, 3: 1.5}       # the fluid–wall list's floor: × the most wall particles a wall particle sees
 
 
-def _wall_spec(x_fluid, x_wall, radius: float, grid) -> NeighborSpec:
+def _wall_spec(x_fluid, x_wall, radius: float, grid, rows: float | None = None) -> NeighborSpec:
     """The fluid–wall list: room for what a fluid particle sees at the wall's surface — at least
     the most wall particles within ``radius`` of a wall particle (a fluid particle on a flat wall
     sees fewer), × ``WALL_SLACK`` (1.25 in 2D; 1.5 in 3D, where liquid in a tray's corner sees
     walls on two or three sides) — also for liquid that starts away from its walls (a drop above
-    the paper)."""
+    the paper). ``rows`` (``SimConfig.wall_rows``) makes it compact: rows for the fluid particles
+    near a wall now times ``rows``, at least a tenth of the fluid."""
     at_wall = allocate(x_wall, x_wall, radius, grid, exclude_self=False, slack=WALL_SLACK[grid.dim])
-    return allocate(x_fluid, x_wall, radius, grid, exclude_self=False, floor=at_wall.capacity)
+    return allocate(x_fluid, x_wall, radius, grid, exclude_self=False, floor=at_wall.capacity,
+                    target_slack=rows, target_floor=-(-len(x_fluid) // 10))
 
 
 def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, boundary_x=None,
                 boundary_volume: str | np.ndarray = "lattice", paper=None, v=None, boundary_velocity=None,
                 pigment=None, bounds=None, default_steps: int = 100, drying: DryingSpec | None = None,
-                view: View | None = None, periodic_origin=None, dtype=None) -> Scene:
+                view: View | None = None, periodic_origin=None, dtype=None,
+                liquid_slack: float | None = None) -> Scene:
     """Assemble a scene: masses from the lattice volume, neighbour capacities, initial lists.
 
     ``boundary_volume`` is ``"lattice"`` (walls that continue the fluid lattice), ``"akinci"``
@@ -172,6 +175,9 @@ def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, bo
     of all particles plus two search radii. ``periodic_origin`` (m, per axis) is where the
     periodic axes of ``cfg.periodic_length`` start (default: the region's lower corner).
     ``drying`` and ``view`` are the scene's :class:`DryingSpec` and :class:`View`.
+    ``liquid_slack`` (default :data:`LIQUID_SLACK`) is the liquid's neighbour capacity as a
+    multiple of the start's largest count: every pair array of a step has that width, so a
+    scene whose counts are known to grow less (a splash of water) runs faster with less.
     """
     dtype = dtype or jnp.zeros(()).dtype
     x = np.asarray(x, np.float64)
@@ -217,9 +223,11 @@ def build_scene(name: str, cfg: SimConfig, params: Materials, x, material, *, bo
     grid = make_grid(lower, upper, cfg.search_radius, margin_cells=1, periodic_length=plen if np.any(plen > 0) else None)
     x32 = x.astype(np.float32)
     ff_spec = cfg.fluid_neighbors or allocate(x32, x32, cfg.search_radius, grid, exclude_self=True,
-                                              slack=LIQUID_SLACK[cfg.dim], row_slack=LIQUID_ROW_SLACK[cfg.dim])
+                                              slack=liquid_slack or LIQUID_SLACK[cfg.dim],
+                                              row_slack=LIQUID_ROW_SLACK[cfg.dim])
     if m:
-        fb_spec = cfg.boundary_neighbors or _wall_spec(x32, xb.astype(np.float32), cfg.search_radius, grid)
+        fb_spec = cfg.boundary_neighbors or _wall_spec(x32, xb.astype(np.float32), cfg.search_radius, grid,
+                                                      cfg.wall_rows)
     else:
         fb_spec = NeighborSpec(radius=cfg.search_radius, capacity=1, row_capacity=1, grid=grid, exclude_self=False)
     cfg = replace(cfg, fluid_neighbors=ff_spec, boundary_neighbors=fb_spec)
@@ -279,8 +287,8 @@ def reallocate(scene: Scene, state: State, needed: State | None = None) -> Scene
     and rebuild the lists of ``state`` with them (the driver re-runs the chunk from there)."""
     cfg = scene.cfg
     needed = state if needed is None else needed
-    ff = cfg.fluid_neighbors.grown(int(needed.fluid_nbrs.max_count), int(needed.fluid_nbrs.max_row))
-    fb = cfg.boundary_neighbors.grown(int(needed.boundary_nbrs.max_count), int(needed.boundary_nbrs.max_row))
+    ff = cfg.fluid_neighbors.grown_for(needed.fluid_nbrs)
+    fb = cfg.boundary_neighbors.grown_for(needed.boundary_nbrs)
     cfg = replace(cfg, fluid_neighbors=ff, boundary_neighbors=fb)
     dtype = state.fluid.x.dtype
     new = fresh_state(cfg, state.fluid, state.boundary, state.pigment_internal.shape[0], dtype)

@@ -37,8 +37,10 @@ def rebuild_neighbors(cfg: SimConfig, x, boundary) -> tuple[NeighborList, Neighb
 
 
 def _merge_overflow(old: NeighborList, new: NeighborList) -> NeighborList:
+    targets = None if new.max_targets is None else jnp.maximum(old.max_targets, new.max_targets)
     return NeighborList(idx=new.idx, max_count=jnp.maximum(old.max_count, new.max_count),
-                        max_row=jnp.maximum(old.max_row, new.max_row), overflow=old.overflow | new.overflow)
+                        max_row=jnp.maximum(old.max_row, new.max_row), overflow=old.overflow | new.overflow,
+                        rows=new.rows, max_targets=targets)
 
 
 def refresh_neighbors(cfg: SimConfig, state: State) -> State:
@@ -116,7 +118,7 @@ def step_context(cfg: SimConfig, params: Materials, state: State, dt=None) -> St
     # with the own term at m(1 − a) it saw no pressure and fell through the paper
     own_mass = f.mass if cfg.features.absorption else None
     ff = make_pairs(kern, box, f.x, f.x, state.fluid_nbrs.idx)
-    fb = make_pairs(kern, box, f.x, b.x, state.boundary_nbrs.idx)
+    fb = make_pairs(kern, box, f.x, b.x, state.boundary_nbrs.idx, state.boundary_nbrs.rows)
     rho = density(kern, ff, fb, m_eff, rho0, b.volume, own_mass)
     return StepContext(cfg=cfg, kernel=kern, box=box, params=params, dt=dt, pcisph_delta=pci_delta, fluid=f,
                        boundary=b, ff=ff, fb=fb, mass=m_eff, own_mass=own_mass, weight=1.0 - f.absorbed, rho=rho,

@@ -225,9 +225,22 @@ def run_adaptive_case(n: int, t_end: float, solver: str, chunk: int = 25, label:
         "density_error_note": "compression max(rho - rho0, 0) / rho0, largest over every step (Health)",
         "max_speed": max((r["v_max"] for r in log), default=None),
         "solver_iterations_max": int(h.pci_iterations), "reallocations": res.reallocations,
+        "neighbours": _list_sizes(res.scene),
         "support_radius": scene.cfg.support, "dtype": str(res.scene.state.fluid.x.dtype),
         "device": jax.devices()[0].device_kind,
     }
+
+
+def _list_sizes(scene) -> dict:
+    """The final lists' capacities against the largest counts the run reached (the width of
+    every pair array of a step, and how much of it was used)."""
+    st, cfg = scene.state, scene.cfg
+    out = {"fluid_capacity": cfg.fluid_neighbors.capacity, "fluid_max_count": int(st.fluid_nbrs.max_count),
+           "wall_capacity": cfg.boundary_neighbors.capacity, "wall_max_count": int(st.boundary_nbrs.max_count)}
+    if st.boundary_nbrs.max_targets is not None:
+        out.update(wall_rows=cfg.boundary_neighbors.target_capacity, wall_max_rows=int(st.boundary_nbrs.max_targets),
+                   n_fluid=int(st.fluid.x.shape[0]))
+    return out
 
 
 def _load() -> list[float]:
@@ -237,11 +250,12 @@ def _load() -> list[float]:
 
 
 # jaxpaint's rows of ``bench speed --compare``: (solver, label, SimConfig overrides). The last runs
-# DFSPH with at least 2 Jacobi updates in each of its solves (jaxpaint's pci_min_iterations is 3;
-# SPlisHSPlasH's DFSPH has minIterations 2 in its density solve and 1 in its divergence solve);
+# DFSPH with SPlisHSPlasH's least numbers of Jacobi updates (its DFSPH has minIterations 2 in the
+# density solve and 1 in the divergence solve; jaxpaint's pci_min_iterations is 3 in both);
 # both stop the density solve at a mean density error of 1 %.
 COMPARE_SOLVERS = (("pcisph", "", {}), ("dfsph", "", {}),
-                   ("dfsph", ", min 2 iterations per solve", {"pci_min_iterations": 2}))
+                   ("dfsph", ", SPlisHSPlasH's least iterations (2 density, 1 divergence)",
+                    {"pci_min_iterations": 2, "dfsph_divergence_min_iterations": 1}))
 
 
 def compare_adaptive(n: int, t_end: float, solvers=COMPARE_SOLVERS, json_path: str | None = None,

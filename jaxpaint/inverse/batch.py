@@ -38,26 +38,31 @@ from .fitdir import build_problem, read_fit_toml, write_results
 # ---- one element ------------------------------------------------------------------------------
 
 def neighbour_counts(state) -> Array:
-    """[fluid max count, fluid max row, boundary max count, boundary max row, overflow flag] of a
-    final state's neighbour lists (int32 [5]), for growing the shared capacity."""
+    """[fluid max count, fluid max row, boundary max count, boundary max row, overflow flag,
+    boundary max targets (0 for a list of every target)] of a final state's neighbour lists
+    (int32 [6]), for growing the shared capacity."""
     f, b = state.fluid_nbrs, state.boundary_nbrs
-    return jnp.stack([f.max_count, f.max_row, b.max_count, b.max_row, (f.overflow | b.overflow).astype(jnp.int32)])
+    targets = jnp.int32(0) if b.max_targets is None else b.max_targets
+    return jnp.stack([f.max_count, f.max_row, b.max_count, b.max_row, (f.overflow | b.overflow).astype(jnp.int32),
+                      targets])
 
 
 def element_loss(problem: FitProblem, u: Float[Array, " p"], target: Float[Array, "h w"]):
-    """(``problem``'s loss at coordinates ``u`` against ``target``, :func:`neighbour_counts` [5])."""
+    """(``problem``'s loss at coordinates ``u`` against ``target``, :func:`neighbour_counts` [6])."""
     loss, state = problem.loss_and_state(u, target)
     return loss, neighbour_counts(state)
 
 
 def grown(problem: FitProblem, counts) -> FitProblem:
-    """``problem`` with its scene's neighbour capacities grown to the largest ``counts`` [B, 5]
+    """``problem`` with its scene's neighbour capacities grown to the largest ``counts`` [B, 6]
     (:func:`jaxpaint.scene.reallocate` from the initial state, which reports these counts)."""
     c = np.asarray(counts).max(axis=0)
     st = problem.scene.state
     needed = eqx.tree_at(lambda s: (s.fluid_nbrs.max_count, s.fluid_nbrs.max_row,
                                     s.boundary_nbrs.max_count, s.boundary_nbrs.max_row),
                          st, tuple(jnp.int32(int(v)) for v in c[:4]))
+    if st.boundary_nbrs.max_targets is not None:
+        needed = eqx.tree_at(lambda s: s.boundary_nbrs.max_targets, needed, jnp.int32(int(c[5])))
     return replace(problem, scene=reallocate(problem.scene, st, needed))
 
 

@@ -280,15 +280,16 @@ class Absorption(Stage):
         K = washburn_coefficient(ctx.per_particle("capillary_radius"), ctx.per_particle("surface_tension"),
                                  ctx.per_particle("contact_angle"), ctx.viscosity, jnp.maximum(new.pressure, 0.0))
         pores = paper.pore_volume > 0
-        chi = contact_fraction(ctx.fb, pores, cfg.contact_distance, 0.1 * cfg.spacing)
-        volume = f.mass / ctx.rest_density  # V_i (m³)
-        weights, _ = deposition_weights(ctx.fb, pores)
-        got = uptake(ctx.fb, paper.pore_volume, paper.saturation, volume, new.absorbed, chi, K,
-                     ctx.rest_density, new.pigment, f.material, paper.pore_liquid.shape[1], cfg.spacing,
-                     cfg.paper_thickness, cfg.paper_porosity, ctx.dt, cfg.deposit_fraction, weights)
-        absorbed = got.absorbed
-        depth_here = jnp.sum(weights * gather(got.depth, ctx.fb.j), axis=1)
-        penetration = jnp.where(chi > 0, depth_here, new.penetration)
+        fb = ctx.fb  # per-target values are taken at its rows (fb.own) and written back (fb.put)
+        chi = contact_fraction(fb, pores, cfg.contact_distance, 0.1 * cfg.spacing)
+        volume = fb.own(f.mass / ctx.rest_density)  # V_i (m³)
+        weights, _ = deposition_weights(fb, pores)
+        got = uptake(fb, paper.pore_volume, paper.saturation, volume, fb.own(new.absorbed), chi, fb.own(K),
+                     fb.own(ctx.rest_density), fb.own(new.pigment), fb.own(f.material), paper.pore_liquid.shape[1],
+                     cfg.spacing, cfg.paper_thickness, cfg.paper_porosity, ctx.dt, cfg.deposit_fraction, weights)
+        absorbed = fb.put(got.absorbed, new.absorbed)
+        depth_here = jnp.sum(weights * gather(got.depth, fb.j), axis=1)
+        penetration = fb.put(jnp.where(chi > 0, depth_here, fb.own(new.penetration)), new.penetration)
         paper = eqx.tree_at(lambda q: (q.pigment, q.absorbed_mass, q.pore_liquid, q.pore_pigment), paper,
                             (paper.pigment + got.surface_pigment, paper.absorbed_mass + got.absorbed_mass,
                              paper.pore_liquid + got.pore_liquid, paper.pore_pigment + got.pore_pigment))

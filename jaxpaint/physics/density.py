@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from ..sph.kernels import Kernel
-from ..sph.operators import Box, Pairs, gather
+from ..sph.operators import Box, Pairs, gather, spread
 
 
 def density(kernel: Kernel, ff: Pairs, fb: Pairs, mass_eff: Float[Array, " n"], rest_density: Float[Array, " n"],
@@ -19,7 +19,7 @@ def density(kernel: Kernel, ff: Pairs, fb: Pairs, mass_eff: Float[Array, " n"], 
     """
     own = mass_eff if self_mass is None else self_mass
     fluid = own * kernel.w0() + jnp.sum(gather(mass_eff, ff.j) * ff.w, axis=1)
-    wall = rest_density * jnp.sum(gather(boundary_volume, fb.j) * fb.w, axis=1)
+    wall = rest_density * fb.spread(jnp.sum(gather(boundary_volume, fb.j) * fb.w, axis=1))
     return fluid + wall
 
 
@@ -32,11 +32,15 @@ def _distance_sq(box: Box, x: Float[Array, "n dim"], x_src: Float[Array, "m dim"
 def density_at(kernel: Kernel, box: Box, x: Float[Array, "n dim"], idx_ff: Int[Array, "n k"],
                x_b: Float[Array, "m dim"], idx_fb: Int[Array, "n kb"], mass_eff: Float[Array, " n"],
                rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"],
-               self_mass: Float[Array, " n"] | None = None) -> Float[Array, " n"]:
-    """The same sum evaluated at (predicted) positions ``x`` over fixed neighbour lists."""
+               self_mass: Float[Array, " n"] | None = None, rows_fb: Int[Array, " r"] | None = None
+               ) -> Float[Array, " n"]:
+    """The same sum evaluated at (predicted) positions ``x`` over fixed neighbour lists;
+    ``rows_fb``: the targets of ``idx_fb``'s rows when the wall list is compact."""
     own = mass_eff if self_mass is None else self_mass
     w_ff = kernel.w(_distance_sq(box, x, x, idx_ff)) * (idx_ff < x.shape[0])
-    w_fb = kernel.w(_distance_sq(box, x, x_b, idx_fb)) * (idx_fb < x_b.shape[0])
+    x_fb = x if rows_fb is None else gather(x, rows_fb)
+    w_fb = kernel.w(_distance_sq(box, x_fb, x_b, idx_fb)) * (idx_fb < x_b.shape[0])
     fluid = own * kernel.w0() + jnp.sum(gather(mass_eff, idx_ff) * w_ff, axis=1)
-    wall = rest_density * jnp.sum(gather(boundary_volume, idx_fb) * w_fb, axis=1)
+    wall_sum = jnp.sum(gather(boundary_volume, idx_fb) * w_fb, axis=1)
+    wall = rest_density * (wall_sum if rows_fb is None else spread(wall_sum, rows_fb, x.shape[0]))
     return fluid + wall

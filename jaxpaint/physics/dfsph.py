@@ -84,7 +84,8 @@ pressure from all its fluid neighbours (docs/model.md Eq. 3b, :class:`WallMirror
 the neighbourhood is filled (Eq. 3c, :func:`shepard_average`); the `hydrostatic` preset's
 resting tank uses both (``scenes.engine.RESTING_TANK``).
 
-Stops: at least ``cfg.pci_min_iterations`` and at most ``cfg.pci_iterations`` Jacobi updates per
+Stops: at least ``cfg.pci_min_iterations`` (the divergence-free solve:
+``cfg.dfsph_divergence_min_iterations`` where set) and at most ``cfg.pci_iterations`` Jacobi updates per
 solve (``lax.while_loop``); with ``cfg.pci_fixed`` exactly ``cfg.pci_iterations`` per solve
 (``lax.fori_loop``, reverse-mode differentiable). Each update costs two passes over the
 fluid–fluid pairs (a gather of p/ρ0² and one of v, no kernel evaluation, no boundary pass).
@@ -179,8 +180,9 @@ def filled_neighbourhood(ff: Pairs, fb: Pairs, dim: int) -> Bool[Array, " n"]:
     float32 round-off, and counting it made the switch differ between identical particles (80 of
     the 160 on the 3D tank's top row, whose counts were 18–23 about the threshold of 20)."""
     w_f, w_b = ff.w * ff.mask, fb.w * fb.mask
-    largest = jnp.maximum(jnp.max(w_f, axis=1, initial=0.0), jnp.max(w_b, axis=1, initial=0.0))[:, None]
-    inside = jnp.sum(w_f > 1e-6 * largest, 1) + jnp.sum(w_b > 1e-6 * largest, 1)
+    largest = jnp.maximum(jnp.max(w_f, axis=1, initial=0.0), fb.spread(jnp.max(w_b, axis=1, initial=0.0)))
+    inside = jnp.sum(w_f > 1e-6 * largest[:, None], 1) + \
+        fb.spread(jnp.sum(w_b > 1e-6 * fb.own(largest)[:, None], 1))
     return inside >= FILLED_NEIGHBOURS[dim]
 
 
@@ -197,27 +199,30 @@ class WallMirror(eqx.Module):
     on the listed pairs, fixed for the step), ``wall`` (the pairs' wall indices) and ``n_wall`` it
     is the Adami wall (``wall_pressure="adami"``): each wall particle's pressure is interpolated
     from all its fluid neighbours (Eq. 3b) instead of mirrored from the one fluid particle of the
-    pair."""
-    offset: Float[Array, "n kb"]
-    vol_grad: tuple[Float[Array, "n kb"], ...]  # by component
-    share: Float[Array, "n kb"] | None = None
-    wall: Int[Array, "n kb"] | None = None
+    pair. ``pairs`` are the step's fluid–wall pairs (for their rows: :meth:`Pairs.own`,
+    :meth:`Pairs.spread`)."""
+    pairs: Pairs
+    offset: Float[Array, "r kb"]
+    vol_grad: tuple[Float[Array, "r kb"], ...]  # by component
+    share: Float[Array, "r kb"] | None = None
+    wall: Int[Array, "r kb"] | None = None
     n_wall: int = eqx.field(static=True, default=0)
 
-    def _unclamped(self, p: Float[Array, " n"]) -> Float[Array, "n kb"]:
+    def _unclamped(self, p: Float[Array, " n"]) -> Float[Array, "r kb"]:
         """p_b before the clamp at 0, on every listed pair (Pa): p_i + c_ib mirrored, or the
         Adami wall's Σ_i s_ib (p_i + c_ib) of Eq. 3b."""
+        p_i = self.pairs.own(p)[:, None]
         if self.share is None:
-            return p[:, None] + self.offset
-        return gather(_wall_sum(self.share * (p[:, None] + self.offset), self.wall, self.n_wall), self.wall)
+            return p_i + self.offset
+        return gather(_wall_sum(self.share * (p_i + self.offset), self.wall, self.n_wall), self.wall)
 
-    def pair_pressure(self, p: Float[Array, " n"]) -> Float[Array, "n kb"]:
+    def pair_pressure(self, p: Float[Array, " n"]) -> Float[Array, "r kb"]:
         """p_b = max(unclamped, 0) on every listed pair (Pa)."""
         return jnp.maximum(self._unclamped(p), 0.0)
 
     def accel(self, p: Float[Array, " n"]) -> Float[Array, "n dim"]:
         """The mirror's addition to the single-term a_i(p): −(1/ρ0_i) Σ_b V_b p_b ∇W_ib (m/s²)."""
-        return -component_sum(self.pair_pressure(p), self.vol_grad)
+        return -self.pairs.spread(component_sum(self.pair_pressure(p), self.vol_grad))
 
     def doubled_sum(self, p: Float[Array, " n"], rest_density: Float[Array, " n"]) -> Float[Array, "n dim"]:
         """ρ0_i Σ_b χ_ib s_ib V_b ∇W_ib (kg/m⁴) with χ_ib = [p_b > 0 before its clamp]: the wall part
@@ -225,23 +230,24 @@ class WallMirror(eqx.Module):
         chi = (self._unclamped(p) > 0.0).astype(p.dtype)
         if self.share is not None:
             chi = chi * self.share
-        return (rest_density ** 2)[:, None] * component_sum(chi, self.vol_grad)  # vol_grad has 1/ρ0
+        return (rest_density ** 2)[:, None] * self.pairs.spread(component_sum(chi, self.vol_grad))  # vol_grad has 1/ρ0
 
 
 def wall_mirror(fb: Pairs, rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"],
                 gravity: Float[Array, " dim"], interpolated: bool = False) -> WallMirror:
     """:class:`WallMirror` of the pairs ``fb`` (``fb.rij`` = x_i − x_b, so c_ib = −ρ0_i g·r_ib);
     ``interpolated``: the Adami wall (each wall pressure from all its fluid neighbours, Eq. 3b)."""
-    offset = -rest_density[:, None] * sum(r * gravity[d] for d, r in enumerate(fb.rij_c)) * fb.mask
-    volume = gather(boundary_volume, fb.j) / rest_density[:, None]
+    rho0 = fb.own(rest_density)[:, None]
+    offset = -rho0 * sum(r * gravity[d] for d, r in enumerate(fb.rij_c)) * fb.mask
+    volume = gather(boundary_volume, fb.j) / jnp.where(rho0 > 0, rho0, 1.0)  # (padding rows have ρ0 = 0)
     vol_grad = tuple(volume * g for g in fb.grad_c)
     if interpolated:
         n_wall = boundary_volume.shape[0]
         weight = fb.w * fb.mask
         den = gather(_wall_sum(weight, fb.j, n_wall), fb.j)
-        return WallMirror(offset=offset, vol_grad=vol_grad, share=weight / jnp.where(den > 0, den, 1.0), wall=fb.j,
-                          n_wall=n_wall)
-    return WallMirror(offset=offset, vol_grad=vol_grad)
+        return WallMirror(pairs=fb, offset=offset, vol_grad=vol_grad, share=weight / jnp.where(den > 0, den, 1.0),
+                          wall=fb.j, n_wall=n_wall)
+    return WallMirror(pairs=fb, offset=offset, vol_grad=vol_grad)
 
 
 def shepard_average(ff: Pairs, field: Float[Array, " n"], volume: Float[Array, " n"],
@@ -266,7 +272,7 @@ def pressure_acceleration(ff: Pairs, fb: Pairs, p: Float[Array, " n"], mass_eff:
     wall counted once, or with the mirrored wall pressure when ``gravity`` (m/s²) is given
     (``interpolated``: the Adami wall of Eq. 3b)."""
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
-    self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
+    self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * fb.spread(gradient_sum(fb, boundary_volume))
     q = p * inv_rho0_sq
     a = -q[:, None] * self_sum - gradient_sum(ff, q * mass_eff)
     if gravity is not None:
@@ -283,7 +289,8 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
           gravity: Float[Array, " dim"] | None = None, pressure_ref: Float[Array, " n"] | None = None,
           warm_start: float = WARM_START, warm_everywhere: bool = False,
           compression_only: bool = False, interpolated_wall: bool = False,
-          error_filter_weight: Float[Array, ""] | None = None) -> DFSPHResult:
+          error_filter_weight: Float[Array, ""] | None = None,
+          divergence_min_iterations: int | None = None) -> DFSPHResult:
     """The divergence-free then the constant-density solve of the module docstring over the
     step's pairs ``ff``/``fb``. ``v`` is the velocity at the start of the step, ``a_np`` the
     non-pressure acceleration, ``rho`` the summed density (§2), ``weight`` = 1 − a_i; the
@@ -293,11 +300,12 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
     ``compression_only`` are the options of the module docstring; ``interpolated_wall`` makes the
     mirror the Adami wall (Eq. 3b); with ``error_filter_weight`` (W(0), 1/m^dim) the
     constant-density error at the warm start is Shepard-averaged where the neighbourhood is
-    filled (Eq. 3c)."""
+    filled (Eq. 3c). ``divergence_min_iterations`` (default ``min_iterations``) is the divergence-free
+    solve's own least number of Jacobi updates."""
     n, dim = v.shape
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
     # S_i = Σ_j m_j ∇W_ij + ρ0_i Σ_b V_b ∇W_ib and the pair terms m_j ∇W_ij, fixed for the step
-    self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
+    self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * fb.spread(gradient_sum(fb, boundary_volume))
     mass_j = gather(mass_eff, ff.j)
     mass_grad = tuple(mass_j * g for g in ff.grad_c)  # m_j ∇W_ij by component
     mirror = None if gravity is None else wall_mirror(fb, rest_density, boundary_volume, gravity, interpolated_wall)
@@ -324,7 +332,8 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
         return warm_start * kappa if warm_everywhere else jnp.where(source > 0, warm_start * kappa, 0.0)
 
     common = {"rest_density": rest_density, "dt": dt, "relaxation": relaxation, "iterations": iterations,
-              "min_iterations": min_iterations, "fixed": fixed}
+              "fixed": fixed}
+    divergence_min = min_iterations if divergence_min_iterations is None else divergence_min_iterations
     # divergence-free solve: only compression is a source, and not at a particle with a
     # deficient neighbourhood (the free surface), whose density rate is not meaningful
     filled = filled_neighbourhood(ff, fb, dim)
@@ -337,7 +346,7 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
         def accel_v(p):
             return accel(p) - a_zero
     p_v, a_v, res_v, it_v = _jacobi(accel_v, response, src_v, warm(kappa_divergence, src_v), alpha,
-                                    tol=divergence_tol, **common)
+                                    tol=divergence_tol, min_iterations=divergence_min, **common)
     # constant-density solve on v* = v + Δt (a^v + a^np)
     v_star = v + dt * (a_v + a_np)
     src_r = weight * (rho - rest_density + dt * rate(v_star))
@@ -357,7 +366,8 @@ def dfsph(dt, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"], a_np: Float[Array,
         error = jnp.where(filled, shepard_average(ff, error, mass_eff / rest_density, error_filter_weight), error)
         src_r = error - start_response
         start = (a_warm, error)  # e(p_warm) = src_r + response(a_warm): the Jacobi loop need not evaluate it again
-    p_r, a_r, res_r, it_r = _jacobi(accel_r, response, src_r, p_warm, alpha, tol=tol, start=start, **common)
+    p_r, a_r, res_r, it_r = _jacobi(accel_r, response, src_r, p_warm, alpha, tol=tol, start=start,
+                                    min_iterations=min_iterations, **common)
     return DFSPHResult(density_pressure=p_r, divergence_pressure=p_v, accel=a_v + a_r, residual=res_r,
                        divergence_residual=res_v, iterations=it_r, divergence_iterations=it_v)
 
@@ -384,7 +394,8 @@ class DFSPH(Stage):
                     pressure_ref=f.pressure, warm_start=cfg.dfsph_warm_start,
                     warm_everywhere=cfg.dfsph_warm_everywhere, compression_only=cfg.dfsph_compression_only,
                     interpolated_wall=cfg.wall_pressure == "adami",
-                    error_filter_weight=ctx.kernel.w0() if cfg.dfsph_error_filter else None)
+                    error_filter_weight=ctx.kernel.w0() if cfg.dfsph_error_filter else None,
+                    divergence_min_iterations=cfg.dfsph_divergence_min_iterations)
         fluid = eqx.tree_at(lambda q: q.pressure, update.fluid, res.density_pressure + res.divergence_pressure)
         if f.kappa_density is not None and f.kappa_divergence is not None:
             fluid = eqx.tree_at(lambda q: (q.kappa_density, q.kappa_divergence), fluid,

@@ -58,14 +58,14 @@ def pcisph(kernel: Kernel, box: Box, delta: float, dt: float, ff: Pairs, fb: Pai
     """
     inv_rho0_sq = 1.0 / (rest_density * rest_density)
     # S_i = Σ_j m_j ∇W_ij + Σ_b ρ0_i V_b ∇W_ib, fixed for the step (Akinci boundary term)
-    self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * gradient_sum(fb, boundary_volume)
+    self_sum = gradient_sum(ff, mass_eff) + rest_density[:, None] * fb.spread(gradient_sum(fb, boundary_volume))
 
     def body(carry):
         p, a_p, _, it = carry
         v_star = v + dt * (a_np + a_p)
         x_star = x + dt * v_star
         rho_star = density_at(kernel, box, x_star, ff.j, x_b, fb.j, mass_eff, rest_density, boundary_volume,
-                              self_mass)
+                              self_mass, rows_fb=fb.rows)
         err = (rho_star - rest_density) * weight
         p = jnp.maximum(p + relaxation * delta * err, 0.0)
         a_p = pressure_accel(ff, self_sum, p * inv_rho0_sq, mass_eff)

@@ -257,7 +257,7 @@ def surface_accel(kernel: Kernel, ff: Pairs, fb: Pairs, mass: Float[Array, " n"]
     rho0_ij = jnp.where(ff.mask > 0, 0.5 * (rest_density[:, None] + rho0_j), 1.0)
     k_ij = 0.5 * (gamma[:, None] + gather(gamma, j)) / (rho0_ij * G) * ff.mask
     K_ij = 2.0 * rho0_ij / (rho[:, None] + jnp.where(ff.mask > 0, rho_j, rho[:, None]))
-    normal = h * (gradient_sum(ff, mass / rho) + w_i[:, None] * gradient_sum(fb, boundary_volume))
+    normal = h * (gradient_sum(ff, mass / rho) + w_i[:, None] * fb.spread(gradient_sum(fb, boundary_volume)))
     rhat = ff.rij / ff.r[..., None]
     cohesion = (m_j / (rho0_ij * h ** dim) * cohesion_spline(ff.r / h))[..., None] * rhat
     m_sum = mass[:, None] + m_j
@@ -269,7 +269,7 @@ def surface_accel(kernel: Kernel, ff: Pairs, fb: Pairs, mass: Float[Array, " n"]
     K_ib = 2.0 * rest_density / (rho + rest_density)
     rhat_b = fb.rij / fb.r[..., None]
     coh_b = gather(boundary_volume, fb.j) / h ** dim * cohesion_spline(fb.r / h) * fb.mask
-    wall = jnp.einsum("nk,nkd->nd", coh_b, rhat_b) + jnp.sum(fb.mask, 1)[:, None] * normal
+    wall = fb.spread(jnp.einsum("nk,nkd->nd", coh_b, rhat_b)) + fb.spread(jnp.sum(fb.mask, 1))[:, None] * normal
     return a - (k_i * K_ib * w_i)[:, None] * wall
 
 

@@ -32,7 +32,9 @@ def _pair_coefficients(kernel: Kernel, ff: Pairs, fb: Pairs, mass_eff, rho, mu, 
     rho_j = jnp.where(ff.mask > 0, rho_j, 1.0)
     c_ff = mu_ij * gather(mass_eff, ff.j) * kernel.lap_visc(ff.r) * ff.mask / (rho[:, None] * rho_j)
     if friction:
-        c_fb = mu[:, None] * gather(boundary_volume, fb.j) * kernel.lap_visc(fb.r) * fb.mask / rho[:, None]
+        rho_i = fb.own(rho)[:, None]
+        c_fb = fb.own(mu)[:, None] * gather(boundary_volume, fb.j) * kernel.lap_visc(fb.r) * fb.mask / \
+            jnp.where(rho_i > 0, rho_i, 1.0)  # (a compact list's padding rows have ρ = 0)
     else:
         c_fb = jnp.zeros_like(fb.mask)
     return c_ff, c_fb
@@ -44,7 +46,7 @@ def viscous_accel(kernel: Kernel, ff: Pairs, fb: Pairs, v: Float[Array, "n dim"]
     """Explicit Eq. (4) acceleration (m/s²)."""
     c_ff, c_fb = _pair_coefficients(kernel, ff, fb, mass_eff, rho, mu, boundary_volume, friction)
     a = difference_sum(c_ff, ff.j, v)
-    return a + difference_sum(c_fb, fb.j, v_b, target=v)
+    return a + fb.spread(difference_sum(c_fb, fb.j, v_b, target=fb.own(v)))
 
 
 def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: Float[Array, "n dim"],
@@ -59,13 +61,14 @@ def implicit_viscosity(kernel: Kernel, dt: float, ff: Pairs, fb: Pairs, v_star: 
     """
     c_ff, c_fb = _pair_coefficients(kernel, ff, fb, mass_eff, rho, mu, boundary_volume, friction)
     m = jnp.maximum(mass_eff, 1e-30 * jnp.max(mass_eff))
-    diag = m * (1.0 + dt * (jnp.sum(c_ff, 1) + jnp.sum(c_fb, 1)))
+    wall_rate = fb.spread(jnp.sum(c_fb, 1))  # Σ_b c_ib (1/s)
+    diag = m * (1.0 + dt * (jnp.sum(c_ff, 1) + wall_rate))
 
     def matvec(u):
         lap = difference_sum(c_ff, ff.j, u)
-        return m[:, None] * (u - dt * lap) + (dt * m * jnp.sum(c_fb, 1))[:, None] * u
+        return m[:, None] * (u - dt * lap) + (dt * m * wall_rate)[:, None] * u
 
-    wall = component_sum(c_fb, gather_components(v_b, fb.j))
+    wall = fb.spread(component_sum(c_fb, gather_components(v_b, fb.j)))
     rhs = m[:, None] * (v_star + dt * wall)
     inv_diag = 1.0 / diag
     # CG for the correction v' − v* from zero, not for v' from x0 = v*: jax's cg starts the

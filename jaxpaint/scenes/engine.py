@@ -97,6 +97,8 @@ def dam_break(dim: int = 2, spacing: float | None = None, dt: float | None = Non
 
 
 SPLASH_SKIN = 0.02  # db3d's Verlet skin, a share of the support radius (its lists are rebuilt every step)
+SPLASH_WALL_ROWS = 1.5  # db3d's compact fluid–wall list: rows for 1.5 × the fluid near a wall at the start
+SPLASH_LIQUID_SLACK = 1.4  # db3d's liquid neighbour capacity: × the lattice's 32 (the collapse reaches 41-42)
 
 
 def db3d(dim: int = 3, spacing: float | None = None, dt: float | None = None, full: bool = False, n: int | None = None,
@@ -110,11 +112,14 @@ def db3d(dim: int = 3, spacing: float | None = None, dt: float | None = None, fu
     (measured at n = 29 over 0.3 s at the adaptive Δt: 488 rebuilds in 525 steps at 0.1 h), so the
     skin saves few rebuilds, while it widens the search (cells and candidate rows) and, once the
     block is disordered, the lists (at 0.15 s: 62 fluid and 40 wall slots per particle at 0.1 h,
-    52 and 32 at 0.02 h; one rebuild 54 against 44 ms). Pass ``skin=`` to choose another."""
+    52 and 32 at 0.02 h; one rebuild 54 against 44 ms). Pass ``skin=`` to choose another.
+    Its fluid–wall list is compact (``SimConfig.wall_rows`` = :data:`SPLASH_WALL_ROWS`; pass
+    ``wall_rows=None`` for a row per particle)."""
     if n is None:
         n = int(round(0.5 / spacing)) if spacing else (29 if full else 17)
     spacing = 0.5 / n
     cfg_kw.setdefault("skin", SPLASH_SKIN * (cfg_kw.get("support") or 2 * spacing))
+    cfg_kw.setdefault("wall_rows", SPLASH_WALL_ROWS)
     dt = dt or 0.2 * spacing / math.sqrt(2 * 9.81 * 1.0)
     if dim == 3:
         fluid = lattice_block((0.0, 0.0, 0.0), (n, n, 2 * n), spacing)
@@ -124,4 +129,5 @@ def db3d(dim: int = 3, spacing: float | None = None, dt: float | None = None, fu
         walls = box_walls((0.0, 0.0), (1.6, 1.2), spacing, layers=2, open_top=False)
     cfg = _config(dim, spacing, dt, viscosity=viscosity, **cfg_kw)
     return build_scene("db3d", cfg, Materials.create(MATERIALS), fluid, np.zeros(len(fluid), np.int32),
-                       boundary_x=walls, boundary_volume="lattice", default_steps=int(round(1.0 / dt)))
+                       boundary_x=walls, boundary_volume="lattice", default_steps=int(round(1.0 / dt)),
+                       liquid_slack=SPLASH_LIQUID_SLACK)

@@ -266,6 +266,12 @@ class NeighborSpec:
     ``capacity`` is the number of neighbour slots per target; ``row_capacity`` the number of
     candidates per target that are stored for compaction (sources in its trimmed search rows,
     see the module docstring); ``batch_size`` targets are processed together.
+
+    ``target_capacity`` makes the list *compact*: only the targets with at least one neighbour
+    are listed, in ``NeighborList.rows`` (at most ``target_capacity`` of them), and ``idx`` has
+    one row per listed target. For a fluid–wall list most fluid particles are far from every
+    wall (86 % of the 3D block's at 0.15 s of its collapse), and every per-pair array of a step
+    is then that much smaller. ``None`` (the default) lists every target in order.
     """
 
     radius: float
@@ -274,12 +280,31 @@ class NeighborSpec:
     grid: Grid
     exclude_self: bool
     batch_size: int = 4096
+    target_capacity: int | None = None
 
-    def grown(self, need_capacity: int, need_row: int, factor: float = 1.25) -> "NeighborSpec":
-        """A spec with room for at least the given counts (plus slack)."""
+    def __post_init__(self):
+        if self.target_capacity is not None:
+            if int(self.target_capacity) != self.target_capacity or self.target_capacity < 1:
+                raise ValueError(f"target_capacity must be a positive integer or None, got {self.target_capacity}")
+            if self.exclude_self:
+                raise ValueError("a compact list (target_capacity) lists targets among other sources; "
+                                 "it cannot exclude self pairs")
+
+    def grown(self, need_capacity: int, need_row: int, factor: float = 1.25,
+              need_targets: int | None = None) -> "NeighborSpec":
+        """A spec with room for at least the given counts (plus slack); ``need_targets`` grows a
+        compact list's ``target_capacity``."""
         cap = max(self.capacity, int(math.ceil(need_capacity * factor)) + 1)
         row = max(self.row_capacity, int(math.ceil(need_row * factor)) + 1)
-        return replace(self, capacity=cap, row_capacity=row)
+        targets = self.target_capacity
+        if targets is not None and need_targets is not None:
+            targets = max(targets, int(math.ceil(need_targets * factor)) + 1)
+        return replace(self, capacity=cap, row_capacity=row, target_capacity=targets)
+
+    def grown_for(self, nl: "NeighborList", factor: float = 1.25) -> "NeighborSpec":
+        """A spec with room for what the list ``nl`` reported (its true largest counts)."""
+        return self.grown(int(nl.max_count), int(nl.max_row), factor,
+                          None if nl.max_targets is None else int(nl.max_targets))
 
 
 class NeighborList(eqx.Module):
@@ -288,13 +313,20 @@ class NeighborList(eqx.Module):
     ``max_count``/``max_row`` are the largest neighbour and candidate counts seen since allocation
     (true counts, also past the capacities, for re-allocation); ``overflow`` is true when either
     exceeded its capacity: the list is then incomplete and the chunk that used it must be re-run
-    with a larger spec (``spec.grown(max_count, max_row)`` is large enough).
+    with a larger spec (``spec.grown_for(list)`` is large enough).
+
+    A compact list (``NeighborSpec.target_capacity``) has ``rows``: the target of each row of
+    ``idx`` (ascending; the number of targets as padding), and ``max_targets``, the most targets
+    with a neighbour seen since allocation (overflow past the capacity too). ``None`` for both in
+    a list of every target.
     """
 
-    idx: Int[Array, "n k"]
+    idx: Int[Array, "r k"]
     max_count: Int[Array, ""]
     max_row: Int[Array, ""]
     overflow: Bool[Array, ""]
+    rows: Int[Array, " r"] | None = None
+    max_targets: Int[Array, ""] | None = None
 
 
 # ---- the search ------------------------------------------------------------------------------
@@ -468,8 +500,12 @@ def update(spec: NeighborSpec, x_t: Float[Array, "n dim"], x_src: Float[Array, "
     x_src = jax.lax.stop_gradient(x_src)
     n, n_src = x_t.shape[0], x_src.shape[0]
     if n_src == 0 or n == 0:
-        return NeighborList(idx=jnp.full((n, spec.capacity), n_src, jnp.int32), max_count=jnp.int32(0),
-                            max_row=jnp.int32(0), overflow=jnp.bool_(False))
+        compact = spec.target_capacity is not None
+        r = spec.target_capacity if compact else n
+        return NeighborList(idx=jnp.full((r, spec.capacity), n_src, jnp.int32), max_count=jnp.int32(0),
+                            max_row=jnp.int32(0), overflow=jnp.bool_(False),
+                            rows=jnp.full((r,), n, jnp.int32) if compact else None,
+                            max_targets=jnp.int32(0) if compact else None)
     if cells is None:
         cells = build_cells(x_src, spec.grid)
     if cells.start.shape != (spec.grid.n_search_cells + 1,) or cells.order.shape != (n_src,):
@@ -496,19 +532,39 @@ def update(spec: NeighborSpec, x_t: Float[Array, "n dim"], x_src: Float[Array, "
 
     batches = (batched(x_t[pick]), batched(first[pick]), batched(length[pick]),
                batched(jnp.where(real, total[pick], 0)), self_slot)
-    def query(bt):  # a batch without candidates (e.g. targets far from every wall) has no neighbours
-        empty = (jnp.full((b, spec.capacity), n_src, jnp.int32), jnp.zeros((b,), jnp.int32))
-        return jax.lax.cond(jnp.max(bt[3]) > 0, lambda q: _query_batch(spec, xs, n_src, q), lambda q: empty, bt)
+    def query(i, found):  # a batch without candidates (e.g. targets far from every wall) is skipped
+        batch = tuple(None if v is None else v[i] for v in batches)
 
-    slot, count = jax.lax.map(query, batches)
+        def search(found):
+            slot, count = _query_batch(spec, xs, n_src, batch)
+            return (jax.lax.dynamic_update_index_in_dim(found[0], slot, i, 0),
+                    jax.lax.dynamic_update_index_in_dim(found[1], count, i, 0))
+        return jax.lax.cond(jnp.max(batch[3]) > 0, search, lambda found: found, found)
+
+    # written in place batch by batch (a skipped batch costs nothing: measured on the 3D block's
+    # wall list, 16.6 → 13.6 ms, against lax.map, whose empty branch filled a batch of padding)
+    slot, count = jax.lax.fori_loop(0, n_batch, query, (jnp.full((n_batch, b, spec.capacity), n_src, jnp.int32),
+                                                        jnp.zeros((n_batch, b), jnp.int32)))
     # back to the targets' order: target by_count[i] is row i
     row_of = jnp.zeros((n,), jnp.int32).at[by_count].set(jnp.arange(n, dtype=jnp.int32))
-    slot = slot.reshape(n_batch * b, spec.capacity)[row_of]
-    idx = jnp.where(slot < n_src, order[jnp.clip(slot, 0, n_src - 1)], n_src)
+    slot = slot.reshape(n_batch * b, spec.capacity)
+    count = count.reshape(n_batch * b)
     max_count = jnp.max(count).astype(jnp.int32)
     max_row = jnp.max(total).astype(jnp.int32)
     overflow = (max_count > spec.capacity) | (max_row > spec.row_capacity)
-    return NeighborList(idx=idx, max_count=max_count, max_row=max_row, overflow=overflow)
+    rows = max_targets = None
+    if spec.target_capacity is None:
+        slot = slot[row_of]
+    else:  # the targets with a neighbour, ascending; their rows of the sorted batches
+        listed = jnp.zeros((n,), bool).at[by_count].set(count[:n] > 0)
+        max_targets = jnp.sum(listed, dtype=jnp.int32)
+        rows = jnp.nonzero(listed, size=spec.target_capacity, fill_value=n)[0].astype(jnp.int32)
+        slot = jnp.take(slot, jnp.take(row_of, rows, mode="fill", fill_value=n_batch * b), axis=0,
+                        mode="fill", fill_value=n_src)
+        overflow = overflow | (max_targets > spec.target_capacity)
+    idx = jnp.where(slot < n_src, order[jnp.clip(slot, 0, n_src - 1)], n_src)
+    return NeighborList(idx=idx, max_count=max_count, max_row=max_row, overflow=overflow, rows=rows,
+                        max_targets=max_targets)
 
 
 def _block_bound(x_src: np.ndarray, grid: Grid) -> int:
@@ -529,7 +585,8 @@ def _block_bound(x_src: np.ndarray, grid: Grid) -> int:
 
 
 def allocate(x_t, x_src, radius: float, grid: Grid, exclude_self: bool, slack: float = 1.25,
-             min_capacity: int = 4, row_slack: float = 1.15, floor: int = 0) -> NeighborSpec:
+             min_capacity: int = 4, row_slack: float = 1.15, floor: int = 0,
+             target_slack: float | None = None, target_floor: int = 1) -> NeighborSpec:
     """Size a :class:`NeighborSpec` for the given configuration (host side, not jittable).
 
     One probe :func:`update` gives the exact largest neighbour and candidate counts (they are
@@ -537,7 +594,9 @@ def allocate(x_t, x_src, radius: float, grid: Grid, exclude_self: bool, slack: f
     ``slack`` (at least ``floor``: a count the caller knows the run will reach, e.g. at a wall
     the liquid has not touched yet); the row capacity is the larger of the largest candidate
     count times ``row_slack`` and the most sources in any block of sub-cells a target can search
-    (cheap: a larger row capacity only stores a few more bit words).
+    (cheap: a larger row capacity only stores a few more bit words). ``target_slack`` makes the
+    list compact (``NeighborSpec.target_capacity``): room for the targets that have a neighbour
+    now times ``target_slack``, at least ``target_floor``, at most every target.
     """
     x_t = np.asarray(x_t)
     x_src = np.asarray(x_src)
@@ -545,13 +604,22 @@ def allocate(x_t, x_src, radius: float, grid: Grid, exclude_self: bool, slack: f
         raise ValueError(f"positions must be [n, {grid.dim}] arrays, got {x_t.shape} and {x_src.shape}")
     if not (np.all(np.isfinite(x_t)) and np.all(np.isfinite(x_src))):
         raise ValueError("cannot build neighbours: a particle position is NaN or Inf")
+    if target_slack is not None and not (math.isfinite(target_slack) and target_slack > 0):
+        raise ValueError(f"target_slack must be a positive number or None, got {target_slack}")
+    compact = None if target_slack is None else 1
     if x_src.shape[0] == 0:
-        return NeighborSpec(radius=radius, capacity=1, row_capacity=1, grid=grid, exclude_self=exclude_self)
-    probe = NeighborSpec(radius=radius, capacity=1, row_capacity=1, grid=grid, exclude_self=exclude_self)
+        return NeighborSpec(radius=radius, capacity=1, row_capacity=1, grid=grid, exclude_self=exclude_self,
+                            target_capacity=None if compact is None else max(1, min(int(target_floor), len(x_t))))
+    probe = NeighborSpec(radius=radius, capacity=1, row_capacity=1, grid=grid, exclude_self=exclude_self,
+                         target_capacity=compact)
     nl = jax.jit(update, static_argnums=0)(probe, jnp.asarray(x_t), jnp.asarray(x_src))
     cap = max(min_capacity, int(math.ceil(int(nl.max_count) * slack)), int(floor))
     row = max(int(math.ceil(int(nl.max_row) * row_slack)) + 1, _block_bound(x_src, grid))
-    return NeighborSpec(radius=radius, capacity=cap, row_capacity=row, grid=grid, exclude_self=exclude_self)
+    if compact is not None:
+        need = max(int(math.ceil(int(nl.max_targets) * target_slack)), int(target_floor))
+        compact = max(1, min(need, len(x_t)))
+    return NeighborSpec(radius=radius, capacity=cap, row_capacity=row, grid=grid, exclude_self=exclude_self,
+                        target_capacity=compact)
 
 
 def brute_force(x_t, x_src, radius: float, exclude_self: bool) -> list[set[int]]:
@@ -568,7 +636,17 @@ def brute_force(x_t, x_src, radius: float, exclude_self: bool) -> list[set[int]]
     return out
 
 
-def as_sets(nl: NeighborList, n_src: int) -> list[set[int]]:
-    """The neighbour list as Python sets (tests and debugging)."""
+def as_sets(nl: NeighborList, n_src: int, n_targets: int | None = None) -> list[set[int]]:
+    """The neighbour list as Python sets, one per target (tests and debugging); a compact list
+    needs ``n_targets`` (its unlisted targets get empty sets)."""
     idx = np.asarray(nl.idx)
-    return [set(int(j) for j in row if j < n_src) for row in idx]
+    rows = [set(int(j) for j in row if j < n_src) for row in idx]
+    if nl.rows is None:
+        return rows
+    if n_targets is None:
+        raise ValueError("a compact list (rows) needs n_targets")
+    out = [set() for _ in range(n_targets)]
+    for i, row in zip(np.asarray(nl.rows), rows):
+        if i < n_targets:
+            out[int(i)] = row
+    return out

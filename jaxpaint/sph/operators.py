@@ -53,20 +53,48 @@ def gather(field: Array, idx: Int[Array, "n k"]) -> Array:
     return jnp.take(field, idx, axis=0, mode="fill", fill_value=0)
 
 
+def spread(values: Array, rows: Int[Array, " r"], n: int) -> Array:
+    """Per-row ``values`` [r, ...] of a compact list put at their targets ``rows`` of ``n``
+    targets (zeros at the targets not listed; the padding row index ``n`` is dropped)."""
+    out = jnp.zeros((n,) + values.shape[1:], values.dtype)
+    return out.at[rows].add(values, mode="drop")
+
+
 class Pairs(eqx.Module):
     """Geometry of target–source pairs over a neighbour list (one step's worth).
 
     Vectors per pair are stored by component (``rij_c[d]``, ``grad_c[d]``, each [n, k]): XLA on
     the CPU sums a contiguous [n, k] array over its last axis several times faster than the
     middle axis of an [n, k, dim] one, and every pair sum of a step is a sum over k
-    (:func:`component_sum`). ``rij`` and ``grad_w`` give the stacked [n, k, dim] views."""
+    (:func:`component_sum`). ``rij`` and ``grad_w`` give the stacked [n, k, dim] views.
 
-    j: Int[Array, "n k"]
-    mask: Float[Array, "n k"]
-    r: Float[Array, "n k"]
-    w: Float[Array, "n k"]
-    rij_c: tuple[Float[Array, "n k"], ...]
-    grad_c: tuple[Float[Array, "n k"], ...]
+    Over a compact list (:attr:`~jaxpaint.sph.neighbors.NeighborSpec.target_capacity`) row ``k``
+    is target ``rows[k]`` (``n_targets`` is the padding); a stage reads per-target values at the
+    rows with :meth:`own` and puts per-row sums back with :meth:`spread` (both the identity for a
+    list of every target)."""
+
+    j: Int[Array, "r k"]
+    mask: Float[Array, "r k"]
+    r: Float[Array, "r k"]
+    w: Float[Array, "r k"]
+    rij_c: tuple[Float[Array, "r k"], ...]
+    grad_c: tuple[Float[Array, "r k"], ...]
+    rows: Int[Array, " r"] | None = None
+    n_targets: int = eqx.field(static=True, default=0)
+
+    def own(self, values: Array) -> Array:
+        """Per-target ``values`` [n, ...] at the pairs' rows [r, ...] (0 at padding rows)."""
+        return values if self.rows is None else gather(values, self.rows)
+
+    def spread(self, values: Array) -> Array:
+        """Per-row ``values`` [r, ...] (sums over a row's pairs) at every target [n, ...]; 0 at
+        the targets a compact list does not list (they have no pairs)."""
+        return values if self.rows is None else spread(values, self.rows, self.n_targets)
+
+    def put(self, values: Array, base: Array) -> Array:
+        """Per-row ``values`` [r, ...] written over per-target ``base`` [n, ...] at the listed
+        targets (the others keep ``base``): a stage's new per-target field, exactly."""
+        return values if self.rows is None else base.at[self.rows].set(values, mode="drop")
 
     @property
     def rij(self) -> Float[Array, "n k dim"]:
@@ -80,8 +108,13 @@ class Pairs(eqx.Module):
 
 
 def make_pairs(kernel: Kernel, box: Box, x_t: Float[Array, "n dim"], x_src: Float[Array, "m dim"],
-               idx: Int[Array, "n k"]) -> Pairs:
-    """Separations and kernel values for every listed pair; entries beyond ``h`` get weight 0."""
+               idx: Int[Array, "r k"], rows: Int[Array, " r"] | None = None) -> Pairs:
+    """Separations and kernel values for every listed pair; entries beyond ``h`` get weight 0.
+    ``rows`` (a compact list's :attr:`~jaxpaint.sph.neighbors.NeighborList.rows`): row ``k`` of
+    ``idx`` belongs to target ``rows[k]``."""
+    n_targets = x_t.shape[0]
+    if rows is not None:
+        x_t = gather(x_t, rows)
     n_src = x_src.shape[0]
     valid = idx < n_src
     rij_c = tuple(box.minimum_image_axis(d, x_t[:, d][:, None] - gather(x_src[:, d], idx))
@@ -92,7 +125,8 @@ def make_pairs(kernel: Kernel, box: Box, x_t: Float[Array, "n dim"], x_src: Floa
     r = jnp.sqrt(r2 + kernel.eps * kernel.eps)  # safe_norm of the separation
     w = kernel.w(r2) * mask
     radial = kernel.grad_factor(r) * mask
-    return Pairs(j=idx, mask=mask, r=r, w=w, rij_c=rij_c, grad_c=tuple(c * radial for c in rij_c))
+    return Pairs(j=idx, mask=mask, r=r, w=w, rij_c=rij_c, grad_c=tuple(c * radial for c in rij_c), rows=rows,
+                 n_targets=n_targets if rows is not None else 0)
 
 
 def gather_components(field: Float[Array, "m dim"], idx: Int[Array, "n k"]) -> tuple[Float[Array, "n k"], ...]:
