@@ -532,19 +532,18 @@ def update(spec: NeighborSpec, x_t: Float[Array, "n dim"], x_src: Float[Array, "
 
     batches = (batched(x_t[pick]), batched(first[pick]), batched(length[pick]),
                batched(jnp.where(real, total[pick], 0)), self_slot)
-    def query(i, found):  # a batch without candidates (e.g. targets far from every wall) is skipped
-        batch = tuple(None if v is None else v[i] for v in batches)
+    def query(i, found):
+        slot, count = _query_batch(spec, xs, n_src, tuple(None if v is None else v[i] for v in batches))
+        return (jax.lax.dynamic_update_index_in_dim(found[0], slot, i, 0),
+                jax.lax.dynamic_update_index_in_dim(found[1], count, i, 0))
 
-        def search(found):
-            slot, count = _query_batch(spec, xs, n_src, batch)
-            return (jax.lax.dynamic_update_index_in_dim(found[0], slot, i, 0),
-                    jax.lax.dynamic_update_index_in_dim(found[1], count, i, 0))
-        return jax.lax.cond(jnp.max(batch[3]) > 0, search, lambda found: found, found)
-
-    # written in place batch by batch (a skipped batch costs nothing: measured on the 3D block's
-    # wall list, 16.6 → 13.6 ms, against lax.map, whose empty branch filled a batch of padding)
-    slot, count = jax.lax.fori_loop(0, n_batch, query, (jnp.full((n_batch, b, spec.capacity), n_src, jnp.int32),
-                                                        jnp.zeros((n_batch, b), jnp.int32)))
+    # The targets without candidates (e.g. far from every wall) sort first: their whole batches are
+    # skipped, the others written in place, with no lax.cond per batch (the 3D block's wall list
+    # alone: 16.6 ms with a cond per batch, 12.3 ms so; a whole step of the block: the same)
+    first_batch = jnp.sum(total == 0, dtype=jnp.int32) // b
+    slot, count = jax.lax.fori_loop(first_batch, n_batch, query,
+                                    (jnp.full((n_batch, b, spec.capacity), n_src, jnp.int32),
+                                     jnp.zeros((n_batch, b), jnp.int32)))
     # back to the targets' order: target by_count[i] is row i
     row_of = jnp.zeros((n,), jnp.int32).at[by_count].set(jnp.arange(n, dtype=jnp.int32))
     slot = slot.reshape(n_batch * b, spec.capacity)
