@@ -10,6 +10,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 from .sph.kernels import KERNEL_NAMES, Kernel, lattice_corrected, lattice_gradient_sums, lattice_volume
 from .sph.neighbors import NeighborSpec
 
@@ -85,7 +87,8 @@ class SimConfig:
     for those near a wall at the start times ``wall_rows`` (at least a tenth of the fluid), grown
     as lists are when more come (an overflow re-runs the chunk, and recompiles). It pays where
     most of the liquid is away from its walls (a tank, a splash); ``None`` (default) gives every
-    fluid particle a row.
+    fluid particle a row. It sizes the list the scene builds; a ``boundary_neighbors`` spec given
+    with the configuration is used as it is.
     """
 
     dim: int
@@ -182,7 +185,9 @@ class SimConfig:
         if self.pci_iterations < 1 or self.pci_min_iterations < 1:
             raise ValueError("PCISPH needs at least one iteration")
         if self.dfsph_divergence_min_iterations is not None and not (
-                isinstance(self.dfsph_divergence_min_iterations, int) and self.dfsph_divergence_min_iterations >= 1):
+                isinstance(self.dfsph_divergence_min_iterations, (int, np.integer))
+                and not isinstance(self.dfsph_divergence_min_iterations, bool)
+                and self.dfsph_divergence_min_iterations >= 1):
             raise ValueError(f"dfsph_divergence_min_iterations must be an integer >= 1 or None, "
                              f"got {self.dfsph_divergence_min_iterations!r}")
         if not (0 < self.pci_tol < 1):

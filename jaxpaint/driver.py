@@ -171,7 +171,8 @@ def sized_for(scene: Scene, steps: int, slack: float = 1.5, params: Materials | 
 
     def fits(sc: Scene, final: State) -> bool:
         ff, fb = final.fluid_nbrs, final.boundary_nbrs
-        room = fb.max_targets is None or math.ceil(int(fb.max_targets) * slack) <= sc.cfg.boundary_neighbors.target_capacity
+        room = fb.max_targets is None or \
+            min(sc.n_fluid, math.ceil(int(fb.max_targets) * slack)) <= sc.cfg.boundary_neighbors.target_capacity
         return not overflowed(final) and math.ceil(int(ff.max_count) * slack) <= sc.cfg.fluid_neighbors.capacity \
             and math.ceil(int(fb.max_count) * slack) <= sc.cfg.boundary_neighbors.capacity and room
 
@@ -182,7 +183,7 @@ def sized_for(scene: Scene, steps: int, slack: float = 1.5, params: Materials | 
                                                                      int(ff.max_row) + 1, factor=1.0),
                       boundary_neighbors=cfg.boundary_neighbors.grown(int(math.ceil(int(fb.max_count) * slack)),
                                                                       int(fb.max_row) + 1, factor=1.0,
-                                                                      need_targets=targets))
+                                                                      need_targets=targets, n_targets=sc.n_fluid))
         return reallocate(replace(sc, cfg=cfg), sc.state)
 
     scene, _, _, _ = until_fits(scene, attempt, fits=fits, grow=grow)

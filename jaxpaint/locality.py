@@ -87,7 +87,8 @@ def permute_state(state: State, perm: Int[Array, " n"]) -> State:
     pressures, pigment, absorbed share, penetration, strain and the DFSPH warm starts, whichever
     exist) and ``x_ref`` (the positions the lists were built at) are gathered by ``perm``; the
     fluid–fluid list's rows are gathered and its indices renumbered to the new slots, the
-    fluid–boundary list's rows gathered (its indices are boundary particles, unchanged).
+    fluid–boundary list's rows gathered (its indices are boundary particles, unchanged; a compact
+    list keeps its rows and renumbers their targets, re-sorted ascending).
     The boundary (walls, paper, its pigment and pores), the clock, the health and the internal
     pigment are not per fluid particle and stay as they are. A ``Fluid`` leaf whose leading axis
     is not the particle count is an error (a new per-particle field must be one, or be handled

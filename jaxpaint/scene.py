@@ -288,7 +288,7 @@ def reallocate(scene: Scene, state: State, needed: State | None = None) -> Scene
     cfg = scene.cfg
     needed = state if needed is None else needed
     ff = cfg.fluid_neighbors.grown_for(needed.fluid_nbrs)
-    fb = cfg.boundary_neighbors.grown_for(needed.boundary_nbrs)
+    fb = cfg.boundary_neighbors.grown_for(needed.boundary_nbrs, n_targets=state.fluid.x.shape[0])
     cfg = replace(cfg, fluid_neighbors=ff, boundary_neighbors=fb)
     dtype = state.fluid.x.dtype
     new = fresh_state(cfg, state.fluid, state.boundary, state.pigment_internal.shape[0], dtype)

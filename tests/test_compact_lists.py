@@ -64,6 +64,30 @@ def test_compact_list_lists_exactly_the_targets_with_neighbours_in_order():
     assert as_sets(nl, len(x_src), len(x_t)) == want
 
 
+@pytest.mark.parametrize("target_capacity", [None, 200])
+def test_many_small_batches_skip_only_the_targets_without_candidates(target_capacity):
+    """Batches of 7 targets: the targets without candidates sort first and their batches are
+    skipped; every other target keeps every neighbour (full and compact lists)."""
+    x_t, x_src = _cloud(seed=6, n=120, m=80)
+    spec = replace(_spec(x_t, x_src, target_capacity=target_capacity), batch_size=7)
+    nl = UPDATE(spec, jnp.asarray(x_t), jnp.asarray(x_src))
+    want = _brute(x_t, x_src)
+    assert not bool(nl.overflow) and 0 < sum(1 for w in want if w) < len(want) - 14  # whole batches to skip
+    assert as_sets(nl, len(x_src), len(x_t)) == want
+
+
+def test_growth_never_gives_more_rows_than_targets():
+    _, x_src = _cloud(seed=7, n=50, m=400)
+    x_t = x_src[:50] + np.float32(0.01)  # every target next to a source: every target listed
+    spec = _spec(x_t, x_src, target_capacity=10)
+    nl = UPDATE(spec, jnp.asarray(x_t), jnp.asarray(x_src))
+    assert int(nl.max_targets) == len(x_t) and bool(nl.overflow)
+    assert spec.grown_for(nl).target_capacity > len(x_t)  # uncapped: the slack
+    capped = spec.grown_for(nl, n_targets=len(x_t))
+    assert capped.target_capacity == len(x_t)
+    assert not bool(UPDATE(capped, jnp.asarray(x_t), jnp.asarray(x_src)).overflow)
+
+
 def test_too_few_rows_overflow_with_the_true_count_and_one_growth_fits():
     x_t, x_src = _cloud(seed=1)
     need = sum(1 for s in _brute(x_t, x_src) if s)
@@ -160,28 +184,37 @@ def test_permuting_the_state_keeps_each_particles_wall_neighbours():
 
 # ---- whole steps: a scene runs the same with a compact or a full fluid–wall list ----------------
 
-def _same_run(name, steps, atol, **kw):
+def _same_run(name, steps, **kw):
+    """Both runs' final states; positions agree to a thousandth of a spacing and velocities to a
+    thousandth of a spacing per step (float32 round-off over a few tens of steps is below both)."""
     full = simulate(make_scene(name, dim=2, wall_rows=None, **kw), steps, chunk=steps)
     compact_scene = make_scene(name, dim=2, wall_rows=1.5, **kw)
     assert compact_scene.cfg.boundary_neighbors.target_capacity < compact_scene.n_fluid
     compact = simulate(compact_scene, steps, chunk=steps)
     a, b = full.scene.state, compact.scene.state
-    np.testing.assert_allclose(np.asarray(b.fluid.x), np.asarray(a.fluid.x), rtol=0, atol=atol)
+    dp, dt = compact_scene.cfg.spacing, compact_scene.cfg.dt
+    np.testing.assert_allclose(np.asarray(b.fluid.x), np.asarray(a.fluid.x), rtol=0, atol=1e-3 * dp)
+    np.testing.assert_allclose(np.asarray(b.fluid.v), np.asarray(a.fluid.v), rtol=0, atol=1e-3 * dp / dt)
     return a, b
 
 
 def test_a_dam_break_with_a_mirrored_wall_runs_the_same_with_a_compact_list():
     """DFSPH with the mirrored wall pressure (every WallMirror term over the rows) and explicit
-    viscosity with wall friction; 20 steps of the collapse agree to float32 round-off."""
-    spacing = make_scene("dam_break", dim=2).cfg.spacing
-    _same_run("dam_break", 20, atol=1e-3 * spacing, pressure_solver="dfsph", wall_pressure="mirror")
+    viscosity with wall friction; 20 steps of the collapse agree (see :func:`_same_run`)."""
+    _same_run("dam_break", 20, pressure_solver="dfsph", wall_pressure="mirror")
 
 
 def test_a_watercolour_drop_soaks_the_same_into_the_paper_with_a_compact_list():
     """Absorption, pigment deposition and PCISPH over the rows: the absorbed shares, the paper's
-    stores and the positions agree, and the liquid is conserved to round-off in both."""
-    a, b = _same_run("watercolor_drop", 40, atol=1e-3 * 1e-3)  # a thousandth of its 1 mm spacing
+    stores and the positions agree, and in both runs the paper holds exactly the liquid the
+    particles gave (Σ_b pore liquid = Σ_i a_i V_i, to float32 round-off)."""
+    a, b = _same_run("watercolor_drop", 40)
     assert float(np.max(np.asarray(a.fluid.absorbed))) > 0  # it soaks in
+    params = make_scene("watercolor_drop", dim=2).params
+    for st in (a, b):
+        volume = np.asarray(st.fluid.mass) / np.asarray(params.rest_density)[np.asarray(st.fluid.material)]
+        given = float(np.sum(np.asarray(st.fluid.absorbed, np.float64) * volume))
+        np.testing.assert_allclose(float(np.sum(np.asarray(st.boundary.pore_liquid, np.float64))), given, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(b.fluid.absorbed), np.asarray(a.fluid.absorbed), rtol=0, atol=1e-5)
     np.testing.assert_allclose(np.asarray(b.boundary.pore_liquid), np.asarray(a.boundary.pore_liquid),
                                rtol=1e-4, atol=1e-6 * float(np.max(np.asarray(a.boundary.pore_liquid))))
@@ -210,3 +243,30 @@ def test_the_driver_grows_the_rows_when_more_liquid_reaches_a_wall():
         full = simulate(make_scene("dam_break", dim=2, wall_rows=None), STEPS, chunk=STEPS // 3)
         np.testing.assert_allclose(np.asarray(res.scene.state.fluid.x), np.asarray(full.scene.state.fluid.x),
                                    rtol=0, atol=1e-9)
+
+
+def test_gradients_through_a_compact_list_are_those_of_the_full_list():
+    """Reverse mode through 3 steps of the 2D dam break (DFSPH with the Adami wall, implicit
+    viscosity, fixed iterations), float64: d(Σ w·x)/dv and d/dμ agree with either list."""
+    import equinox as eqx
+
+    from jaxpaint.step import rollout
+
+    with jax.enable_x64(True):
+        out = []
+        for rows in (None, 1.5):
+            scene = make_scene("dam_break", dim=2, wall_rows=rows, pressure_solver="dfsph", wall_pressure="adami",
+                               viscosity="implicit", pci_fixed=True, pci_iterations=3)
+            st = scene.state
+            weight = jnp.asarray(np.random.default_rng(0).normal(size=st.fluid.x.shape))
+
+            def loss(v, params):
+                final, _ = rollout(scene.cfg, params, eqx.tree_at(lambda s: s.fluid.v, st, v), 3, throw=False)
+                return jnp.sum(final.fluid.x * weight) / scene.cfg.spacing
+
+            out.append(jax.jit(jax.grad(loss, argnums=(0, 1)))(st.fluid.v, scene.params))
+        (gv_full, gp_full), (gv_rows, gp_rows) = out
+        assert float(jnp.max(jnp.abs(gv_full))) > 0
+        np.testing.assert_allclose(np.asarray(gv_rows), np.asarray(gv_full), rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(gp_rows.viscosity), np.asarray(gp_full.viscosity), rtol=1e-9, atol=1e-12)
+        assert np.all(np.isfinite(np.asarray(gv_rows)))

@@ -183,8 +183,10 @@ def _headroom(scene: Scene, factor: float = 1.5) -> Scene:
     (which compact on impact) rarely re-allocate, and so rarely recompile."""
     cfg = scene.cfg
     ff, fb = cfg.fluid_neighbors, cfg.boundary_neighbors
+    rows = None if fb.target_capacity is None else int(fb.target_capacity * factor)  # a compact wall list's rows
     cfg = replace(cfg, fluid_neighbors=ff.grown(int(ff.capacity * factor), int(ff.row_capacity * factor), 1.0),
-                  boundary_neighbors=fb.grown(int(fb.capacity * factor), int(fb.row_capacity * factor), 1.0))
+                  boundary_neighbors=fb.grown(int(fb.capacity * factor), int(fb.row_capacity * factor), 1.0,
+                                              need_targets=rows, n_targets=scene.n_fluid))
     scene = replace(scene, cfg=cfg)
     return scene.with_state(fresh_state(cfg, scene.state.fluid, scene.state.boundary,
                                         scene.state.pigment_internal.shape[0], scene.state.fluid.x.dtype))

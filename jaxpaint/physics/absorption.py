@@ -76,6 +76,10 @@ def contact_fraction(fb: Pairs, paper_mask: Bool[Array, " m"], contact_distance,
     (``fb.mask``), d̃ ≤ min_b r_ib. χ_i = 0 exactly when i has no paper neighbour. ``tau_d``
     defaults to ``tau``. ``tau = 0`` (Python number) gives the hard rule χ = [min_b r_ib ≤ d_c].
 
+    Over a compact list the result is per row of ``fb`` ([r]; :meth:`Pairs.put` writes it to the
+    particles), as are :func:`deposition_weights` and :func:`uptake`'s per-particle inputs and
+    results.
+
     Args:
         fb: fluid→boundary pairs (sources are all boundary particles).
         paper_mask: [m] True for absorbent paper particles among the sources.

@@ -30,7 +30,7 @@ def _distance_sq(box: Box, x: Float[Array, "n dim"], x_src: Float[Array, "m dim"
 
 
 def density_at(kernel: Kernel, box: Box, x: Float[Array, "n dim"], idx_ff: Int[Array, "n k"],
-               x_b: Float[Array, "m dim"], idx_fb: Int[Array, "n kb"], mass_eff: Float[Array, " n"],
+               x_b: Float[Array, "m dim"], idx_fb: Int[Array, "r kb"], mass_eff: Float[Array, " n"],
                rest_density: Float[Array, " n"], boundary_volume: Float[Array, " m"],
                self_mass: Float[Array, " n"] | None = None, rows_fb: Int[Array, " r"] | None = None
                ) -> Float[Array, " n"]:

@@ -98,7 +98,7 @@ def dam_break(dim: int = 2, spacing: float | None = None, dt: float | None = Non
 
 SPLASH_SKIN = 0.02  # db3d's Verlet skin, a share of the support radius (its lists are rebuilt every step)
 SPLASH_WALL_ROWS = 1.5  # db3d's compact fluid–wall list: rows for 1.5 × the fluid near a wall at the start
-SPLASH_LIQUID_SLACK = 1.4  # db3d's liquid neighbour capacity: × the lattice's 32 (the collapse reaches 41-42)
+SPLASH_LIQUID_SLACK = 1.4  # db3d's liquid neighbour capacity: × the lattice's 32 = 45 (the collapse reaches 41-44 by 0.3 s)
 
 
 def db3d(dim: int = 3, spacing: float | None = None, dt: float | None = None, full: bool = False, n: int | None = None,

@@ -291,20 +291,24 @@ class NeighborSpec:
                                  "it cannot exclude self pairs")
 
     def grown(self, need_capacity: int, need_row: int, factor: float = 1.25,
-              need_targets: int | None = None) -> "NeighborSpec":
+              need_targets: int | None = None, n_targets: int | None = None) -> "NeighborSpec":
         """A spec with room for at least the given counts (plus slack); ``need_targets`` grows a
-        compact list's ``target_capacity``."""
+        compact list's ``target_capacity``, to at most ``n_targets`` (every target: no more rows
+        than a list of every target has)."""
         cap = max(self.capacity, int(math.ceil(need_capacity * factor)) + 1)
         row = max(self.row_capacity, int(math.ceil(need_row * factor)) + 1)
         targets = self.target_capacity
         if targets is not None and need_targets is not None:
             targets = max(targets, int(math.ceil(need_targets * factor)) + 1)
+            if n_targets is not None:
+                targets = max(self.target_capacity, min(targets, int(n_targets)))
         return replace(self, capacity=cap, row_capacity=row, target_capacity=targets)
 
-    def grown_for(self, nl: "NeighborList", factor: float = 1.25) -> "NeighborSpec":
-        """A spec with room for what the list ``nl`` reported (its true largest counts)."""
+    def grown_for(self, nl: "NeighborList", factor: float = 1.25, n_targets: int | None = None) -> "NeighborSpec":
+        """A spec with room for what the list ``nl`` reported (its true largest counts); a compact
+        list's rows at most ``n_targets``."""
         return self.grown(int(nl.max_count), int(nl.max_row), factor,
-                          None if nl.max_targets is None else int(nl.max_targets))
+                          None if nl.max_targets is None else int(nl.max_targets), n_targets)
 
 
 class NeighborList(eqx.Module):
