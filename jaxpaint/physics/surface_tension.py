@@ -269,7 +269,7 @@ def surface_accel(kernel: Kernel, ff: Pairs, fb: Pairs, mass: Float[Array, " n"]
     K_ib = 2.0 * rest_density / (rho + rest_density)
     rhat_b = fb.rij / fb.r[..., None]
     coh_b = gather(boundary_volume, fb.j) / h ** dim * cohesion_spline(fb.r / h) * fb.mask
-    wall = fb.spread(jnp.einsum("nk,nkd->nd", coh_b, rhat_b)) + fb.spread(jnp.sum(fb.mask, 1))[:, None] * normal
+    wall = fb.spread(jnp.einsum("nk,nkd->nd", coh_b, rhat_b) + jnp.sum(fb.mask, 1)[:, None] * fb.own(normal))
     return a - (k_i * K_ib * w_i)[:, None] * wall
 
 

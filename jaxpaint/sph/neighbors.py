@@ -609,20 +609,23 @@ def allocate(x_t, x_src, radius: float, grid: Grid, exclude_self: bool, slack: f
         raise ValueError("cannot build neighbours: a particle position is NaN or Inf")
     if target_slack is not None and not (math.isfinite(target_slack) and target_slack > 0):
         raise ValueError(f"target_slack must be a positive number or None, got {target_slack}")
-    compact = None if target_slack is None else 1
+    compact = target_slack is not None
+
+    def rows_for(listed: int) -> int | None:  # a compact list's rows for ``listed`` targets near a source
+        if not compact:
+            return None
+        return max(1, min(max(int(math.ceil(listed * target_slack)), int(target_floor)), len(x_t)))
+
     if x_src.shape[0] == 0:
         return NeighborSpec(radius=radius, capacity=1, row_capacity=1, grid=grid, exclude_self=exclude_self,
-                            target_capacity=None if compact is None else max(1, min(int(target_floor), len(x_t))))
+                            target_capacity=rows_for(0))
     probe = NeighborSpec(radius=radius, capacity=1, row_capacity=1, grid=grid, exclude_self=exclude_self,
-                         target_capacity=compact)
+                         target_capacity=1 if compact else None)
     nl = jax.jit(update, static_argnums=0)(probe, jnp.asarray(x_t), jnp.asarray(x_src))
     cap = max(min_capacity, int(math.ceil(int(nl.max_count) * slack)), int(floor))
     row = max(int(math.ceil(int(nl.max_row) * row_slack)) + 1, _block_bound(x_src, grid))
-    if compact is not None:
-        need = max(int(math.ceil(int(nl.max_targets) * target_slack)), int(target_floor))
-        compact = max(1, min(need, len(x_t)))
     return NeighborSpec(radius=radius, capacity=cap, row_capacity=row, grid=grid, exclude_self=exclude_self,
-                        target_capacity=compact)
+                        target_capacity=rows_for(int(nl.max_targets)) if compact else None)
 
 
 def brute_force(x_t, x_src, radius: float, exclude_self: bool) -> list[set[int]]:
